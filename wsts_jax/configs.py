@@ -1,0 +1,195 @@
+"""Frozen configuration dataclasses, one per concern, and named presets.
+
+Every field has a comment; ``wsts_jax.cli`` turns them into ``--help`` text. Presets reproduce the Trajectory
+Transformer's D4RL configs (jannerm/trajectory-transformer ``config/offline.py``) and the risk-aversion values of
+the WSTS paper (Elbaz et al. 2023, Table 1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any, Literal
+
+D4RL_ENVS = ("hopper", "walker2d", "halfcheetah")
+D4RL_DATASETS = ("medium", "medium-replay", "medium-expert")
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """How offline episodes become token windows."""
+
+    n_bins: int = 100  # bins per transition column (TT: 100)
+    discretizer: Literal["quantile", "uniform"] = "quantile"  # TT uses per-column quantiles
+    discount: float = 0.99  # gamma of the reward-to-go column
+    termination_penalty: float = -100.0  # replaces the reward at true terminals (None-like: 0 disables)
+    seq_transitions: int = 10  # transitions per training window (block size = seq_transitions * T - 1)
+    holdout_fraction: float = 0.05  # fraction of episodes held out for calibration / validation
+    seed: int = 0  # seed of the held-out split
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """The GPT (TT defaults: 4 layers, 4 heads, width 128, dropout 0.1)."""
+
+    obs_dim: int = 11
+    act_dim: int = 3
+    n_bins: int = 100
+    seq_transitions: int = 10  # the block size is seq_transitions * T - 1 tokens
+    n_layer: int = 4
+    n_head: int = 4
+    n_embd: int = 128  # model width (TT's args store width per head; import-tt converts)
+    dropout: float = 0.1  # embedding, attention and residual dropout
+    dtype: Literal["float32", "bfloat16"] = "float32"  # compute dtype; params stay float32
+
+    @property
+    def transition_dim(self) -> int:
+        return self.obs_dim + self.act_dim + 2
+
+    @property
+    def block_size(self) -> int:
+        return self.seq_transitions * self.transition_dim - 1
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Optax AdamW training with TT's schedule."""
+
+    batch_size: int = 256
+    learning_rate: float = 6e-4
+    betas: tuple[float, float] = (0.9, 0.95)
+    weight_decay: float = 0.1  # applied to matmul kernels only
+    grad_clip: float = 1.0
+    n_epochs: float = 50.0  # epochs of *tokens*; TT: 50 * 1e6 / dataset size (80 for *-medium-replay hop/walk)
+    warmup_epochs: float = 1.0  # linear warm-up length in epochs of tokens
+    final_epochs: float = 20.0  # cosine decay reaches 10% of the peak at this many epochs of tokens
+    final_lr_fraction: float = 0.1
+    action_weight: float = 5.0
+    reward_weight: float = 1.0
+    value_weight: float = 1.0
+    steps_per_call: int = 100  # optimizer steps fused in one compiled lax.scan
+    checkpoint_every: int = 1000  # optimizer steps between checkpoints (rounded up to whole calls)
+    max_steps: int | None = None  # hard cap on optimizer steps (None: derived from n_epochs)
+    seed: int = 42
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """Beam-search planning (TT's ``beam_plan``) and the WSTS risk-aware filter."""
+
+    method: Literal["embs", "wsts"] = "wsts"
+    horizon: int = 15  # planning horizon H in transitions
+    beam_width: int = 128  # B
+    n_expand: int = 2  # E: each beam is tiled E times before sampling actions
+    cdf_act: float | None = 0.6  # drop the least likely action tokens holding < this mass (None: off)
+    k_act: int | None = None  # optional top-k over action tokens
+    temperature: float = 1.0  # action-sampling temperature (on top of the calibrated model temperature)
+    context_transitions: int = 5  # TT's window: at most this many transitions minus one token
+    discount: float = 0.99
+    delta: float = 1.0  # WSTS risk aversion; 0 = greedy argmax of the mean
+    covariance: Literal["diagonal", "qp"] = "diagonal"  # closed form, or jaxopt's OSQP on the same problem
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """MPC evaluation of a planner in an MJX environment."""
+
+    env: str = "hopper"
+    physics: Literal["gym", "brax"] = "gym"
+    n_seeds: int = 15
+    max_steps: int = 1000
+    chunk_steps: int = 50  # scan chunk between host-side progress updates and partial results
+    seed: int = 0
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Presets.
+
+#: TT planning overrides per dataset (ANCHORS section 2); anything not listed uses PlannerConfig's defaults.
+_TT_PLAN_OVERRIDES: dict[str, dict[str, Any]] = {
+    "halfcheetah-medium": dict(horizon=5, beam_width=32),
+    "halfcheetah-medium-replay": dict(horizon=5, beam_width=32),
+    "halfcheetah-medium-expert": dict(horizon=15, beam_width=32),
+    "walker2d-medium-expert": dict(horizon=5, beam_width=128),
+    "walker2d-medium-replay": dict(horizon=20, beam_width=32, k_act=40, cdf_act=None),
+}
+
+#: WSTS risk aversion per dataset (Elbaz et al. 2023, Table 1).
+WSTS_DELTA: dict[str, float] = {
+    "halfcheetah-medium-replay": 1.0,
+    "hopper-medium-replay": 2.0,
+    "walker2d-medium-replay": 2.0,
+    "halfcheetah-medium": 0.1,
+    "hopper-medium": 0.5,
+    "walker2d-medium": 1.0,
+    "halfcheetah-medium-expert": 0.1,
+    "hopper-medium-expert": 0.1,
+    "walker2d-medium-expert": 0.1,
+}
+
+#: D4RL dataset sizes used by TT's epoch rule (50 * 1e6 / size).
+_D4RL_SIZES = {
+    "medium": 1_000_000,
+    "medium-replay": {"hopper": 402_000, "walker2d": 302_000, "halfcheetah": 202_000},
+    "medium-expert": 2_000_000,
+}
+
+_OBS_ACT = {"hopper": (11, 3), "walker2d": (17, 6), "halfcheetah": (17, 6)}
+
+
+def split_dataset_name(name: str) -> tuple[str, str]:
+    """``'hopper-medium-replay'`` -> ``('hopper', 'medium-replay')``; a clear error for anything else."""
+    name = name.removesuffix("-v2")
+    for env in D4RL_ENVS:
+        if name.startswith(env + "-"):
+            kind = name[len(env) + 1 :]
+            if kind in D4RL_DATASETS:
+                return env, kind
+    raise ValueError(
+        f"unknown dataset preset {name!r}: expected '<env>-<dataset>' with env in {D4RL_ENVS} "
+        f"and dataset in {D4RL_DATASETS}"
+    )
+
+
+def planner_preset(name: str, method: Literal["embs", "wsts"] = "wsts") -> PlannerConfig:
+    """TT's planning config for a D4RL dataset, with the paper's delta for WSTS."""
+    env, _ = split_dataset_name(name)
+    key = name.removesuffix("-v2")
+    return PlannerConfig(method=method, delta=WSTS_DELTA[key], **_TT_PLAN_OVERRIDES.get(key, {}))
+
+
+def model_preset(name: str) -> ModelConfig:
+    env, _ = split_dataset_name(name)
+    obs_dim, act_dim = _OBS_ACT[env]
+    return ModelConfig(obs_dim=obs_dim, act_dim=act_dim)
+
+
+def train_preset(name: str) -> TrainConfig:
+    """TT's epoch rule: 50 * 1e6 / dataset size epochs (80 for hopper/walker2d medium-replay)."""
+    env, kind = split_dataset_name(name)
+    size = _D4RL_SIZES[kind]
+    size = size[env] if isinstance(size, dict) else size
+    scale = 80.0 if (kind == "medium-replay" and env in ("hopper", "walker2d")) else 50.0
+    return TrainConfig(n_epochs=scale * 1e6 / size)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# JSON round trip (checkpoints store configs as JSON, never pickles).
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    return dataclasses.asdict(config)
+
+
+def from_dict(cls: type, data: dict[str, Any]) -> Any:
+    """Build a config from a dict, naming unknown keys instead of ignoring them."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown keys {unknown}; expected a subset of {sorted(names)}")
+    kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def dumps(config: Any) -> str:
+    return json.dumps(to_dict(config), indent=2, sort_keys=True)

@@ -1,0 +1,1 @@
+"""wsts_jax.planning."""
