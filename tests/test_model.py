@@ -1,0 +1,92 @@
+"""GPT: the KV-cached decode equals the full forward; the mask hides value columns."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wsts_jax.configs import ModelConfig
+from wsts_jax.model.gpt import GPT, DecodeCache, attention_mask, init_params, layout_of
+
+# Tiny layout: obs 2, act 1 -> T = 5; window of 4 transitions.
+CFG = ModelConfig(obs_dim=2, act_dim=1, n_bins=7, seq_transitions=4, n_layer=2, n_head=2, n_embd=16, dropout=0.1)
+
+
+@pytest.fixture(scope="module")
+def params():
+    return init_params(CFG, jax.random.PRNGKey(0))
+
+
+def _random_tokens(key, shape, with_stop=True):
+    hi = CFG.n_bins + 1 if with_stop else CFG.n_bins
+    return jax.random.randint(key, shape, 0, hi)
+
+
+def test_mask_hides_value_columns():
+    layout = layout_of(CFG)
+    mask = np.asarray(attention_mask(layout, 12, 12))
+    # T = 5: value column 4 and 9 invisible to every query, incl. themselves.
+    assert not mask[:, 4].any() and not mask[:, 9].any()
+    assert mask[11, 8] and not mask[3, 5]  # causal
+    assert mask.sum(axis=1).min() >= 1  # no query attends to nothing
+
+
+def test_value_token_changes_no_other_logit(params):
+    """A value token is a key to nobody: changing it moves only its own position's logits."""
+    model = GPT(CFG)
+    tokens = _random_tokens(jax.random.PRNGKey(1), (1, 15), with_stop=False)
+    changed = tokens.at[0, 4].set((tokens[0, 4] + 3) % CFG.n_bins)
+    a = model.apply({"params": params}, tokens)
+    b = model.apply({"params": params}, changed)
+    diff = np.abs(np.asarray(a - b)).max(axis=-1)[0]
+    assert diff[4] > 1e-4
+    np.testing.assert_allclose(np.delete(diff, 4), 0.0, atol=1e-6)
+
+
+def test_cached_decode_matches_full_forward(params):
+    """Encode a prefix, then decode token by token: every logit equals the full forward's."""
+    model = GPT(CFG)
+    length, prefix = 19, 7
+    tokens = _random_tokens(jax.random.PRNGKey(2), (length,))
+    full = model.apply({"params": params}, tokens)
+    capacity = 19
+    padded = jnp.zeros((capacity,), jnp.int32).at[:prefix].set(tokens[:prefix])
+    logits, cache = model.apply({"params": params}, padded, method=GPT.forward)
+    np.testing.assert_allclose(logits[:prefix], full[:prefix], atol=2e-5)
+
+    def step(cache, pos):
+        out, cache = model.apply({"params": params}, tokens[pos], pos, cache, method=GPT.decode)
+        return cache, out
+
+    _, decoded = jax.lax.scan(step, cache, jnp.arange(prefix, length))
+    np.testing.assert_allclose(decoded, full[prefix:], atol=2e-5)
+
+
+def test_decode_jit_and_batched_forward(params):
+    """Leading batch dims broadcast; decode from an empty cache under jit equals a one-token forward."""
+    model = GPT(CFG)
+    tokens = _random_tokens(jax.random.PRNGKey(3), (3, 10))
+    batched = model.apply({"params": params}, tokens)
+    single = jax.vmap(lambda t: model.apply({"params": params}, t))(tokens)
+    np.testing.assert_allclose(batched, single, atol=1e-5)
+    assert batched.shape == (3, 10, CFG.n_bins + 1)
+    dh = CFG.n_embd // CFG.n_head
+    cache = DecodeCache(k=jnp.full((2, 10, 2, dh), 7.0), v=jnp.full((2, 10, 2, dh), -7.0))  # poisoned slots
+    decode = jax.jit(lambda p, t, i, c: model.apply({"params": p}, t, i, c, method=GPT.decode))
+    out, _ = decode(params, tokens[0, 0], jnp.int32(0), cache)
+    assert out.shape == (CFG.n_bins + 1,) and out.dtype == jnp.float32
+    np.testing.assert_allclose(out, batched[0, 0], atol=2e-5)
+
+
+def test_dropout_is_active_in_training_mode(params):
+    model = GPT(CFG)
+    tokens = _random_tokens(jax.random.PRNGKey(4), (2, 10))
+    a = model.apply({"params": params}, tokens, deterministic=False, rngs={"dropout": jax.random.PRNGKey(0)})
+    b = model.apply({"params": params}, tokens, deterministic=False, rngs={"dropout": jax.random.PRNGKey(1)})
+    assert np.abs(np.asarray(a - b)).max() > 1e-4
+
+
+def test_window_longer_than_block_is_an_error(params):
+    model = GPT(CFG)
+    with pytest.raises(ValueError, match="block size"):
+        model.apply({"params": params}, jnp.zeros((1, CFG.block_size + 1), jnp.int32))
