@@ -1,0 +1,268 @@
+"""Tests for wsts_jax.planning.portfolio: closed-form mean-variance weights, the QP cross-check, sampling."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wsts_jax.planning.portfolio import (
+    VAR_FLOOR,
+    count_distinct,
+    mean_variance_weights,
+    mean_variance_weights_qp,
+    sample_beams,
+)
+
+
+def brute_force_weights(mu, var, delta):
+    """float64 reference: enumerate every support S, solve the equality-constrained optimum on S, keep the
+    feasible (w >= 0) one with the best utility. Independent of the sort/prefix logic under test."""
+    mu = np.asarray(mu, np.float64)
+    var = np.asarray(var, np.float64)
+    m = len(mu)
+    best, best_u = None, -np.inf
+    for k in range(1, m + 1):
+        for support in itertools.combinations(range(m), k):
+            s = np.array(support)
+            a = 1.0 / (delta * var[s])
+            lam = (np.sum(a * mu[s]) - 1.0) / np.sum(a)
+            w = np.zeros(m)
+            w[s] = a * (mu[s] - lam)
+            if np.any(w < -1e-12):
+                continue
+            u = w @ mu - 0.5 * delta * np.sum(var * w**2)
+            if u > best_u:
+                best, best_u = w, u
+    return best
+
+
+def random_problem(rng, m, scale=1.0):
+    mu = rng.normal(size=m) * scale
+    var = rng.uniform(0.05, 4.0, size=m) * scale  # differing variances
+    return mu.astype(np.float32), var.astype(np.float32)
+
+
+def check_simplex(w, atol=1e-5):
+    w = np.asarray(w)
+    assert np.all(np.isfinite(w))
+    assert np.all(w >= 0)
+    np.testing.assert_allclose(w.sum(), 1.0, atol=atol)
+
+
+@pytest.mark.parametrize("delta", [0.05, 0.5, 2.0, 20.0])
+def test_matches_float64_brute_force(delta):
+    rng = np.random.default_rng(0)
+    max_err = 0.0
+    for m in [1, 2, 3, 5, 8]:
+        for _ in range(10):
+            mu, var = random_problem(rng, m)
+            w = np.asarray(mean_variance_weights(mu, var, delta))
+            ref = brute_force_weights(mu, var, delta)
+            max_err = max(max_err, np.abs(w - ref).max())
+            check_simplex(w)
+    assert max_err < 2e-6, max_err
+
+
+def test_not_euclidean_projection():
+    # With differing variances the optimum is not the Euclidean projection of mu/delta onto the simplex.
+    mu = np.array([1.0, 0.9, 0.0], np.float32)
+    var = np.array([4.0, 0.25, 1.0], np.float32)
+    w = np.asarray(mean_variance_weights(mu, var, 1.0))
+    ref = brute_force_weights(mu, var, 1.0)
+    np.testing.assert_allclose(w, ref, atol=1e-6)
+    # Euclidean projection of mu/delta: (1, .9, 0) -> (0.55, 0.45, 0); the true optimum favours the low var.
+    assert w[1] > 0.8
+
+
+@pytest.mark.parametrize("delta", [0.1, 1.0, 10.0])
+def test_kkt_conditions(delta):
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        mu, var = random_problem(rng, 12)
+        w = np.asarray(mean_variance_weights(mu, var, delta), np.float64)
+        check_simplex(w)
+        g = mu - delta * var * w  # gradient of the utility
+        support = w > 1e-7
+        lam = g[support].mean()
+        np.testing.assert_allclose(g[support], lam, atol=2e-5)  # stationarity on the support
+        assert np.all(mu[~support] <= lam + 2e-5)  # dual feasibility / complementary slackness
+
+
+def test_jit_and_vmap_over_delta():
+    rng = np.random.default_rng(2)
+    mu, var = random_problem(rng, 10)
+    deltas = jnp.array([0.0, 0.01, 0.3, 3.0, 300.0])
+    batched = jax.jit(jax.vmap(mean_variance_weights, in_axes=(None, None, 0)))(mu, var, deltas)
+    for i, d in enumerate(deltas):
+        np.testing.assert_allclose(batched[i], mean_variance_weights(mu, var, d), atol=1e-7)
+        check_simplex(batched[i])
+    # vmap over candidates sets too
+    mus = rng.normal(size=(4, 10)).astype(np.float32)
+    out = jax.vmap(mean_variance_weights, in_axes=(0, None, None))(mus, var, 1.0)
+    for i in range(4):
+        np.testing.assert_allclose(out[i], brute_force_weights(mus[i], var, 1.0), atol=2e-6)
+
+
+def test_gradient_finite():
+    mu = jnp.array([1.0, 2.0, 3.0, 0.5])
+    var = jnp.array([1.0, 0.5, 2.0, 0.1])
+    g_mu = jax.grad(lambda m: mean_variance_weights(m, var, 10.0)[1])(mu)
+    g_var = jax.grad(lambda v: mean_variance_weights(mu, v, 10.0)[1])(var)
+    assert np.all(np.isfinite(g_mu)) and np.all(np.isfinite(g_var))
+    # All active at delta 10: w_1 = a_1/A + (mu_1 - mubar) a_1/delta, so dw_1/dmu_1 = a_1 (1 - a_1/A)/delta.
+    a = 1.0 / np.asarray(var)
+    np.testing.assert_allclose(g_mu[1], a[1] * (1 - a[1] / a.sum()) / 10.0, rtol=1e-5)
+
+
+@pytest.mark.parametrize("delta", [0.5, 5.0])
+def test_matches_qp_on_diagonal(delta):
+    rng = np.random.default_rng(3)
+    max_err = 0.0
+    for _ in range(5):
+        mu, var = random_problem(rng, 16)
+        w_cf = mean_variance_weights(mu, var, delta)
+        w_qp = mean_variance_weights_qp(mu, jnp.diag(var), delta)
+        max_err = max(max_err, float(jnp.abs(w_cf - w_qp).max()))
+        check_simplex(w_qp)
+    assert max_err < 1e-4, max_err
+
+
+def test_qp_jit_vmap_and_full_covariance():
+    rng = np.random.default_rng(4)
+    mu = rng.normal(size=5).astype(np.float32)
+    a = rng.normal(size=(5, 5))
+    cov = (a @ a.T / 5 + 0.1 * np.eye(5)).astype(np.float32)
+    deltas = jnp.array([0.0, 1.0, 10.0])
+    ws = jax.jit(jax.vmap(mean_variance_weights_qp, in_axes=(None, None, 0)))(mu, cov, deltas)
+    np.testing.assert_allclose(ws[0], np.eye(5)[np.argmax(mu)], atol=1e-6)
+    for w, d in zip(np.asarray(ws)[1:], [1.0, 10.0], strict=True):
+        check_simplex(w)
+        # KKT for the full problem: g = mu - d cov w equal on the support, not larger off it.
+        g = mu - d * cov @ w
+        support = w > 1e-5
+        lam = g[support].mean()
+        np.testing.assert_allclose(g[support], lam, atol=1e-3)
+        assert np.all(g[~support] <= lam + 1e-3)
+
+
+def test_delta_zero_is_argmax_with_even_ties():
+    mu = jnp.array([1.0, 3.0, 3.0, -2.0])
+    var = jnp.array([1.0, 5.0, 0.1, 1.0])
+    np.testing.assert_allclose(mean_variance_weights(mu, var, 0.0), [0, 0.5, 0.5, 0])
+    np.testing.assert_allclose(mean_variance_weights(mu, var, -1.0), [0, 0.5, 0.5, 0])  # delta<0 -> 0
+    np.testing.assert_allclose(mean_variance_weights(mu, var, jnp.nan), [0, 0.5, 0.5, 0])
+
+
+def test_small_delta_converges_to_argmax():
+    mu = jnp.array([1.0, 2.0, 1.9, 0.0])
+    var = jnp.array([1.0, 3.0, 0.1, 1.0])
+    errs = [float(jnp.abs(mean_variance_weights(mu, var, d) - jnp.array([0, 1.0, 0, 0])).max())
+            for d in [1.0, 0.1, 0.01]]
+    assert errs[0] > 0 and errs[-1] == 0.0  # exact argmax once delta * var_2 < 0.1 (the gap)
+    # ties: two equal maxima share as delta -> 0 in proportion 1/var (the water-filling between them)
+    w = mean_variance_weights(jnp.array([2.0, 2.0, 0.0]), jnp.array([1.0, 3.0, 1.0]), 1e-4)
+    np.testing.assert_allclose(w, [0.75, 0.25, 0.0], atol=1e-6)
+
+
+def test_large_delta_inverse_variance():
+    mu = np.array([1.0, 2.0, 3.0, 0.5])
+    var = np.array([1.0, 0.5, 2.0, 0.1])
+    a = 1.0 / var
+    inv_var = a / a.sum()
+    for delta in [10.0, 1e3]:
+        w = np.asarray(mean_variance_weights(mu, var, delta))
+        mubar = np.sum(a * mu) / a.sum()
+        exact = inv_var + (mu - mubar) * a / delta  # valid once all candidates are active
+        np.testing.assert_allclose(w, exact, atol=1e-6)
+    np.testing.assert_allclose(mean_variance_weights(mu, var, 1e7), inv_var, atol=1e-5)
+
+
+def test_single_candidate():
+    for d in [0.0, 1.0]:
+        np.testing.assert_allclose(mean_variance_weights(jnp.array([5.0]), jnp.array([2.0]), d), [1.0])
+
+
+def test_ties_with_delta():
+    w = mean_variance_weights(jnp.ones(4), jnp.ones(4), 1.0)
+    np.testing.assert_allclose(w, 0.25 * np.ones(4), atol=1e-7)
+
+
+def test_zero_tiny_negative_nan_variance():
+    mu = jnp.array([1.0, 0.99, 0.5, 0.2])
+    for v in [0.0, 1e-30, -3.0, jnp.nan]:
+        var = jnp.array([1.0, 1.0, v, 1.0])
+        w = mean_variance_weights(mu, var, 1.0)
+        check_simplex(w)
+        # the clamped candidate has var = VAR_FLOOR: it gets (nearly) all the weight
+        assert float(w[2]) > 1 - 1e-6
+    # zero variance on the best candidate also gives it everything
+    w = mean_variance_weights(mu, jnp.array([0.0, 1.0, 1.0, 1.0]), 1.0)
+    np.testing.assert_allclose(w, [1, 0, 0, 0], atol=1e-6)
+    assert VAR_FLOOR == 1e-12
+
+
+def test_infinite_variance_gets_no_weight():
+    w = mean_variance_weights(jnp.array([2.0, 1.0]), jnp.array([jnp.inf, 1.0]), 1.0)
+    check_simplex(w)
+    assert float(w[0]) < 1e-20
+
+
+def test_large_returns():
+    rng = np.random.default_rng(5)
+    mu = (3000.0 + rng.normal(size=8) * 50).astype(np.float32)
+    var = rng.uniform(100, 5000, size=8).astype(np.float32)
+    for delta in [0.0, 1e-3, 0.1, 10.0]:
+        w = np.asarray(mean_variance_weights(mu, var, delta))
+        check_simplex(w)
+        if delta > 0:
+            np.testing.assert_allclose(w, brute_force_weights(mu, var, delta), atol=1e-4)
+
+
+def test_tiny_delta_times_var_underflow_falls_back_to_argmax():
+    mu = jnp.array([3000.0, 2999.0])
+    w = mean_variance_weights(mu, jnp.array([1e-12, 1e-12]), 1e-30)
+    np.testing.assert_allclose(w, [1.0, 0.0])
+
+
+def test_dead_and_nonfinite_means():
+    var = jnp.ones(4)
+    w = mean_variance_weights(jnp.array([-jnp.inf, 1.0, 0.5, -jnp.inf]), var, 1.0)
+    check_simplex(w)
+    assert float(w[0]) == 0.0 and float(w[3]) == 0.0
+    np.testing.assert_allclose(w[1:3], brute_force_weights([1.0, 0.5], [1.0, 1.0], 1.0), atol=1e-6)
+    # NaN mean is dead
+    w = mean_variance_weights(jnp.array([jnp.nan, 1.0, 0.5, 0.0]), var, 0.0)
+    np.testing.assert_allclose(w, [0, 1, 0, 0])
+    # all dead: uniform
+    for d in [0.0, 1.0]:
+        np.testing.assert_allclose(mean_variance_weights(jnp.full(4, -jnp.inf), var, d), 0.25 * np.ones(4))
+    # +inf means share the weight
+    w = mean_variance_weights(jnp.array([jnp.inf, 1.0, jnp.inf, 0.0]), var, 1.0)
+    np.testing.assert_allclose(w, [0.5, 0, 0.5, 0])
+    # gradients stay finite with dead candidates
+    g = jax.grad(lambda m: mean_variance_weights(m, var, 1.0)[1])(jnp.array([-jnp.inf, 1.0, 0.5, 0.0]))
+    assert np.all(np.isfinite(g[1:]))
+
+
+def test_sample_beams_frequencies():
+    w = jnp.array([0.5, 0.3, 0.0, 0.15, 0.05])
+    n = 20000
+    idx = jax.jit(sample_beams, static_argnums=2)(jax.random.key(0), w, n)
+    assert idx.shape == (n,) and idx.dtype == jnp.int32
+    counts = np.bincount(np.asarray(idx), minlength=5)
+    assert counts[2] == 0  # zero weight never drawn
+    expected = np.asarray(w) * n
+    nz = expected > 0
+    chi2 = np.sum((counts[nz] - expected[nz]) ** 2 / expected[nz])
+    assert chi2 < 20.0, chi2  # 3 dof: P(chi2 > 20) ~ 2e-4; fixed key, so deterministic
+
+
+def test_count_distinct():
+    assert int(count_distinct(jnp.array([0, 0, 3, 3, 3, 1]), 5)) == 3
+    assert int(count_distinct(jnp.zeros(7, jnp.int32), 4)) == 1
+    assert int(jax.jit(count_distinct, static_argnums=1)(jnp.arange(6), 6)) == 6
+    # practical beam width never exceeds the number of draws
+    idx = sample_beams(jax.random.key(1), jnp.full(256, 1 / 256), 32)
+    assert 1 <= int(count_distinct(idx, 256)) <= 32

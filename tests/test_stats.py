@@ -1,0 +1,218 @@
+"""Tests for wsts_jax.evaluation.stats, plots and report."""
+
+import json
+import os
+import statistics
+
+import numpy as np
+import pytest
+
+from wsts_jax.evaluation import plots, report, stats
+
+HOPPER_RANDOM, HOPPER_EXPERT = -20.272305, 3234.3  # ANCHORS section 4
+
+
+def test_normalized_score_hand_values():
+    np.testing.assert_allclose(stats.normalized_score(HOPPER_RANDOM, HOPPER_RANDOM, HOPPER_EXPERT), 0.0)
+    np.testing.assert_allclose(stats.normalized_score(HOPPER_EXPERT, HOPPER_RANDOM, HOPPER_EXPERT), 100.0)
+    # 100 * (1607.0139 + 20.272305) / 3254.572305 = 50.0 (halfway)
+    mid = (HOPPER_RANDOM + HOPPER_EXPERT) / 2
+    np.testing.assert_allclose(stats.normalized_score([mid, 0.0], HOPPER_RANDOM, HOPPER_EXPERT),
+                               [50.0, 100 * 20.272305 / 3254.572305])
+    assert stats.normalized_score(np.zeros((3, 2)), 0.0, 1.0).shape == (3, 2)
+
+
+def test_mean_and_stderr():
+    m, se = stats.mean_and_stderr([1.0, 2.0, 3.0, 4.0])
+    assert m == 2.5
+    np.testing.assert_allclose(se, np.sqrt(5 / 3) / 2)  # std(ddof=1) = sqrt(5/3), n = 4
+    assert stats.mean_and_stderr([7.0]) == (7.0, 0.0)
+    with pytest.raises(ValueError):
+        stats.mean_and_stderr([])
+
+
+def test_iqm_matches_scipy_trim_mean():
+    scipy_stats = pytest.importorskip("scipy.stats")
+    rng = np.random.default_rng(0)
+    for n in range(1, 23):
+        x = rng.normal(size=n)
+        np.testing.assert_allclose(stats.iqm(x), scipy_stats.trim_mean(x, 0.25), rtol=1e-12)
+    x = rng.normal(size=(5, 7, 3))
+    np.testing.assert_allclose(stats.iqm(x), scipy_stats.trim_mean(x, 0.25, axis=None))
+    np.testing.assert_allclose(stats.iqm(x, axis=1), scipy_stats.trim_mean(x, 0.25, axis=1))
+    # hand value: n = 8 trims 2 from each end of -50 1 2 3 4 5 6 100: mean(2, 3, 4, 5) = 3.5
+    assert stats.iqm([100, 1, 2, 3, 4, 5, 6, -50]) == 3.5
+
+
+def test_aggregates_match_rliable_definitions():
+    sd = {"a": [1.0, 2.0, 9.0], "b": [0.0, 0.0, 3.0], "c": [5.0, 5.0, 5.0]}
+    # task means: 4, 1, 5 -> median 4, mean 10/3
+    assert stats.aggregate_median(sd) == 4.0
+    np.testing.assert_allclose(stats.aggregate_mean(sd), 10 / 3)
+    # pooled 9 values sorted 0 0 1 2 3 5 5 5 9, trim 2 each end: mean(1, 2, 3, 5, 5) = 3.2
+    np.testing.assert_allclose(stats.aggregate_iqm(sd), 3.2)
+    assert stats.score_matrix(sd).shape == (3, 3)
+    batched = np.stack([stats.score_matrix(sd)] * 4)
+    assert stats.aggregate_iqm(batched).shape == (4,)
+    with pytest.raises(ValueError, match="same positive number of runs"):
+        stats.score_matrix({"a": [1.0], "b": [1.0, 2.0]})
+
+
+def _reference_bootstrap(sd, metric, reps, ci, seed):
+    """Slow loop: same draws (one chunk, tasks in order), metric computed per replicate in plain Python."""
+    rng = np.random.default_rng(seed)
+    tasks = list(sd)
+    n = len(sd[tasks[0]])
+    draws = [rng.integers(0, n, size=(reps, n)) for _ in tasks]
+    values = []
+    for r in range(reps):
+        resampled = {t: [float(sd[t][i]) for i in draws[k][r]] for k, t in enumerate(tasks)}
+        values.append(metric(resampled))
+    values.sort()
+    alpha = (1 - ci) / 2
+
+    def pct(q):  # numpy's default 'linear' percentile
+        pos = q * (reps - 1)
+        lo = int(np.floor(pos))
+        hi = min(lo + 1, reps - 1)
+        return values[lo] + (values[hi] - values[lo]) * (pos - lo)
+
+    return pct(alpha), pct(1 - alpha)
+
+
+def _py_iqm(sd):
+    pooled = sorted(v for runs in sd.values() for v in runs)
+    g = len(pooled) // 4
+    return statistics.fmean(pooled[g : len(pooled) - g])
+
+
+def _py_median(sd):
+    return statistics.median(statistics.fmean(v) for v in sd.values())
+
+
+@pytest.mark.parametrize(("metric", "py_metric"), [(stats.aggregate_iqm, _py_iqm),
+                                                   (stats.aggregate_median, _py_median)])
+def test_bootstrap_vs_python_loop(metric, py_metric):
+    rng = np.random.default_rng(1)
+    sd = {f"t{k}": rng.normal(50 + 10 * k, 5, size=6) for k in range(3)}
+    point, lo, hi = stats.stratified_bootstrap_ci(sd, metric, reps=300, ci=0.9, seed=7, chunk=300)
+    ref_lo, ref_hi = _reference_bootstrap(sd, py_metric, reps=300, ci=0.9, seed=7)
+    np.testing.assert_allclose([lo, hi], [ref_lo, ref_hi], rtol=1e-12)
+    np.testing.assert_allclose(point, py_metric(sd), rtol=1e-12)
+    assert lo <= point <= hi
+
+
+def test_bootstrap_chunking_is_deterministic():
+    rng = np.random.default_rng(2)
+    sd = {f"t{k}": rng.normal(size=5) for k in range(4)}
+    a = stats.stratified_bootstrap_ci(sd, stats.aggregate_mean, reps=1000, seed=3, chunk=128)
+    b = stats.stratified_bootstrap_ci(sd, stats.aggregate_mean, reps=1000, seed=3, chunk=128)
+    assert a == b
+
+
+@pytest.mark.filterwarnings("ignore::FutureWarning")  # arch: random_state deprecated
+def test_bootstrap_vs_rliable():
+    rliable_library = pytest.importorskip("rliable.library")
+    rliable_metrics = pytest.importorskip("rliable.metrics")
+    rng = np.random.default_rng(3)
+    mat = rng.normal(loc=[40, 60, 80, 95], scale=[3, 8, 5, 10], size=(10, 4))  # [runs, tasks]
+    sd = {f"t{k}": mat[:, k] for k in range(4)}
+    pairs = [(stats.aggregate_iqm, rliable_metrics.aggregate_iqm),
+             (stats.aggregate_median, rliable_metrics.aggregate_median),
+             (stats.aggregate_mean, rliable_metrics.aggregate_mean)]
+    for ours_fn, theirs_fn in pairs:
+        point, lo, hi = stats.stratified_bootstrap_ci(sd, ours_fn, reps=20000, seed=0)
+        pt, iv = rliable_library.get_interval_estimates(
+            {"x": mat}, lambda x, f=theirs_fn: np.array([f(x)]), reps=5000,
+            random_state=np.random.RandomState(0))
+        np.testing.assert_allclose(point, pt["x"][0], rtol=1e-12)
+        width = hi - lo
+        assert abs(lo - iv["x"][0, 0]) < 0.06 * width, (lo, iv["x"][:, 0])
+        assert abs(hi - iv["x"][1, 0]) < 0.06 * width, (hi, iv["x"][:, 0])
+
+
+def test_gaussian_kde_matches_scipy():
+    scipy_stats = pytest.importorskip("scipy.stats")
+    x = np.random.default_rng(4).normal(size=30)
+    grid = np.linspace(-3, 3, 50)
+    np.testing.assert_allclose(plots.gaussian_kde(x, grid), scipy_stats.gaussian_kde(x)(grid), rtol=1e-10)
+    assert np.all(np.isfinite(plots.gaussian_kde([2.0, 2.0], grid)))
+
+
+def _result(dataset, env, planner, delta, scores):
+    return {"dataset": dataset, "env": env, "planner": planner, "delta": delta, "device": "cpu",
+            "seeds": [{"seed": i, "return": 10.0 * s, "score": s, "length": 1000} for i, s in enumerate(scores)]}
+
+
+SYNTHETIC = [
+    _result("hopper-medium", "hopper", "embs", None, [60.0, 70.0, 80.0]),
+    _result("hopper-medium", "hopper", "wsts", 0.5, [66.0, 67.0, 68.0]),
+    _result("hopper-medium", "hopper", "wsts", 2.0, [10.0, 20.0, 30.0]),
+    _result("walker2d-medium-replay", "walker2d", "wsts", 2.0, [85.0, 87.0, 86.0]),
+    _result("walker2d-medium-replay", "walker2d", "embs", None, [80.0, 82.0, 84.0]),
+]
+
+
+def test_results_table_exact():
+    expected = (
+        "| dataset | env | EM-BS | WSTS | delta |\n"
+        "|---|---|---|---|---|\n"
+        "| medium-replay | walker2d | 82.0 ± 1.2 | 86.0 ± 0.6 | 2.0 |\n"
+        "| medium | hopper | 70.0 ± 5.8 | 67.0 ± 0.6 | 0.5 |\n"
+        "| average | | 76.0 | 76.5 | |\n"
+    )
+    assert report.results_table(SYNTHETIC) == expected
+    table = report.results_table(SYNTHETIC, deltas={"hopper-medium": 2.0})
+    assert "| medium | hopper | 70.0 ± 5.8 | 20.0 ± 5.8 | 2.0 |" in table
+    only_embs = report.results_table(SYNTHETIC[:1])
+    assert "| medium | hopper | 70.0 ± 5.8 | - |  |" in only_embs
+    assert only_embs.endswith("| average | | 70.0 | - | |\n")
+
+
+def test_load_results_and_errors(tmp_path):
+    good = tmp_path / "good.json"
+    report.save_result(SYNTHETIC[0], good)
+    assert report.load_results([good])[0]["seeds"][2]["score"] == 80.0
+    bad = dict(SYNTHETIC[0])
+    del bad["planner"]
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    with pytest.raises(ValueError, match=r"bad\.json: missing key 'planner'"):
+        report.load_results([good, tmp_path / "bad.json"])
+    seedless = json.loads(json.dumps(SYNTHETIC[0]))
+    del seedless["seeds"][1]["score"]
+    (tmp_path / "seed.json").write_text(json.dumps(seedless))
+    with pytest.raises(ValueError, match=r"seed\.json: seeds\[1\] missing key 'score'"):
+        report.load_results([tmp_path / "seed.json"])
+    (tmp_path / "junk.json").write_text("{not json")
+    with pytest.raises(ValueError, match=r"junk\.json: not valid JSON"):
+        report.load_results([tmp_path / "junk.json"])
+    wrong = dict(SYNTHETIC[0], planner="greedy")
+    (tmp_path / "wrong.json").write_text(json.dumps(wrong))
+    with pytest.raises(ValueError, match=r"wrong\.json: key 'planner'"):
+        report.load_results([tmp_path / "wrong.json"])
+
+
+def _is_png(path):
+    with open(path, "rb") as f:
+        return f.read(8) == b"\x89PNG\r\n\x1a\n" and os.path.getsize(path) > 1000
+
+
+def test_plots_write_pngs(tmp_path):
+    p = plots.box_plot(SYNTHETIC, tmp_path / "box.png")
+    assert _is_png(p)
+    intervals = {"embs": {"median": (70, 60, 80), "iqm": (71, 61, 79), "mean": (72, 62, 81)},
+                 "wsts": {"median": (75, 70, 80), "iqm": (76, 71, 79), "mean": (77, 72, 81)}}
+    assert _is_png(plots.aggregate_ci_plot(intervals, tmp_path / "ci.png"))
+    assert _is_png(plots.delta_kde_plot({0.5: [66, 67, 68], 2.0: [10, 20, 30]}, tmp_path / "kde.png"))
+    assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+
+
+def test_write_report(tmp_path):
+    paths = report.write_report(SYNTHETIC, tmp_path / "rep", reps=500)
+    assert set(paths) == {"table", "box", "aggregate_ci", "delta_kde_hopper-medium",
+                          "delta_kde_walker2d-medium-replay"}
+    with open(paths["table"]) as f:
+        assert f.read() == report.results_table(SYNTHETIC)
+    for name, path in paths.items():
+        if name != "table":
+            assert _is_png(path)

@@ -1,0 +1,149 @@
+"""Figures for the paper's comparisons: per-dataset box plots, aggregate CIs, delta KDEs (matplotlib, Agg).
+
+Every function writes one PNG atomically (a temporary file in the target directory, then ``os.replace``)
+and returns its path. Uses matplotlib's object API with the Agg canvas: no global backend switch, no pyplot
+state.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+PLANNER_LABELS = {"embs": "EM-BS", "wsts": "WSTS"}
+PLANNER_COLORS = {"embs": "tab:blue", "wsts": "tab:orange"}
+
+
+def _save_atomic(fig: Figure, path: str | os.PathLike) -> str:
+    """Render ``fig`` to ``path`` (PNG) via a temp file in the same directory and ``os.replace``."""
+    path = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    FigureCanvasAgg(fig)
+    fd, tmp = tempfile.mkstemp(suffix=".png.tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            fig.savefig(f, format="png", dpi=120, bbox_inches="tight")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return path
+
+
+def _label(planner: str) -> str:
+    return PLANNER_LABELS.get(planner, planner)
+
+
+def box_plot(results: Sequence[Mapping], path: str | os.PathLike) -> str:
+    """Box plot of per-seed normalized scores, one group per dataset, planners side by side.
+
+    Args:
+      results: result dicts (see ``report.load_results``): keys ``dataset``, ``planner``, ``seeds`` with
+        per-seed ``score``. Several results for one (dataset, planner) are pooled.
+      path: output PNG.
+    """
+    datasets = list(dict.fromkeys(r["dataset"] for r in results))
+    planners = list(dict.fromkeys(r["planner"] for r in results))
+    data = {(d, p): [] for d in datasets for p in planners}
+    for r in results:
+        data[(r["dataset"], r["planner"])].extend(float(s["score"]) for s in r["seeds"])
+    fig = Figure(figsize=(max(4.0, 1.6 * len(datasets) * max(len(planners), 1) / 2 + 2), 4.0))
+    ax = fig.add_subplot()
+    width = 0.8 / max(len(planners), 1)
+    for j, p in enumerate(planners):
+        pos = [i + (j - (len(planners) - 1) / 2) * width for i in range(len(datasets))]
+        vals = [data[(d, p)] for d in datasets]
+        keep = [k for k, v in enumerate(vals) if v]
+        if not keep:
+            continue
+        bp = ax.boxplot([vals[k] for k in keep], positions=[pos[k] for k in keep], widths=width * 0.9,
+                        patch_artist=True, manage_ticks=False)
+        for box in bp["boxes"]:
+            box.set_facecolor(PLANNER_COLORS.get(p, f"C{j}"))
+            box.set_alpha(0.7)
+        bp["boxes"][0].set_label(_label(p))
+    ax.set_xticks(range(len(datasets)))
+    ax.set_xticklabels(datasets, rotation=30, ha="right")
+    ax.set_ylabel("normalized score")
+    ax.legend()
+    ax.grid(axis="y", alpha=0.3)
+    return _save_atomic(fig, path)
+
+
+def aggregate_ci_plot(
+    intervals: Mapping[str, Mapping[str, Sequence[float]]], path: str | os.PathLike
+) -> str:
+    """Point estimates with CIs of aggregate metrics per planner, in the style of rliable's
+    ``plot_interval_estimates``: one panel per metric, one horizontal bar (lower..upper) per planner with a
+    tick at the point estimate.
+
+    Args:
+      intervals: {planner: {metric: (point, lower, upper)}} (``stats.interval_estimates``'s output).
+      path: output PNG.
+    """
+    planners = list(intervals)
+    metrics = list(dict.fromkeys(m for p in planners for m in intervals[p]))
+    fig = Figure(figsize=(3.2 * max(len(metrics), 1), 0.6 * len(planners) + 1.4))
+    axes = fig.subplots(1, max(len(metrics), 1), squeeze=False)[0]
+    for ax, metric in zip(axes, metrics, strict=False):
+        for i, p in enumerate(planners):
+            if metric not in intervals[p]:
+                continue
+            point, lo, hi = (float(v) for v in intervals[p][metric])
+            color = PLANNER_COLORS.get(p, f"C{i}")
+            ax.barh(i, hi - lo, left=lo, height=0.6, color=color, alpha=0.75)
+            ax.vlines(point, i - 0.3, i + 0.3, color="k", linewidth=2)
+        ax.set_yticks(range(len(planners)))
+        ax.set_yticklabels([_label(p) for p in planners] if ax is axes[0] else [])
+        ax.set_title(metric.upper() if metric == "iqm" else metric.capitalize())
+        ax.grid(axis="x", alpha=0.3)
+    fig.supxlabel("normalized score")
+    return _save_atomic(fig, path)
+
+
+def gaussian_kde(samples, grid) -> np.ndarray:
+    """1-D Gaussian KDE with Scott's bandwidth ``h = std(ddof=1) * n^(-1/5)`` evaluated on ``grid`` [G].
+
+    Matches ``scipy.stats.gaussian_kde`` (default bandwidth) for 1-D data. A degenerate sample (n = 1 or zero
+    spread) uses ``h = max(1e-3 * |mean|, 1e-3)``.
+    """
+    x = np.asarray(samples, np.float64).ravel()
+    grid = np.asarray(grid, np.float64)
+    std = x.std(ddof=1) if x.size > 1 else 0.0
+    h = std * x.size ** (-0.2)
+    if not np.isfinite(h) or h <= 0:
+        h = max(1e-3 * abs(float(x.mean())), 1e-3)
+    z = (grid[:, None] - x[None, :]) / h  # [G, n]
+    return np.exp(-0.5 * z**2).sum(axis=1) / (x.size * h * np.sqrt(2 * np.pi))
+
+
+def delta_kde_plot(scores_by_delta: Mapping[float, Sequence[float]], path: str | os.PathLike) -> str:
+    """Density of normalized scores for each risk aversion delta (a Gaussian KDE per delta).
+
+    Args:
+      scores_by_delta: {delta: per-seed normalized scores}.
+      path: output PNG.
+    """
+    items = [(float(d), np.asarray(s, np.float64).ravel()) for d, s in scores_by_delta.items()]
+    items = sorted((d, s) for d, s in items if s.size)
+    fig = Figure(figsize=(6.0, 4.0))
+    ax = fig.add_subplot()
+    if items:
+        lo = min(float(s.min()) for _, s in items)
+        hi = max(float(s.max()) for _, s in items)
+        pad = max(0.15 * (hi - lo), 1.0)
+        grid = np.linspace(lo - pad, hi + pad, 400)
+        for i, (d, s) in enumerate(items):
+            ax.plot(grid, gaussian_kde(s, grid), color=f"C{i}", label=f"delta = {d:g}")
+            ax.fill_between(grid, gaussian_kde(s, grid), color=f"C{i}", alpha=0.15)
+        ax.legend()
+    ax.set_xlabel("normalized score")
+    ax.set_ylabel("density")
+    return _save_atomic(fig, path)

@@ -1,0 +1,200 @@
+"""Results files, the paper's Table 1, and a report directory with the table and figures.
+
+A result file is JSON, one (dataset, planner, delta) evaluation::
+
+    {"dataset": "hopper-medium", "env": "hopper", "planner": "wsts" | "embs", "delta": 1.0 | null,
+     "seeds": [{"seed": 0, "return": 3101.2, "score": 95.9, "length": 1000, ...}, ...],
+     "device": "NVIDIA H100 80GB HBM3", ...}
+
+Extra keys are kept. ``score`` is the D4RL normalized score (``stats.normalized_score``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable, Mapping, Sequence
+
+import numpy as np
+
+from wsts_jax.evaluation import plots, stats
+
+REQUIRED_KEYS = ("dataset", "env", "planner", "delta", "seeds", "device")
+REQUIRED_SEED_KEYS = ("seed", "return", "score", "length")
+PLANNERS = ("embs", "wsts")
+#: Row order of the paper's Table 1: dataset kind, then env (alphabetical).
+DATASET_KIND_ORDER = ("medium-replay", "medium", "medium-expert")
+
+
+def validate_result(result: Mapping, source: str = "<result>") -> dict:
+    """Check one result dict; raise ValueError naming ``source`` and the offending key."""
+    if not isinstance(result, Mapping):
+        raise ValueError(f"{source}: expected a JSON object, got {type(result).__name__}")
+    for key in REQUIRED_KEYS:
+        if key not in result:
+            raise ValueError(f"{source}: missing key {key!r}")
+    if result["planner"] not in PLANNERS:
+        raise ValueError(f"{source}: key 'planner' must be one of {PLANNERS}, got {result['planner']!r}")
+    if result["delta"] is not None and not isinstance(result["delta"], int | float):
+        raise ValueError(f"{source}: key 'delta' must be a number or null, got {result['delta']!r}")
+    seeds = result["seeds"]
+    if not isinstance(seeds, list) or not seeds:
+        raise ValueError(f"{source}: key 'seeds' must be a non-empty list")
+    for i, s in enumerate(seeds):
+        for key in REQUIRED_SEED_KEYS:
+            if not isinstance(s, Mapping) or key not in s:
+                raise ValueError(f"{source}: seeds[{i}] missing key {key!r}")
+    return dict(result)
+
+
+def load_results(paths: Iterable[str | os.PathLike]) -> list[dict]:
+    """Read and validate result files; ValueError names the file and the problem (bad JSON, missing key)."""
+    out = []
+    for path in paths:
+        path = os.fspath(path)
+        try:
+            with open(path) as f:
+                data = json.load(f)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not valid JSON ({e})") from e
+        out.append(validate_result(data, source=path))
+    return out
+
+
+def save_result(result: Mapping, path: str | os.PathLike) -> str:
+    """Validate and write one result file atomically (temp file + ``os.replace``); returns the path."""
+    validate_result(result, source=os.fspath(path))
+    path = os.fspath(path)
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(result, f, indent=2)
+    os.replace(tmp, path)
+    return path
+
+
+def dataset_kind(result: Mapping) -> str:
+    """``"hopper-medium-replay"`` with env ``"hopper"`` -> ``"medium-replay"`` (unchanged if no prefix)."""
+    name, env = str(result["dataset"]), str(result["env"])
+    return name[len(env) + 1 :] if name.startswith(env + "-") else name
+
+
+def _scores(result: Mapping) -> np.ndarray:
+    return np.array([float(s["score"]) for s in result["seeds"]], np.float64)
+
+
+def _row_key(dataset: str, kind: str, env: str):
+    known = kind in DATASET_KIND_ORDER
+    return (0 if known else 1, DATASET_KIND_ORDER.index(kind) if known else kind, env, dataset)
+
+
+def select_results(results: Sequence[Mapping], deltas: Mapping[str, float] | None = None) -> dict:
+    """Group results to {(dataset, planner): result} with one delta per cell.
+
+    Results with equal (dataset, planner, delta) are merged (their seeds concatenated). If a dataset has
+    WSTS results at several deltas, ``deltas[dataset]`` picks one; otherwise the delta with the highest mean
+    score is used (as the paper's Table 1 reports the chosen delta; note this selection is optimistic).
+    """
+    merged: dict = {}
+    for r in results:
+        key = (r["dataset"], r["planner"], None if r["delta"] is None else float(r["delta"]))
+        if key in merged:
+            merged[key] = {**merged[key], "seeds": list(merged[key]["seeds"]) + list(r["seeds"])}
+        else:
+            merged[key] = dict(r)
+    cells: dict = {}
+    for (dataset, planner, delta), r in merged.items():
+        cells.setdefault((dataset, planner), {})[delta] = r
+    chosen = {}
+    for (dataset, planner), by_delta in cells.items():
+        if deltas is not None and dataset in deltas and planner == "wsts":
+            want = float(deltas[dataset])
+            if want not in by_delta:
+                raise ValueError(f"{dataset}: no wsts result at delta {want}, have {sorted(by_delta)}")
+            chosen[(dataset, planner)] = by_delta[want]
+        else:
+            chosen[(dataset, planner)] = max(by_delta.values(), key=lambda r: _scores(r).mean())
+    return chosen
+
+
+def _fmt_delta(delta) -> str:
+    return "" if delta is None else str(float(delta))
+
+
+def results_table(results: Sequence[Mapping], deltas: Mapping[str, float] | None = None) -> str:
+    """Markdown table like the paper's Table 1: normalized score mean ± standard error over seeds.
+
+    Columns: dataset (kind, env prefix removed), env, EM-BS, WSTS, delta (of the WSTS column). Rows in
+    the paper's order; a missing cell is ``-``. The last row averages each planner's per-dataset means over
+    the datasets it has results for.
+    """
+    chosen = select_results(results, deltas)
+    datasets = {}
+    for (dataset, _), r in chosen.items():
+        datasets[dataset] = (dataset_kind(r), str(r["env"]))
+    order = sorted(datasets, key=lambda d: _row_key(d, *datasets[d]))
+    lines = ["| dataset | env | EM-BS | WSTS | delta |", "|---|---|---|---|---|"]
+    means = {p: [] for p in PLANNERS}
+    for dataset in order:
+        kind, env = datasets[dataset]
+        cells = []
+        for planner in PLANNERS:
+            r = chosen.get((dataset, planner))
+            if r is None:
+                cells.append("-")
+                continue
+            mean, se = stats.mean_and_stderr(_scores(r))
+            means[planner].append(mean)
+            cells.append(f"{mean:.1f} ± {se:.1f}")
+        wsts = chosen.get((dataset, "wsts"))
+        delta = _fmt_delta(wsts["delta"]) if wsts is not None else ""
+        lines.append(f"| {kind} | {env} | {cells[0]} | {cells[1]} | {delta} |")
+    avg = [f"{np.mean(means[p]):.1f}" if means[p] else "-" for p in PLANNERS]
+    lines.append(f"| average | | {avg[0]} | {avg[1]} | |")
+    return "\n".join(lines) + "\n"
+
+
+def _write_text_atomic(text: str, path: str) -> str:
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+    return path
+
+
+def write_report(
+    results: Sequence[Mapping],
+    out_dir: str | os.PathLike,
+    deltas: Mapping[str, float] | None = None,
+    reps: int = 50000,
+    seed: int = 0,
+) -> dict[str, str]:
+    """Write ``table.md``, ``box.png``, ``aggregate_ci.png`` and one ``delta_kde_<dataset>.png`` per dataset
+    with WSTS results; returns {name: path}.
+
+    The aggregate CIs (median, IQM, mean; stratified bootstrap over seeds within datasets, ``reps``
+    replicates) use the table's selected result per (dataset, planner); they are skipped (no entry) for a
+    planner whose datasets have unequal seed counts.
+    """
+    out_dir = os.fspath(out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    paths = {"table": _write_text_atomic(results_table(results, deltas), os.path.join(out_dir, "table.md"))}
+    chosen = select_results(results, deltas)
+    paths["box"] = plots.box_plot(list(chosen.values()), os.path.join(out_dir, "box.png"))
+
+    score_dicts = {}
+    for planner in PLANNERS:
+        sd = {d: _scores(r) for (d, p), r in chosen.items() if p == planner}
+        if sd and len({v.size for v in sd.values()}) == 1:
+            score_dicts[planner] = sd
+    if score_dicts:
+        intervals = stats.interval_estimates(score_dicts, reps=reps, seed=seed)
+        paths["aggregate_ci"] = plots.aggregate_ci_plot(intervals, os.path.join(out_dir, "aggregate_ci.png"))
+
+    by_dataset: dict = {}
+    for r in results:
+        if r["planner"] == "wsts" and r["delta"] is not None:
+            by_dataset.setdefault(r["dataset"], {}).setdefault(float(r["delta"]), []).extend(_scores(r))
+    for dataset, sbd in by_dataset.items():
+        name = f"delta_kde_{dataset}"
+        paths[name] = plots.delta_kde_plot(sbd, os.path.join(out_dir, f"{name}.png"))
+    return paths

@@ -1,0 +1,197 @@
+"""Mean-variance portfolio weights over candidate trajectories (WSTS's score and filter functions).
+
+WSTS (Elbaz et al. 2023, section "Method") treats each of the M candidate trajectories of a beam-search step
+as an asset with discounted mean return ``mu_j`` and discounted variance ``var_j`` (a diagonal covariance),
+solves the mean-variance problem on the probability simplex
+
+    max_w  w . mu - (delta / 2) * w^T Sigma w     s.t.  w_j >= 0,  sum_j w_j = 1,
+
+and then draws the B beams of the next step with replacement with probabilities ``w``.
+
+For a diagonal ``Sigma = diag(var)`` the problem has a closed form ("water-filling"): the KKT conditions
+``mu_j - delta var_j w_j - lam + nu_j = 0``, ``nu_j >= 0``, ``nu_j w_j = 0`` give
+
+    w_j = max(0, (mu_j - lam) / (delta var_j)),     lam such that sum_j w_j = 1,
+
+i.e. the projection of the unconstrained optimum onto the simplex in the metric weighted by ``delta var``
+(a plain Euclidean simplex projection is not the optimum when the variances differ). ``lam`` is found by
+sorting ``mu`` in decreasing order: with ``a_j = 1 / var_j`` and the top-k candidates active,
+``lam_k = (sum_{i<=k} a_i mu_i - delta) / sum_{i<=k} a_i``; candidate k (in sorted order) is active iff
+``mu_(k) > lam_k``, and these k form a prefix, so the active-set size is their count. Everything is fixed
+shape (a sort and two cumulative sums), jit- and vmap-able, differentiable wherever the active set does not
+change.
+
+``mean_variance_weights_qp`` solves the general full-covariance problem with jaxopt and is used as a
+cross-check and as an option when the covariance is not diagonal.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+
+#: Variances are clamped to [VAR_FLOOR, VAR_CEIL] before use (NaN and negative variances become VAR_FLOOR).
+#: A zero-variance candidate thus gets a very large but finite weight per unit of excess mean.
+VAR_FLOOR = 1e-12
+VAR_CEIL = 1e30
+
+
+def _even_split(mask: jax.Array) -> jax.Array:
+    """Uniform weights over ``mask`` ([M] bool, at least one True assumed), zeros elsewhere."""
+    m = mask.astype(jnp.float32)
+    return m / jnp.maximum(jnp.sum(m), 1.0)
+
+
+def mean_variance_weights(
+    mu: jax.Array, var: jax.Array, delta: jax.Array | float, var_floor: float = VAR_FLOOR
+) -> jax.Array:
+    """Exact maximiser of ``w.mu - (delta/2) sum_j var_j w_j^2`` over the probability simplex.
+
+    Args:
+      mu: [M] float, expected (discounted) return of each candidate. ``-inf`` marks a dead candidate
+        (weight 0); NaN is treated as ``-inf``; ``+inf`` candidates share all the weight evenly (the limit of
+        an arbitrarily large mean).
+      var: [M] float, variance of each candidate's return. Clamped to ``[var_floor, VAR_CEIL]``; NaN and
+        negative values become ``var_floor``.
+      delta: scalar risk aversion (may be traced, e.g. vmapped over). ``delta <= 0`` or NaN gives the
+        argmax of ``mu``, ties split evenly; ``delta > 0`` gives the water-filling solution
+        ``w_j = max(0, (mu_j - lam) / (delta var_j))``.
+      var_floor: the lower clamp of ``var`` (default ``VAR_FLOOR = 1e-12``).
+
+    Returns:
+      w: [M] float32 (or mu's float dtype), finite, ``w >= 0``, ``sum(w) == 1`` up to rounding. If every
+      candidate is dead (all ``mu`` are ``-inf``/NaN) the weights are uniform.
+
+    As ``delta -> 0`` the weights tend to the argmax; as ``delta -> inf`` every candidate becomes active and
+    ``w_j -> (1/var_j) / sum_i (1/var_i)`` (the minimum-variance portfolio); once all are active the
+    solution is exactly ``w_j = a_j/A + (mu_j - mubar) a_j / delta`` with ``a = 1/var``, ``A = sum a``,
+    ``mubar = sum(a mu)/A``.
+    """
+    mu = jnp.asarray(mu)
+    dtype = mu.dtype if jnp.issubdtype(mu.dtype, jnp.floating) else jnp.float32
+    mu = mu.astype(dtype)
+    var = jnp.asarray(var, dtype)
+    delta = jnp.asarray(delta, dtype)
+
+    mu = jnp.where(jnp.isnan(mu), -jnp.inf, mu)
+    alive = jnp.isfinite(mu)  # [M]; +inf handled by its own branch below
+    pos_inf = mu == jnp.inf  # [M]
+    var = jnp.where(jnp.isnan(var), var_floor, var)
+    var = jnp.clip(var, var_floor, VAR_CEIL)
+
+    # Shift by the max alive mean for stability: the simplex constraint makes the optimum shift-invariant.
+    mu_max = jnp.max(jnp.where(alive, mu, -jnp.inf))
+    mu_max = jnp.where(jnp.isfinite(mu_max), mu_max, 0.0)
+    x = jnp.where(alive, mu - mu_max, 0.0)  # [M], <= 0 on alive candidates
+
+    # Precision weights normalised by the smallest alive variance, a in (0, 1]: lam is then found with
+    # delta * c in place of delta, avoiding 1/(delta var) overflow for tiny delta * var.
+    c = jnp.min(jnp.where(alive, var, jnp.inf))
+    c = jnp.where(jnp.isfinite(c), c, 1.0)
+    a = jnp.where(alive, c / var, 0.0)  # [M]
+
+    # Water-filling on the candidates sorted by decreasing mean (dead ones last).
+    order = jnp.argsort(jnp.where(alive, -x, jnp.inf))  # [M]
+    x_s, a_s, alive_s = x[order], a[order], alive[order]
+    delta_pos = delta > 0  # NaN -> False
+    dc = jnp.where(delta_pos, delta, 1.0) * c  # safe in the unused branch
+    cum_a = jnp.cumsum(a_s)  # [M]
+    cum_ax = jnp.cumsum(a_s * x_s)  # [M]
+    lam_k = (cum_ax - dc) / jnp.where(cum_a > 0, cum_a, 1.0)  # [M], lam if the top k+1 are active
+    active_k = alive_s & (x_s > lam_k)  # [M], a prefix of the sorted order
+    k_star = jnp.maximum(jnp.sum(active_k), 1)
+    lam = lam_k[k_star - 1]
+    w_mv = a * jnp.maximum(x - lam, 0.0)  # [M], proportional to (mu - lam)/(delta var)
+    total = jnp.sum(w_mv)
+    ok = total > 0  # False only if delta * c underflows relative to the spread of mu
+    w_mv = w_mv / jnp.where(ok, total, 1.0)
+
+    w_argmax = _even_split(alive & (x == 0.0))
+    w = jnp.where(delta_pos & ok, w_mv, w_argmax)
+    w = jnp.where(jnp.any(alive), w, _even_split(jnp.ones_like(alive)))
+    w = jnp.where(jnp.any(pos_inf), _even_split(pos_inf), w)
+    return w.astype(dtype)
+
+
+def mean_variance_weights_qp(
+    mu: jax.Array,
+    cov: jax.Array,
+    delta: jax.Array | float,
+    maxiter: int = 2000,
+    tol: float = 1e-7,
+    init: jax.Array | None = None,
+) -> jax.Array:
+    """Solve ``max_w w.mu - (delta/2) w^T cov w`` over the probability simplex for a full covariance.
+
+    Solver: ``jaxopt.ProjectedGradient`` (accelerated projected gradient, FISTA) with
+    ``optax.projections.projection_simplex`` as the projection and the fixed step ``1/L``,
+    ``L = delta * lambda_max(cov)`` (the gradient's Lipschitz constant). Chosen over OSQP/BoxOSQP because every
+    iterate is exactly feasible (nonnegative, sums to 1), it reaches float32 precision (~1e-7) on these small
+    dense problems instead of ADMM's ~1e-3..1e-5 residuals, it needs no constraint matrices, and it jits and
+    vmaps (fixed ``maxiter``, no Python control flow on traced values). The fixed step converged where
+    jaxopt's backtracking line search stalled at ~1e-4. Iterations grow with the condition number of cov.
+
+    Args:
+      mu: [M] finite means (shifted by their max internally).
+      cov: [M, M] symmetric positive semi-definite covariance.
+      delta: scalar risk aversion >= 0 (traced allowed). With delta = 0 the problem is linear and the
+        iterates jump to the maximal-mean candidates (from the uniform start, ties split evenly).
+      maxiter, tol: ProjectedGradient's iteration cap and tolerance.
+      init: [M] starting point (default uniform).
+
+    Returns:
+      w: [M] on the simplex.
+    """
+    import jaxopt  # imported here: jaxopt is unmaintained, the closed form must not depend on it
+
+    mu = jnp.asarray(mu, jnp.float32)
+    cov = jnp.asarray(cov, jnp.float32)
+    delta = jnp.asarray(delta, jnp.float32)
+    m = mu.shape[0]
+    x = mu - jnp.max(mu)
+    # Rescale the objective so that gradients are O(1): the argmin is unchanged by a positive factor.
+    scale = jnp.maximum(jnp.max(jnp.abs(x)) + jnp.abs(delta) * jnp.max(jnp.abs(cov)), 1e-30)
+
+    def neg_utility(w, x, cov, delta):
+        return (-jnp.dot(w, x) + 0.5 * delta * jnp.dot(w, cov @ w)) / scale
+
+    lip = jnp.maximum(delta, 0.0) * jnp.max(jnp.linalg.eigvalsh(cov)) / scale
+    step = 1.0 / jnp.maximum(lip, 1e-6)  # delta = 0: one huge step lands on a maximal-mean vertex
+    solver = jaxopt.ProjectedGradient(
+        fun=neg_utility,
+        projection=lambda w, _: optax.projections.projection_simplex(w),
+        stepsize=lambda _: step,
+        maxiter=maxiter,
+        tol=tol,
+        implicit_diff=False,
+        jit=True,
+    )
+    w0 = jnp.full((m,), 1.0 / m, jnp.float32) if init is None else jnp.asarray(init, jnp.float32)
+    w, _ = solver.run(w0, hyperparams_proj=None, x=x, cov=cov, delta=delta)
+    return w
+
+
+def sample_beams(key: jax.Array, w: jax.Array, n: int) -> jax.Array:
+    """Draw ``n`` candidate indices with replacement, index j with probability ``w_j`` (WSTS's filter).
+
+    Args:
+      key: PRNG key.
+      w: [M] nonnegative weights summing to 1 (zeros are never drawn).
+      n: static number of draws (the beam width B).
+
+    Returns:
+      idx: [n] int32 in [0, M).
+    """
+    w = jnp.asarray(w)
+    logits = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)  # [M]
+    return jax.random.categorical(key, logits, shape=(n,)).astype(jnp.int32)
+
+
+def count_distinct(idx: jax.Array, m: int) -> jax.Array:
+    """Number of distinct values in ``idx`` ([n] int in [0, m)); ``m`` static. Returns an int32 scalar.
+
+    This is WSTS's practical beam width: the B draws with replacement keep at most B distinct beams.
+    """
+    counts = jnp.zeros((m,), jnp.int32).at[idx].add(1, mode="drop")  # [m]
+    return jnp.sum(counts > 0).astype(jnp.int32)
