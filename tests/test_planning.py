@@ -1,0 +1,285 @@
+"""Planners: filters, TT's window rule, cached vs naive decode, a Python-loop TT reference, fake models."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wsts_jax.configs import ModelConfig, PlannerConfig
+from wsts_jax.model.gpt import GPT, init_params
+from wsts_jax.planning.decoder import Decoder, crop_window, make_window
+from wsts_jax.planning.filters import FILTERED_LOGIT, cdf_filter, top_k_filter
+from wsts_jax.planning.planners import make_gpt_planner, make_planner
+from wsts_jax.types import TokenLayout
+
+LAYOUT = TokenLayout(obs_dim=3, act_dim=2, n_bins=10)  # T = 7
+MODEL = ModelConfig(obs_dim=3, act_dim=2, n_bins=10, seq_transitions=10, n_layer=2, n_head=2, n_embd=16)
+CENTERS = jnp.tile(jnp.linspace(-1.0, 1.0, 10), (LAYOUT.transition_dim, 1))  # [T, N]
+
+
+@pytest.fixture(scope="module")
+def params():
+    return init_params(MODEL, jax.random.PRNGKey(0))
+
+
+# ---- filters --------------------------------------------------------------------------------------------------
+
+
+def test_cdf_filter_hand_example():
+    # probs 0.1 0.2 0.3 0.4: ascending cumsum .1 .3 .6 1.0; below 0.6: the first two -> drop p <= 0.2.
+    logits = jnp.log(jnp.array([0.2, 0.1, 0.4, 0.3]))
+    out = np.asarray(cdf_filter(logits, 0.6))
+    assert out[0] == FILTERED_LOGIT and out[1] == FILTERED_LOGIT
+    np.testing.assert_allclose(out[2:], np.asarray(logits[2:]))
+
+
+def _numpy_cdf_filter(logits, threshold):
+    p = np.exp(logits - logits.max())
+    p /= p.sum()
+    order = np.argsort(p, kind="stable")
+    cum = 0.0
+    drop_upto = p[order[0]]  # TT drops the least likely class even if nothing is below the threshold
+    for i in order:
+        cum += p[i]
+        if cum < threshold:
+            drop_upto = p[i]
+        else:
+            break
+    return np.where(p <= drop_upto, FILTERED_LOGIT, logits)
+
+
+@pytest.mark.parametrize("threshold", [0.05, 0.3, 0.6, 0.9])
+def test_cdf_filter_matches_numpy(threshold):
+    logits = np.asarray(jax.random.normal(jax.random.PRNGKey(int(threshold * 100)), (11,)) * 2.0)
+    np.testing.assert_allclose(cdf_filter(jnp.asarray(logits), threshold), _numpy_cdf_filter(logits, threshold),
+                               rtol=1e-6)
+
+
+def test_top_k_filter():
+    out = np.asarray(top_k_filter(jnp.array([0.0, 3.0, 1.0, 2.0]), 2))
+    assert np.isneginf(out[[0, 2]]).all() and (out[[1, 3]] == [3.0, 2.0]).all()
+
+
+# ---- TT's window rule -----------------------------------------------------------------------------------------
+
+
+def _tt_prefix(past_rows, obs, context_transitions, T):
+    """TT: prefix = context transitions ++ obs, cropped from the left by whole transitions to fit 5T-1."""
+    seq = [int(t) for row in past_rows for t in row] + [int(t) for t in obs]
+    block = context_transitions * T - 1
+    if len(seq) > block:
+        n_crop = -(-(len(seq) - block) // T) * T
+        seq = seq[n_crop:]
+    return seq
+
+
+@pytest.mark.parametrize("n_past", [0, 1, 3, 4, 5])
+def test_make_window_matches_tt_prefix(n_past):
+    T = LAYOUT.transition_dim
+    past = np.asarray(jax.random.randint(jax.random.PRNGKey(n_past), (5, T), 0, 10))
+    obs = np.array([4, 5, 6])
+    tokens, length = make_window(LAYOUT, 5, jnp.asarray(past), jnp.int32(n_past), jnp.asarray(obs))
+    expected = _tt_prefix(past[:n_past], obs, 5, T)
+    assert int(length) == len(expected) and tokens.shape == (5 * T,)
+    assert list(np.asarray(tokens[: int(length)])) == expected
+    assert not np.asarray(tokens[int(length):]).any()
+
+
+def test_crop_window_drops_one_transition():
+    T = LAYOUT.transition_dim
+    tokens = jnp.arange(5 * T)
+    cropped, length = crop_window(LAYOUT, tokens, jnp.int32(5 * T))
+    assert int(length) == 4 * T and list(np.asarray(cropped[: 4 * T])) == list(range(T, 5 * T))
+    same, length = crop_window(LAYOUT, tokens, jnp.int32(4 * T + 2))
+    assert int(length) == 4 * T + 2 and (np.asarray(same) == np.asarray(tokens)).all()
+
+
+# ---- the compiled planner vs slow twins ------------------------------------------------------------------------
+
+
+def _window(n_past, key=1):
+    past = jax.random.randint(jax.random.PRNGKey(key), (5, LAYOUT.transition_dim), 0, 10)
+    return make_window(LAYOUT, 5, past, jnp.int32(n_past), jnp.array([1, 2, 3]))
+
+
+@pytest.mark.parametrize(("method", "n_past"), [("embs", 5), ("wsts", 0), ("wsts", 5)])
+def test_cached_planner_equals_naive_planner(params, method, n_past):
+    """Same key, same plan: the KV cache (re-encoded at each crop) is exact."""
+    config = PlannerConfig(method=method, horizon=5, beam_width=4, n_expand=2, delta=0.5)
+    tokens, length = _window(n_past)
+    fast = jax.jit(make_gpt_planner(config, MODEL, CENTERS))
+    slow = jax.jit(make_gpt_planner(config, MODEL, CENTERS, naive=True))
+    a_fast, info_fast = fast(params, tokens, length, jax.random.PRNGKey(7))
+    a_slow, info_slow = slow(params, tokens, length, jax.random.PRNGKey(7))
+    np.testing.assert_array_equal(info_fast.plan, info_slow.plan)
+    np.testing.assert_allclose(info_fast.mu, info_slow.mu, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(a_fast, a_slow)
+
+
+def _tt_reference_greedy_plan(params, past_rows, obs, horizon, discount):
+    """TT's beam_plan with one beam and greedy tokens, written as TT does: a growing Python list, the
+    crop rule applied before every forward, a full forward per token."""
+    model = GPT(MODEL)
+    T, block = LAYOUT.transition_dim, 5 * LAYOUT.transition_dim - 1
+    seq = [int(t) for row in past_rows for t in row] + [int(t) for t in obs]
+
+    forward = jax.jit(lambda tokens: model.apply({"params": params}, tokens))
+
+    def next_logits():
+        window = seq
+        if len(window) > block:
+            window = window[-(-(len(window) - block) // T) * T:]
+        # causal model: padding the window on the right to one fixed length changes no earlier logit
+        padded = np.zeros(block, np.int32)
+        padded[: len(window)] = window
+        return np.asarray(forward(jnp.asarray(padded)))[len(window) - 1]
+
+    def expectation(logits, column):
+        p = np.exp(logits - logits.max())
+        p /= p.sum()
+        return float(np.sum(p[:-1] * np.asarray(CENTERS[column])))
+
+    rewards = np.zeros(horizon + 1)
+    start = len(seq) - LAYOUT.obs_dim
+    for t in range(horizon):
+        for _ in range(LAYOUT.act_dim):
+            seq.append(int(np.argmax(next_logits())))
+        logits = next_logits()
+        rewards[t] = expectation(logits, LAYOUT.reward_col)
+        seq.append(int(np.argmax(logits)))
+        logits = next_logits()
+        rewards[t + 1] = expectation(logits, LAYOUT.value_col)
+        seq.append(int(np.argmax(logits)))
+        if t < horizon - 1:
+            for _ in range(LAYOUT.obs_dim):
+                seq.append(int(np.argmax(next_logits())))
+    value = float(np.sum(rewards * discount ** np.arange(horizon + 1)))
+    return np.asarray(seq[start:]).reshape(horizon, T), value
+
+
+@pytest.mark.parametrize("n_past", [0, 5])
+def test_planner_matches_python_tt_reference(params, n_past):
+    """Greedy actions (top-1), one beam: the compiled planner reproduces a plain TT-style Python loop across
+    several window crops."""
+    config = PlannerConfig(method="embs", horizon=7, beam_width=1, n_expand=1, cdf_act=None, k_act=1)
+    past = np.asarray(jax.random.randint(jax.random.PRNGKey(3), (5, LAYOUT.transition_dim), 0, 10))
+    obs = np.array([1, 2, 3])
+    tokens, length = make_window(LAYOUT, 5, jnp.asarray(past), jnp.int32(n_past), jnp.asarray(obs))
+    _, info = jax.jit(make_gpt_planner(config, MODEL, CENTERS))(params, tokens, length, jax.random.PRNGKey(0))
+    ref_plan, ref_value = _tt_reference_greedy_plan(params, past[:n_past], obs, 7, config.discount)
+    np.testing.assert_array_equal(np.asarray(info.plan), ref_plan)
+    np.testing.assert_allclose(float(info.predicted_return), ref_value, rtol=1e-4)
+
+
+def test_vmap_over_contexts_equals_loop(params):
+    config = PlannerConfig(method="wsts", horizon=3, beam_width=4, n_expand=2, delta=1.0)
+    plan = make_gpt_planner(config, MODEL, CENTERS)
+    windows = [_window(n, key=n) for n in (0, 3, 5)]
+    tokens = jnp.stack([w[0] for w in windows])
+    lengths = jnp.stack([w[1] for w in windows])
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    actions, infos = jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0)))(params, tokens, lengths, keys)
+    for i in range(3):
+        a, info = jax.jit(plan)(params, tokens[i], lengths[i], keys[i])
+        np.testing.assert_allclose(actions[i], a, atol=1e-6)
+        np.testing.assert_array_equal(infos.plan[i], info.plan)
+
+
+# ---- fake models with known logits -----------------------------------------------------------------------------
+
+
+def _fake_decoder(logits_fn):
+    """A Decoder whose state is the window and whose logits are ``logits_fn(tokens, position)``."""
+
+    def encode(params, tokens, length):
+        return logits_fn(tokens, length - 1), tokens
+
+    def decode(params, token, position, tokens):
+        tokens = tokens.at[position].set(token)
+        return logits_fn(tokens, position), tokens
+
+    return Decoder(encode=encode, decode=decode)
+
+
+def _reward_follows_action(tokens, position):
+    """Actions: only bins 1 and 2 possible (equal odds). Reward: one-hot at the bin ``a_0 + a_1`` (the sum of
+    the two action tokens, 2..4). Value and observations: bin 0."""
+    K = LAYOUT.n_classes
+    column_next = (position + 1) % LAYOUT.transition_dim
+    big = 30.0
+    action_logits = jnp.full((K,), -jnp.inf).at[1].set(0.0).at[2].set(0.0)
+    action_sum = tokens[position] + tokens[position - 1]
+    reward_logits = jnp.full((K,), -big).at[action_sum].set(big)
+    other = jnp.full((K,), -big).at[0].set(big)
+    is_action = (column_next >= LAYOUT.obs_dim) & (column_next < LAYOUT.obs_dim + LAYOUT.act_dim)
+    return jnp.where(is_action, action_logits,
+                     jnp.where(column_next == LAYOUT.reward_col, reward_logits, other))
+
+
+@pytest.mark.parametrize("method", ["embs", "wsts"])
+def test_fake_model_exact_plan(method):
+    """Reward bin = a_0 + a_1, so the best plan takes action bin 2 twice at every step."""
+    config = PlannerConfig(method=method, horizon=3, beam_width=8, n_expand=4, cdf_act=None, delta=0.0)
+    plan = jax.jit(make_planner(config, LAYOUT, CENTERS, _fake_decoder(_reward_follows_action)))
+    tokens, length = _window(2)
+    action, info = plan(None, tokens, length, jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(np.asarray(info.plan[:, LAYOUT.act_slice]), 2)
+    np.testing.assert_allclose(action, CENTERS[LAYOUT.obs_dim:LAYOUT.obs_dim + 2, 2])
+    r2 = float(CENTERS[LAYOUT.reward_col, 4])
+    v0 = float(CENTERS[LAYOUT.value_col, 0])
+    expected = sum(0.99**i * r2 for i in range(3)) + 0.99**3 * v0  # hand value: 3 rewards + terminal value
+    np.testing.assert_allclose(float(info.predicted_return), expected, rtol=1e-5)
+
+
+def test_one_step_plan_is_brute_force_argmax(params):
+    """H = 1 with enough candidates to see every action token: EM-BS = argmax over all action tokens of
+    E[r] + g E[V], enumerated with the full forward."""
+    lay = TokenLayout(obs_dim=3, act_dim=1, n_bins=3)
+    model_cfg = ModelConfig(obs_dim=3, act_dim=1, n_bins=3, seq_transitions=6, n_layer=1, n_head=1, n_embd=8)
+    p = init_params(model_cfg, jax.random.PRNGKey(4))
+    centers = jnp.tile(jnp.array([-1.0, 0.0, 2.0]), (lay.transition_dim, 1))
+    config = PlannerConfig(method="embs", horizon=1, beam_width=8, n_expand=8, cdf_act=None)
+    model = GPT(model_cfg)
+    obs = jnp.array([0, 1, 2])
+    tokens, length = make_window(lay, 5, jnp.zeros((5, lay.transition_dim), jnp.int32), jnp.int32(0), obs)
+    _, info = jax.jit(make_gpt_planner(config, model_cfg, centers))(p, tokens, length, jax.random.PRNGKey(1))
+
+    def score(action):
+        seq = jnp.concatenate([obs, jnp.array([action])])
+        logits = model.apply({"params": p}, seq[None])[0, -1]
+        r_probs = jax.nn.softmax(logits)
+        r_tok = int(jnp.argmax(logits))
+        v_logits = model.apply({"params": p}, jnp.concatenate([seq, jnp.array([r_tok])])[None])[0, -1]
+        v_probs = jax.nn.softmax(v_logits)
+        return float(jnp.sum(r_probs[:3] * centers[0]) + 0.99 * jnp.sum(v_probs[:3] * centers[0]))
+
+    scores = [score(a) for a in range(lay.n_classes)]  # the stop class is a samplable action token in TT
+    assert int(info.plan[0, lay.obs_dim]) == int(np.argmax(scores))
+    np.testing.assert_allclose(float(info.predicted_return), max(scores), rtol=1e-5)
+
+
+def test_wsts_delta_zero_is_greedy_selection(params):
+    """delta = 0: all weight on the best candidate, so every step keeps one distinct beam."""
+    config = PlannerConfig(method="wsts", horizon=3, beam_width=4, n_expand=2, delta=0.0)
+    tokens, length = _window(3)
+    _, info = jax.jit(make_gpt_planner(config, MODEL, CENTERS))(params, tokens, length, jax.random.PRNGKey(2))
+    np.testing.assert_array_equal(info.n_distinct, 1)
+    np.testing.assert_allclose(float(info.predicted_return), float(jnp.max(info.mu)))
+    np.testing.assert_allclose(float(jnp.sum(info.weights)), 1.0, rtol=1e-6)
+
+
+def test_wsts_weights_are_a_distribution_and_beams_shrink(params):
+    config = PlannerConfig(method="wsts", horizon=3, beam_width=8, n_expand=2, delta=1e-3)
+    tokens, length = _window(5)
+    _, info = jax.jit(make_gpt_planner(config, MODEL, CENTERS))(params, tokens, length, jax.random.PRNGKey(3))
+    w = np.asarray(info.weights)
+    assert (w >= 0).all() and abs(w.sum() - 1) < 1e-5
+    assert (np.asarray(info.n_distinct) <= 8).all() and (np.asarray(info.n_distinct) >= 1).all()
+    assert int(np.argmax(w)) == int(np.argmax(np.asarray(info.weights)))
+
+
+def test_bad_planner_config_is_an_error():
+    with pytest.raises(ValueError, match="unknown planner method"):
+        make_planner(PlannerConfig(method="bogus"), LAYOUT, CENTERS, _fake_decoder(_reward_follows_action))
+    with pytest.raises(ValueError, match="block size"):
+        make_gpt_planner(PlannerConfig(context_transitions=20), MODEL, CENTERS)

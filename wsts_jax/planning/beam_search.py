@@ -1,0 +1,269 @@
+"""One beam search (Algorithm 1 of the WSTS paper) with pluggable ``score`` and ``filter``, for ONE context.
+
+Each planning step ``k = 0 .. H-1`` follows TT's ``beam_plan``:
+
+1. tile the ``B`` beams ``E`` times (``M = B * E`` candidates);
+2. sample the ``act_dim`` action tokens one by one (cdf filter, optional top-k, temperature);
+3. reward and value tokens greedy, their mean and variance over bin centres from the unfiltered softmax;
+4. score the candidates and keep ``B`` of them (EM-BS: top ``B`` by expected return; WSTS: ``B`` draws with
+   replacement from the mean-variance portfolio weights);
+5. unless ``k = H - 1``: crop the window (TT's rule), re-encode it and decode the next observation greedily.
+
+The window is re-encoded once per transition (one full forward over at most ``C`` tokens): that is what keeps
+the KV cache exact under TT's crop, where positions restart at the window start. Everything has a fixed shape;
+``lax.scan`` runs over horizon steps and over the tokens of a transition. Callers vmap over contexts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from wsts_jax.configs import PlannerConfig
+from wsts_jax.planning import portfolio
+from wsts_jax.planning.decoder import Decoder, crop_window
+from wsts_jax.planning.filters import sample_token
+from wsts_jax.types import TokenLayout
+
+
+@struct.dataclass
+class BeamState:
+    """The B beams between planning steps (leading axis B, or M after tiling).
+
+    Attributes:
+      tokens: ``[B, C + 1]`` window tokens of every beam (shared length ``length``).
+      length: ``[]`` valid tokens in every beam's window.
+      logits: ``[B, K]`` logits predicting each beam's next token.
+      cache: decoder state of every beam (``[B, ...]`` pytree).
+      plan: ``[B, H, T]`` raw tokens of the planned transitions.
+      reward_mean: ``[B, H + 1]`` TT's ``rewards`` array: ``E[r_0..r_k]`` then ``E[V_k]`` at ``k + 1``.
+      reward_var: ``[B, H + 1]`` the matching variances.
+    """
+
+    tokens: jax.Array
+    length: jax.Array
+    logits: jax.Array
+    cache: Any
+    plan: jax.Array
+    reward_mean: jax.Array
+    reward_var: jax.Array
+
+    def map_beams(self, fn: Callable[[jax.Array], jax.Array]) -> BeamState:
+        """Apply ``fn`` to every per-beam leaf (leading axis B); the shared ``length`` is left alone."""
+        per_beam = {f: jax.tree_util.tree_map(fn, getattr(self, f))
+                    for f in ("tokens", "logits", "cache", "plan", "reward_mean", "reward_var")}
+        return self.replace(**per_beam)
+
+
+@struct.dataclass
+class PlanInfo:
+    """What a plan exposes (for one context).
+
+    Attributes:
+      plan: ``[H, T]`` raw tokens of the executed (best) trajectory.
+      predicted_return: ``[]`` its mean ``mu`` (discounted rewards plus discounted terminal value).
+      predicted_std: ``[]`` its risk-scaled standard deviation ``sigma`` (WSTS's variance model).
+      weights: ``[M]`` selection probabilities of the final step's candidates (EM-BS: one-hot top-B mask / B).
+      mu: ``[M]`` final-step candidate means; var: ``[M]`` their variances.
+      n_distinct: ``[H]`` distinct candidates kept at each step (the practical beam width).
+    """
+
+    plan: jax.Array
+    predicted_return: jax.Array
+    predicted_std: jax.Array
+    weights: jax.Array
+    mu: jax.Array
+    var: jax.Array
+    n_distinct: jax.Array
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# score + filter pairs: (key, mu [M], var [M], n_keep) -> (kept indices [n_keep], weights [M], rank score [M])
+
+SelectFn = Callable[[jax.Array, jax.Array, jax.Array, int], tuple[jax.Array, jax.Array, jax.Array]]
+
+
+def select_top_b(key: jax.Array, mu: jax.Array, var: jax.Array, n_keep: int):
+    """EM-BS: keep the ``n_keep`` candidates of highest expected return, deterministically (TT's topk)."""
+    del key, var
+    _, idx = jax.lax.top_k(mu, n_keep)
+    weights = jnp.zeros_like(mu).at[idx].add(1.0 / n_keep)
+    return idx.astype(jnp.int32), weights, mu
+
+
+def make_select_wsts(delta: float | jax.Array, covariance: str = "diagonal") -> SelectFn:
+    """WSTS: mean-variance weights on the simplex, then ``n_keep`` draws with replacement from them."""
+
+    def select(key, mu, var, n_keep):
+        if covariance == "diagonal":
+            weights = portfolio.mean_variance_weights(mu, var, delta)
+        else:
+            weights = portfolio.mean_variance_weights_qp(mu, jnp.diag(var), delta)
+        idx = portfolio.sample_beams(key, weights, n_keep)
+        return idx, weights, weights
+
+    return select
+
+
+# ----------------------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class BeamSearch:
+    """Static description of one beam search; :meth:`__call__` plans for a single context."""
+
+    layout: TokenLayout
+    config: PlannerConfig
+    decoder: Decoder
+    centers: jax.Array  # [T, N] bin centres of every column (the discretizer's decode table)
+    select: SelectFn
+
+    # ---- helpers over one candidate ------------------------------------------------------------------------
+    def _moments(self, logits: jax.Array, column: int) -> tuple[jax.Array, jax.Array]:
+        """Mean and variance of a column's value under the unfiltered softmax; the stop class is dropped
+        without renormalising (TT's ``value_expectation``). logits ``[K]`` -> ``([], [])``."""
+        probs = jax.nn.softmax(logits)[: self.layout.n_bins]
+        centers = self.centers[column]
+        mean = jnp.sum(probs * centers)
+        var = jnp.sum(probs * (centers - mean) ** 2)
+        return mean, var
+
+    def _append(self, params, state_one, token, position):
+        """Decode one token for one candidate: (tokens [C+1], cache) -> (tokens, logits, cache)."""
+        tokens, cache = state_one
+        logits, cache = self.decoder.decode(params, token, position, cache)
+        return tokens.at[position].set(token), logits, cache
+
+    # ---- the step's phases, over all candidates --------------------------------------------------------------
+    def _sample_actions(self, params, state: BeamState, key: jax.Array, step: jax.Array) -> BeamState:
+        cfg, lay = self.config, self.layout
+        n_cand = state.tokens.shape[0]
+
+        def one_token(carry, inputs):
+            tokens, logits, cache, length, plan = carry
+            key_i, i = inputs
+            keys = jax.random.split(key_i, n_cand)
+            token = jax.vmap(lambda k, lg: sample_token(k, lg, cfg.cdf_act, cfg.k_act, cfg.temperature))(
+                keys, logits)
+            tokens, logits, cache = jax.vmap(self._append, in_axes=(None, 0, 0, None))(
+                params, (tokens, cache), token, length)
+            plan = plan.at[:, step, lay.obs_dim + i].set(token)
+            return (tokens, logits, cache, length + 1, plan), None
+
+        keys = jax.random.split(key, lay.act_dim)
+        carry = (state.tokens, state.logits, state.cache, state.length, state.plan)
+        (tokens, logits, cache, length, plan), _ = jax.lax.scan(one_token, carry, (keys, jnp.arange(lay.act_dim)))
+        return state.replace(tokens=tokens, logits=logits, cache=cache, length=length, plan=plan)
+
+    def _reward_and_value(self, params, state: BeamState, step: jax.Array) -> BeamState:
+        """Greedy reward then value token; record their moments. The value token is only written: as a key it
+        is hidden from every query, and its own query is recomputed by the next window re-encode."""
+        lay = self.layout
+        r_mean, r_var = jax.vmap(self._moments, in_axes=(0, None))(state.logits, lay.reward_col)
+        r_token = jnp.argmax(state.logits, axis=-1).astype(jnp.int32)
+        tokens, logits, cache = jax.vmap(self._append, in_axes=(None, 0, 0, None))(
+            params, (state.tokens, state.cache), r_token, state.length)
+        v_mean, v_var = jax.vmap(self._moments, in_axes=(0, None))(logits, lay.value_col)
+        v_token = jnp.argmax(logits, axis=-1).astype(jnp.int32)
+        tokens = tokens.at[:, state.length + 1].set(v_token)
+        plan = state.plan.at[:, step, lay.reward_col].set(r_token).at[:, step, lay.value_col].set(v_token)
+        reward_mean = state.reward_mean.at[:, step].set(r_mean).at[:, step + 1].set(v_mean)
+        reward_var = state.reward_var.at[:, step].set(r_var).at[:, step + 1].set(v_var)
+        return state.replace(tokens=tokens, logits=logits, cache=cache, length=state.length + 2, plan=plan,
+                             reward_mean=reward_mean, reward_var=reward_var)
+
+    def candidate_moments(self, state: BeamState, step: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """WSTS's asset model for every candidate after step ``k``:
+
+        ``mu_j = sum_{i<=k} g^i E[r_i] + g^(k+1) E[V_k]`` (TT's score) and
+        ``sigma_j^2 = sum_{i<=k} g^(-2i) Var[r_i] + g^(-2(k+1)) Var[V_k]`` (variance scaled *up* with depth).
+        Entries past ``k + 1`` are zero. Returns ``(mu [M], var [M])``.
+        """
+        horizon = self.config.horizon
+        i = jnp.arange(horizon + 1)
+        gamma = jnp.asarray(self.config.discount, jnp.float32)
+        live = i <= step + 1
+        mu = jnp.sum(jnp.where(live, gamma**i * state.reward_mean, 0.0), axis=-1)
+        var = jnp.sum(jnp.where(live, gamma ** (-2.0 * i) * state.reward_var, 0.0), axis=-1)
+        return mu, var
+
+    def _advance_observation(self, params, state: BeamState, step: jax.Array) -> BeamState:
+        """Crop + re-encode every beam's window, then decode the next observation greedily (TT: k_obs = 1)."""
+        lay = self.layout
+        tokens, length = jax.vmap(crop_window, in_axes=(None, 0, None))(lay, state.tokens, state.length)
+        length = length[0]
+        logits, cache = jax.vmap(self.decoder.encode, in_axes=(None, 0, None))(params, tokens, length)
+
+        def one_token(carry, i):
+            tokens, logits, cache, length, plan = carry
+            token = jnp.argmax(logits, axis=-1).astype(jnp.int32)
+            tokens, logits, cache = jax.vmap(self._append, in_axes=(None, 0, 0, None))(
+                params, (tokens, cache), token, length)
+            plan = plan.at[:, step + 1, i].set(token)
+            return (tokens, logits, cache, length + 1, plan), None
+
+        carry = (tokens, logits, cache, length, state.plan)
+        (tokens, logits, cache, length, plan), _ = jax.lax.scan(one_token, carry, jnp.arange(lay.obs_dim))
+        return state.replace(tokens=tokens, logits=logits, cache=cache, length=length, plan=plan)
+
+    def _expand_and_select(self, params, state: BeamState, key: jax.Array, step: jax.Array):
+        cfg = self.config
+        key_action, key_select = jax.random.split(key)
+        # [B, ...] -> [B * E, ...]: the whole block of beams repeated E times, as torch's x.repeat(E, 1)
+        cand = state.map_beams(lambda x: jnp.tile(x, (cfg.n_expand,) + (1,) * (x.ndim - 1)))
+        cand = self._sample_actions(params, cand, key_action, step)
+        cand = self._reward_and_value(params, cand, step)
+        mu, var = self.candidate_moments(cand, step)
+        idx, weights, rank = self.select(key_select, mu, var, cfg.beam_width)
+        kept = cand.map_beams(lambda x: x[idx])
+        n_distinct = portfolio.count_distinct(idx, mu.shape[0])
+        return kept, (cand, mu, var, weights, rank, n_distinct)
+
+    # ---- the whole plan --------------------------------------------------------------------------------------
+    def __call__(self, params, tokens: jax.Array, length: jax.Array, key: jax.Array):
+        """Plan from one context window.
+
+        Args:
+          params: model parameters passed to the decoder.
+          tokens: ``[C + 1]`` window from :func:`~wsts_jax.planning.decoder.make_window`.
+          length: ``[]`` valid tokens (the prefix ends with the current observation).
+          key: PRNG key.
+
+        Returns:
+          (first action tokens ``[act_dim]``, :class:`PlanInfo`). The executed trajectory is the final-step
+          candidate with the highest rank score: EM-BS's highest expected return (TT's argmax), WSTS's
+          largest portfolio weight (the highest risk-adjusted value; for ``delta = 0`` the highest mean).
+        """
+        cfg, lay = self.config, self.layout
+        H, B, T = cfg.horizon, cfg.beam_width, lay.transition_dim
+        logits, cache = self.decoder.encode(params, tokens, length)
+        obs_tokens = jax.lax.dynamic_slice(tokens, (length - lay.obs_dim,), (lay.obs_dim,))
+        plan = jnp.zeros((H, T), jnp.int32).at[0, lay.obs_slice].set(obs_tokens)
+        broadcast = lambda x: jnp.broadcast_to(x, (B,) + x.shape)  # noqa: E731  one stream -> B identical beams
+        state = BeamState(
+            tokens=broadcast(tokens), length=length, logits=broadcast(logits),
+            cache=jax.tree_util.tree_map(broadcast, cache), plan=broadcast(plan),
+            reward_mean=jnp.zeros((B, H + 1)), reward_var=jnp.zeros((B, H + 1)),
+        )
+        keys = jax.random.split(key, H)
+
+        def body(state, inputs):
+            key_k, step = inputs
+            state, (_, _, _, _, _, n_distinct) = self._expand_and_select(params, state, key_k, step)
+            state = self._advance_observation(params, state, step)
+            return state, n_distinct
+
+        state, n_distinct = jax.lax.scan(body, state, (keys[:-1], jnp.arange(H - 1)))
+        _, (cand, mu, var, weights, rank, last_distinct) = self._expand_and_select(
+            params, state, keys[-1], jnp.asarray(H - 1))
+        best = jnp.argmax(rank)
+        info = PlanInfo(
+            plan=cand.plan[best], predicted_return=mu[best], predicted_std=jnp.sqrt(var[best]),
+            weights=weights, mu=mu, var=var, n_distinct=jnp.append(n_distinct, last_distinct),
+        )
+        return cand.plan[best, 0, lay.act_slice], info

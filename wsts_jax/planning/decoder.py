@@ -1,0 +1,114 @@
+"""The planner's view of a sequence model: a window of tokens and two callbacks.
+
+The planner never calls the GPT directly. It sees a :class:`Decoder`:
+
+* ``encode(params, tokens [C], length) -> (logits [K], state)``: run the model over the first ``length``
+  tokens of a transition-aligned window (positions count from the window start) and return the logits that
+  predict token ``length`` plus a decode state (a KV cache for the GPT);
+* ``decode(params, token, position, state) -> (logits [K], state)``: append ``token`` at window ``position``
+  and return the logits predicting ``position + 1``.
+
+Both are single-stream; the planner vmaps them over candidates. Logits are divided by the model's calibrated
+temperature inside the decoder, so every consumer (sampling, expectations, variances) sees calibrated ones.
+
+TT's window rule (``search/sampling.py``): the model is fed at most ``context_transitions * T - 1`` tokens; a
+longer sequence is cropped from the left by whole transitions and positions restart at the crop. Two decoders
+are provided: :func:`gpt_decoder` (KV cache) and :func:`naive_decoder` (a full forward for every token, the slow
+obvious twin used in tests and benchmarks).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from wsts_jax.configs import ModelConfig
+from wsts_jax.model.gpt import GPT
+from wsts_jax.types import TokenLayout
+
+
+class Decoder(NamedTuple):
+    """Model callbacks for the planner (see module docstring)."""
+
+    encode: Callable[[Any, jax.Array, jax.Array], tuple[jax.Array, Any]]
+    decode: Callable[[Any, jax.Array, jax.Array, Any], tuple[jax.Array, Any]]
+
+
+def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0) -> Decoder:
+    """KV-cached decoding with the GPT: ``encode`` is one full forward of the window, ``decode`` one token."""
+    model = GPT(config)
+
+    def encode(params, tokens, length):
+        logits, cache = model.apply({"params": params}, tokens, method=GPT.forward)
+        return logits[length - 1] / temperature, cache
+
+    def decode(params, token, position, cache):
+        logits, cache = model.apply({"params": params}, token, position, cache, method=GPT.decode)
+        return logits / temperature, cache
+
+    return Decoder(encode=encode, decode=decode)
+
+
+def naive_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0) -> Decoder:
+    """No cache: the state is the window itself and every token reruns the full forward over it."""
+    model = GPT(config)
+
+    def logits_at(params, tokens, position):
+        return model.apply({"params": params}, tokens)[position] / temperature
+
+    def encode(params, tokens, length):
+        return logits_at(params, tokens, length - 1), tokens
+
+    def decode(params, token, position, tokens):
+        tokens = tokens.at[position].set(token)
+        return logits_at(params, tokens, position), tokens
+
+    return Decoder(encode=encode, decode=decode)
+
+
+def make_window(layout: TokenLayout, context_transitions: int, past: jax.Array, n_past: jax.Array,
+                obs_tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Build TT's cropped planning prefix as a fixed-capacity window.
+
+    Args:
+      past: ``[K, T]`` raw tokens of the last real transitions, oldest first; rows ``>= n_past`` are unused.
+      n_past: ``[]`` number of valid rows.
+      obs_tokens: ``[obs_dim]`` tokens of the current observation.
+
+    Returns:
+      (tokens ``[C + 1]`` with ``C = context_transitions * T - 1``, length ``[]``): the prefix
+      ``past[:n_past] ++ obs`` cropped from the left by whole transitions until it fits ``C`` (TT's rule);
+      slots ``>= length`` are zero. The spare slot ``C`` holds a token that overflows the window for one
+      step before :func:`crop_window` drops the oldest transition.
+    """
+    T = layout.transition_dim
+    capacity = layout.max_window(context_transitions)
+    prefix_len = n_past * T + layout.obs_dim
+    n_drop = jnp.maximum(0, -(-(prefix_len - capacity) // T))  # ceil((P - C) / T), at least 0
+    first = n_drop  # first past row kept
+    slots = jnp.arange(capacity + 1)
+    n_ctx_tokens = (n_past - first) * T
+    past_row = jnp.clip(first + slots // T, 0, past.shape[0] - 1)
+    from_past = past[past_row, slots % T]
+    from_obs = obs_tokens[jnp.clip(slots - n_ctx_tokens, 0, layout.obs_dim - 1)]
+    length = n_ctx_tokens + layout.obs_dim
+    tokens = jnp.where(slots < n_ctx_tokens, from_past, jnp.where(slots < length, from_obs, 0))
+    return tokens.astype(jnp.int32), length.astype(jnp.int32)
+
+
+def crop_window(layout: TokenLayout, tokens: jax.Array, length: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Drop the oldest transition if ``length`` exceeds the capacity (TT's crop for a one-token overflow).
+
+    tokens ``[C + 1]`` (one spare slot), length ``[]`` at most ``C + 1``.
+    Returns (tokens ``[C + 1]``, length ``<= C``), positions renumbered from the new window start.
+    """
+    T = layout.transition_dim
+    capacity = tokens.shape[-1] - 1  # one spare slot holds the overflowing token
+    shift = jnp.where(length > capacity, T, 0)
+    slots = jnp.arange(tokens.shape[-1])
+    shifted = tokens[jnp.clip(slots + shift, 0, tokens.shape[-1] - 1)]
+    shifted = jnp.where(slots + shift < tokens.shape[-1], shifted, 0)
+    return shifted, length - shift

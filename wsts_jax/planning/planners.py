@@ -1,0 +1,71 @@
+"""Planner factories: EM-BS (TT's beam search) and WSTS from one beam search.
+
+``make_planner(config, layout, centers, decoder)`` returns ``plan(params, tokens, length, key) ->
+(action [act_dim], PlanInfo)`` for one context window; vmap it over environments, seeds and deltas. Jit it
+where it is used (the MPC rollout compiles it inside its scan).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+from wsts_jax.configs import ModelConfig, PlannerConfig
+from wsts_jax.planning.beam_search import BeamSearch, PlanInfo, make_select_wsts, select_top_b
+from wsts_jax.planning.decoder import Decoder, gpt_decoder, naive_decoder
+from wsts_jax.types import TokenLayout
+
+PlanFn = Callable[..., tuple[jax.Array, PlanInfo]]
+
+
+def decode_tokens(centers: jax.Array, tokens: jax.Array, columns: slice | jax.Array) -> jax.Array:
+    """Raw tokens of ``columns`` -> bin centres; a (sampled) stop token decodes as the last bin, as TT clips.
+
+    centers ``[T, N]``, tokens ``[n]`` for the ``n`` columns selected by ``columns``.
+    """
+    cols = jnp.arange(centers.shape[0])[columns]
+    return centers[cols, jnp.clip(tokens, 0, centers.shape[1] - 1)]
+
+
+def make_planner(config: PlannerConfig, layout: TokenLayout, centers: jax.Array, decoder: Decoder,
+                 delta: float | jax.Array | None = None) -> PlanFn:
+    """Build ``plan(params, tokens [C+1], length [], key) -> (action [act_dim] float32, PlanInfo)``.
+
+    Args:
+      config: planning hyper-parameters; ``config.method`` picks EM-BS or WSTS.
+      layout: the token layout.
+      centers: ``[T, N]`` bin centres of every column (``Discretizer.centers``).
+      decoder: the model callbacks (:func:`gpt_decoder` or :func:`naive_decoder`).
+      delta: WSTS risk aversion, overriding ``config.delta``; may be traced (vmap over deltas).
+    """
+    if config.horizon < 1 or config.beam_width < 1 or config.n_expand < 1:
+        raise ValueError(f"horizon, beam_width and n_expand must be >= 1, got {config}")
+    if config.method == "embs":
+        select = select_top_b
+    elif config.method == "wsts":
+        select = make_select_wsts(config.delta if delta is None else delta, config.covariance)
+    else:
+        raise ValueError(f"unknown planner method {config.method!r}: expected 'embs' or 'wsts'")
+    search = BeamSearch(layout=layout, config=config, decoder=decoder, centers=jnp.asarray(centers),
+                        select=select)
+
+    def plan(params, tokens, length, key):
+        action_tokens, info = search(params, tokens, length, key)
+        return decode_tokens(search.centers, action_tokens, layout.act_slice), info
+
+    return plan
+
+
+def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: jax.Array,
+                     temperature: float | jax.Array = 1.0, naive: bool = False,
+                     delta: float | jax.Array | None = None) -> PlanFn:
+    """A planner over the GPT, KV-cached (default) or with a full forward per token (``naive=True``)."""
+    layout = TokenLayout(model_config.obs_dim, model_config.act_dim, model_config.n_bins)
+    if layout.max_window(config.context_transitions) + 1 > model_config.block_size:
+        raise ValueError(
+            f"a {config.context_transitions}-transition window ({layout.max_window(config.context_transitions)} "
+            f"tokens + 1 spare) exceeds the model's block size {model_config.block_size}")
+    make = naive_decoder if naive else gpt_decoder
+    return make_planner(config, layout, centers, make(model_config, temperature), delta=delta)
