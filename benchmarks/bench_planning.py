@@ -1,0 +1,87 @@
+"""Planning latency per MPC step: EM-BS and WSTS, KV-cached vs naive, 1 / 15 / 64 contexts vmapped.
+
+Random weights at TT's D4RL model size (4 layers, 4 heads, width 128), TT's planning configs, a full
+5-transition context. Compile time is reported apart from run time (median of ``--repeats`` after warm-up).
+
+    python benchmarks/bench_planning.py --out benchmarks/results/planning.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks.common import device_info, time_compiled, write_json_atomic
+from wsts_jax.configs import model_preset, planner_preset
+from wsts_jax.model.gpt import init_params
+from wsts_jax.planning.decoder import make_window
+from wsts_jax.planning.planners import make_gpt_planner
+from wsts_jax.types import TokenLayout
+
+CONFIGS = {"hopper": "hopper-medium", "walker2d-medium": "walker2d-medium",
+           "halfcheetah-medium": "halfcheetah-medium"}
+
+
+def contexts(layout: TokenLayout, batch: int, key: jax.Array):
+    """``batch`` random full contexts (5 past transitions + current observation)."""
+    k1, k2 = jax.random.split(key)
+    past = jax.random.randint(k1, (batch, 5, layout.transition_dim), 0, layout.n_bins)
+    obs = jax.random.randint(k2, (batch, layout.obs_dim), 0, layout.n_bins)
+    n_past = jnp.full((batch,), 5, jnp.int32)
+    return jax.vmap(lambda p, n, o: make_window(layout, 5, p, n, o))(past, n_past, obs)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--configs", default="hopper,walker2d-medium,halfcheetah-medium")
+    parser.add_argument("--batches", default="1,15,64")
+    parser.add_argument("--methods", default="embs,wsts")
+    parser.add_argument("--naive-batches", default="1", help="batches for the full-recompute planner")
+    parser.add_argument("--dtype", default="float32")
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--deadline-s", type=float, default=480.0, help="stop starting new cases after this")
+    parser.add_argument("--out", default="benchmarks/results/planning.json")
+    args = parser.parse_args()
+
+    start = time.time()
+    results = {"device": device_info(), "cases": []}
+    print(results["device"], flush=True)
+    for name in args.configs.split(","):
+        preset = CONFIGS[name]
+        model_cfg = model_preset(preset)
+        if args.dtype != "float32":
+            import dataclasses
+            model_cfg = dataclasses.replace(model_cfg, dtype=args.dtype)
+        layout = TokenLayout(model_cfg.obs_dim, model_cfg.act_dim, model_cfg.n_bins)
+        params = init_params(model_cfg, jax.random.PRNGKey(0))
+        centers = jnp.tile(jnp.linspace(-1.0, 1.0, layout.n_bins), (layout.transition_dim, 1))
+        for method in args.methods.split(","):
+            plan_cfg = planner_preset(preset, method)
+            for naive in (False, True):
+                batches = args.naive_batches if naive else args.batches
+                for batch in [int(b) for b in batches.split(",") if b]:
+                    if time.time() - start > args.deadline_s:
+                        print("deadline reached; stopping", flush=True)
+                        write_json_atomic(args.out, results)
+                        return
+                    plan = make_gpt_planner(plan_cfg, model_cfg, centers, naive=naive)
+                    tokens, lengths = contexts(layout, batch, jax.random.PRNGKey(batch))
+                    keys = jax.random.split(jax.random.PRNGKey(1), batch)
+                    fn = jax.vmap(plan, in_axes=(None, 0, 0, 0))
+                    timing = time_compiled(fn, params, tokens, lengths, keys, repeats=args.repeats)
+                    case = {"config": name, "method": method, "naive": naive, "batch": batch,
+                            "horizon": plan_cfg.horizon, "beam_width": plan_cfg.beam_width,
+                            "n_expand": plan_cfg.n_expand, "dtype": args.dtype, **timing,
+                            "per_context_s": timing["median_s"] / batch}
+                    results["cases"].append(case)
+                    write_json_atomic(args.out, results)
+                    print(f"{name:20s} {method:5s} {'naive' if naive else 'cached':6s} batch {batch:3d}: "
+                          f"{timing['median_s'] * 1e3:9.1f} ms/plan-call  compile {timing['compile_s']:.1f} s",
+                          flush=True)
+
+
+if __name__ == "__main__":
+    main()

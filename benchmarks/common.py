@@ -1,0 +1,63 @@
+"""Shared benchmark helpers: device description, compile/run timing, atomic JSON results."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import subprocess
+import tempfile
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+
+
+def device_info() -> dict[str, Any]:
+    """The device kind as JAX names it, the GPU name from nvidia-smi when present, and versions."""
+    info = {
+        "device_kind": jax.devices()[0].device_kind,
+        "platform": jax.devices()[0].platform,
+        "n_devices": jax.device_count(),
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+    }
+    try:
+        out = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
+                             text=True, timeout=20)
+        if out.returncode == 0:
+            info["nvidia_smi"] = out.stdout.strip()
+    except (OSError, subprocess.TimeoutExpired):
+        pass
+    return info
+
+
+def block(tree):
+    return jax.tree_util.tree_map(lambda x: x.block_until_ready() if hasattr(x, "block_until_ready") else x, tree)
+
+
+def time_compiled(fn: Callable, *args, warmup: int = 3, repeats: int = 10) -> dict[str, float]:
+    """Compile ``jax.jit(fn)`` ahead of time (timed apart), then time ``repeats`` runs after ``warmup``."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    for _ in range(warmup):
+        block(compiled(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        block(compiled(*args))
+        times.append(time.perf_counter() - t0)
+    return {"compile_s": compile_s, "median_s": statistics.median(times), "min_s": min(times),
+            "max_s": max(times), "repeats": repeats}
+
+
+def write_json_atomic(path: str, data: Any) -> None:
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=2)
+    os.replace(tmp, path)
