@@ -1,1 +1,1 @@
-"""wsts_jax.training."""
+"""wsts_jax.training: TT training with Optax, checkpoints, calibration."""

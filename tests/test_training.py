@@ -1,0 +1,135 @@
+"""Training: schedule, decay mask, loss weights, a tiny run that learns, checkpoint round trip and resume."""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wsts_jax.configs import DataConfig, ModelConfig, TrainConfig
+from wsts_jax.data import OfflineDataset
+from wsts_jax.model.checkpoint import load_model
+from wsts_jax.model.gpt import init_params
+from wsts_jax.training import calibration
+from wsts_jax.training.core import column_weights, decay_mask, learning_rate_schedule, schedule_steps, token_loss
+from wsts_jax.training.loop import train
+
+TINY_MODEL = ModelConfig(n_layer=1, n_head=2, n_embd=32, dropout=0.0)
+TINY_DATA = DataConfig(n_bins=10, seq_transitions=3, holdout_fraction=0.2)
+
+
+def learnable_dataset(n_episodes=12, length=40, seed=0) -> OfflineDataset:
+    """A deterministic 2-D system: x' = 0.9 x + 0.1 a, a = -x (a fixed policy), reward = -|x|."""
+    rng = np.random.default_rng(seed)
+    obs, act, rew, term, tout = [], [], [], [], []
+    for _ in range(n_episodes):
+        x = rng.uniform(-1, 1, size=2)
+        for t in range(length):
+            a = -x[:1]
+            obs.append(x.copy())
+            act.append(a)
+            rew.append(-np.abs(x).sum())
+            term.append(False)
+            tout.append(t == length - 1)
+            x = 0.9 * x + 0.1 * a
+    return OfflineDataset.from_arrays(np.array(obs), np.array(act), np.array(rew), np.array(term), np.array(tout),
+                                      source="memory", env_name="learnable")
+
+
+def test_schedule_warmup_and_cosine_floor():
+    cfg = TrainConfig(batch_size=10, learning_rate=1.0, warmup_epochs=1, final_epochs=3, n_epochs=5)
+    warmup, final, total = schedule_steps(cfg, n_windows=100)  # 10 steps per epoch
+    assert (warmup, final, total) == (10, 30, 50)
+    lr = learning_rate_schedule(cfg, 100)
+    np.testing.assert_allclose([lr(0), lr(5), lr(10), lr(20), lr(30), lr(45)], [0, 0.5, 1.0, 0.5, 0.1, 0.1],
+                               atol=1e-6)
+
+
+def test_decay_mask_only_matmul_weights():
+    cfg = ModelConfig(obs_dim=2, act_dim=1, n_bins=5, seq_transitions=2, n_layer=1, n_head=1, n_embd=8)
+    mask = decay_mask(init_params(cfg, jax.random.PRNGKey(0)))
+    flat = {"/".join(str(getattr(k, "key", k)) for k in path): v
+            for path, v in jax.tree_util.tree_flatten_with_path(mask)[0]}
+    assert flat["head"] and flat["block_0/query/kernel"] and flat["block_0/fc/kernel"]
+    assert not flat["pos_emb"] and not flat["tok_emb/embedding"] and not flat["block_0/query/bias"]
+    assert not flat["block_0/ln1/scale"] and not flat["ln_f/bias"]
+
+
+def test_loss_weights_by_target_column():
+    cfg = ModelConfig(obs_dim=2, act_dim=1, n_bins=3)
+    w = column_weights(cfg, TrainConfig())
+    np.testing.assert_allclose(w, [1, 1, 5, 1, 1])
+    # Uniform logits: CE = log K everywhere, so the loss is log K times the mean weight of target columns.
+    # 9 targets at positions 0..8 hold columns 1,2,3,4,0,1,2,3,4 -> weights 1,5,1,1,1,1,5,1,1 (mean 17/9).
+    loss = token_loss(jnp.zeros((1, 9, 4)), jnp.zeros((1, 9), jnp.int32), w)
+    np.testing.assert_allclose(loss, np.log(4) * 17 / 9, rtol=1e-6)
+
+
+def test_temperature_scaling_recovers_a_known_temperature():
+    key1, key2 = jax.random.split(jax.random.PRNGKey(0))
+    true_logits = jax.random.normal(key1, (4000, 6)) * 2.0
+    targets = jax.random.categorical(key2, true_logits)
+    overconfident = true_logits * 3.0  # a model whose logits are 3x too sharp: tau* = 3
+    tau = calibration.fit_temperature(overconfident, targets)
+    assert 2.6 < float(tau) < 3.4
+    report = calibration.calibration_report(overconfident, targets)
+    assert report["nll_after"] < report["nll_before"] and report["ece_after"] < report["ece_before"]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("run"))
+    cfg = TrainConfig(batch_size=32, learning_rate=3e-3, n_epochs=60, warmup_epochs=1, final_epochs=50,
+                      steps_per_call=50, checkpoint_every=100, max_steps=300)
+    model = train(learnable_dataset(), out, TINY_DATA, TINY_MODEL, cfg, progress=False, log=lambda *_: None)
+    return out, model, cfg
+
+
+def test_tiny_run_learns(trained):
+    out, _, _ = trained
+    with open(os.path.join(out, "metrics.jsonl")) as f:
+        losses = [json.loads(line)["train/loss"] for line in f]
+    # Uniform prediction costs log(11) * mean weight (~1.6 for T = 5) ~ 3.8; a deterministic system is learnable.
+    assert losses[0] > 2.5
+    assert losses[-1] < 0.5 * losses[0], losses
+    calib = json.load(open(os.path.join(out, "calibration.json")))
+    assert calib["nll_after"] <= calib["nll_before"] + 1e-6 and 0.05 < calib["temperature"] < 20
+
+
+def test_checkpoint_round_trip(trained):
+    out, model, _ = trained
+    loaded = load_model(out)
+    assert loaded.config == model.config and loaded.temperature == pytest.approx(model.temperature)
+    np.testing.assert_array_equal(loaded.discretizer.edges, model.discretizer.edges)
+    tokens = np.random.default_rng(0).integers(0, 11, size=(2, 14))
+    np.testing.assert_allclose(loaded.logits(tokens), model.logits(tokens), atol=1e-6)
+    with pytest.raises(ValueError, match="0..10"):
+        loaded.logits(np.full((1, 3), 11))
+
+
+def test_resume_continues_the_same_run(tmp_path, trained):
+    """Stop at step 100, resume: the final parameters and the logged losses equal the uninterrupted run's."""
+    out_full, model_full, cfg = trained
+    out = str(tmp_path / "resumed")
+    quiet = dict(progress=False, log=lambda *_: None)
+    assert train(learnable_dataset(), out, TINY_DATA, TINY_MODEL, cfg, stop_after=100, **quiet) is None
+    assert not os.path.exists(os.path.join(out, "model.json"))  # nothing exported from an unfinished run
+    resumed = train(learnable_dataset(), out, TINY_DATA, TINY_MODEL, cfg, **quiet)
+    for a, b in zip(jax.tree_util.tree_leaves(resumed.params), jax.tree_util.tree_leaves(model_full.params),
+                    strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    full = [json.loads(line) for line in open(os.path.join(out_full, "metrics.jsonl"))]
+    again = [json.loads(line) for line in open(os.path.join(out, "metrics.jsonl"))]
+    assert [e["step"] for e in again] == [e["step"] for e in full]
+    np.testing.assert_allclose([e["train/loss"] for e in again], [e["train/loss"] for e in full], rtol=1e-5)
+
+
+def test_resume_with_other_settings_is_an_error(tmp_path, trained):
+    _, _, cfg = trained
+    out = str(tmp_path / "r")
+    quiet = dict(progress=False, log=lambda *_: None)
+    train(learnable_dataset(), out, TINY_DATA, TINY_MODEL, cfg, stop_after=50, **quiet)
+    with pytest.raises(ValueError, match="train config differs"):
+        train(learnable_dataset(), out, TINY_DATA, TINY_MODEL, TrainConfig(max_steps=7), **quiet)

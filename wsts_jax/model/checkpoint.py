@@ -1,0 +1,140 @@
+"""A trained model on disk: weights (orbax), configuration and calibration (JSON), discretizer (npz + JSON).
+
+Layout of a model directory::
+
+    model.json          {"model": ModelConfig, "temperature": float, "metadata": {...}}
+    discretizer.npz     bin edges [T, N + 1]      (+ discretizer.json)
+    params/             orbax checkpoint of the parameter tree
+
+``train`` writes this layout (plus its resumable ``train_state/``), ``import-tt`` writes the same, and every
+command that needs a model reads it with :func:`load_model`. Nothing is pickled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import tempfile
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wsts_jax.configs import ModelConfig, from_dict, to_dict
+from wsts_jax.data.discretizer import Discretizer
+from wsts_jax.model.gpt import GPT, layout_of
+from wsts_jax.types import TokenLayout
+
+MODEL_JSON = "model.json"
+PARAMS_DIR = "params"
+
+
+def write_json_atomic(path: str, data: Any) -> None:
+    """Write JSON to a temp file in the same directory, then rename it over ``path``."""
+    directory = os.path.dirname(os.path.abspath(path)) or "."
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".json")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2, sort_keys=True)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def save_params(directory: str, params) -> None:
+    """Save a parameter tree to ``directory`` atomically (written beside it, then renamed into place)."""
+    import orbax.checkpoint as ocp
+
+    directory = os.path.abspath(directory)
+    tmp = directory + ".tmp"
+    if os.path.exists(tmp):
+        shutil.rmtree(tmp)
+    checkpointer = ocp.StandardCheckpointer()
+    checkpointer.save(tmp, jax.tree_util.tree_map(np.asarray, params))
+    checkpointer.wait_until_finished()
+    if os.path.exists(directory):
+        shutil.rmtree(directory)
+    os.replace(tmp, directory)
+
+
+def load_params(directory: str):
+    import orbax.checkpoint as ocp
+
+    if not os.path.isdir(directory):
+        raise FileNotFoundError(f"{directory}: no parameter checkpoint (expected an orbax directory)")
+    return ocp.StandardCheckpointer().restore(os.path.abspath(directory))
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainedModel:
+    """A GPT with its discretizer and calibrated temperature, ready for the planners.
+
+    ``logits(tokens)`` takes raw per-column bin ids ``[batch, length]`` (``0 .. n_bins``, ``n_bins`` = stop,
+    ``length <= block_size``, positions counted from a transition-aligned start) and returns the *raw* logits
+    ``[batch, length, n_bins + 1]`` (no temperature); the planners divide by ``temperature`` themselves.
+    """
+
+    config: ModelConfig
+    params: Any
+    discretizer: Discretizer
+    temperature: float = 1.0
+    metadata: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def layout(self) -> TokenLayout:
+        return layout_of(self.config)
+
+    def logits(self, tokens) -> jax.Array:
+        tokens = jnp.asarray(tokens, jnp.int32)
+        if tokens.ndim != 2:
+            raise ValueError(f"tokens must be [batch, length], got shape {tokens.shape}")
+        if tokens.shape[1] > self.config.block_size:
+            raise ValueError(f"length {tokens.shape[1]} exceeds the block size {self.config.block_size}")
+        if tokens.size and (int(tokens.min()) < 0 or int(tokens.max()) > self.config.n_bins):
+            raise ValueError(f"token ids must lie in 0..{self.config.n_bins} (the last is the stop token)")
+        return _forward(self.config, self.params, tokens)
+
+    def save(self, directory: str) -> str:
+        os.makedirs(directory, exist_ok=True)
+        self.discretizer.save(directory)
+        save_params(os.path.join(directory, PARAMS_DIR), self.params)
+        write_json_atomic(os.path.join(directory, MODEL_JSON), {
+            "model": to_dict(self.config), "temperature": float(self.temperature), "metadata": self.metadata})
+        return directory
+
+
+_FORWARD_CACHE: dict = {}
+
+
+def _forward(config: ModelConfig, params, tokens):
+    fn = _FORWARD_CACHE.get(config)
+    if fn is None:
+        model = GPT(config)
+        fn = _FORWARD_CACHE[config] = jax.jit(lambda p, t: model.apply({"params": p}, t))
+    return fn(params, tokens)
+
+
+def load_model(directory: str) -> TrainedModel:
+    """Load a model directory written by ``train`` or ``import-tt`` (see the module docstring)."""
+    path = os.path.join(directory, MODEL_JSON)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{directory}: not a wsts-jax model directory (missing {MODEL_JSON})")
+    with open(path) as f:
+        meta = json.load(f)
+    for key in ("model", "temperature"):
+        if key not in meta:
+            raise ValueError(f"{path}: missing key {key!r}")
+    config = from_dict(ModelConfig, meta["model"])
+    discretizer = Discretizer.load(directory)
+    if discretizer.transition_dim != config.transition_dim or discretizer.n_bins != config.n_bins:
+        raise ValueError(f"{directory}: discretizer is [{discretizer.transition_dim} columns, {discretizer.n_bins} "
+                         f"bins] but the model expects [{config.transition_dim}, {config.n_bins}]")
+    params = load_params(os.path.join(directory, PARAMS_DIR))
+    return TrainedModel(config=config, params=params, discretizer=discretizer,
+                        temperature=float(meta["temperature"]), metadata=meta.get("metadata", {}))

@@ -1,0 +1,211 @@
+"""The host training loop (the one impure training module): data preparation, compiled chunks of steps,
+progress, JSON-lines metrics, orbax checkpoints with resume, calibration and the model export.
+
+Output directory::
+
+    model.json, discretizer.*, params/    the trained model (see wsts_jax.model.checkpoint)
+    train.json                            data / model / train configs and the dataset path
+    train_state/                          orbax CheckpointManager of TrainState (resume)
+    metrics.jsonl                         one JSON object per compiled chunk
+    calibration.json                      held-out NLL / ECE before and after temperature scaling
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wsts_jax.configs import DataConfig, ModelConfig, TrainConfig, to_dict
+from wsts_jax.data import (
+    Discretizer,
+    OfflineDataset,
+    episodes_from_config,
+    fit,
+    gather_windows,
+    load_dataset,
+    make_token_store,
+    split_holdout,
+)
+from wsts_jax.model.checkpoint import TrainedModel, write_json_atomic
+from wsts_jax.model.gpt import GPT, init_params
+from wsts_jax.training import calibration
+from wsts_jax.training.core import (
+    TrainState,
+    column_weights,
+    eval_loss,
+    init_train_state,
+    learning_rate_schedule,
+    make_optimizer,
+    schedule_steps,
+    train_steps,
+)
+
+TRAIN_JSON = "train.json"
+STATE_DIR = "train_state"
+METRICS = "metrics.jsonl"
+
+
+def _manager(out_dir: str):
+    import orbax.checkpoint as ocp
+
+    return ocp.CheckpointManager(os.path.abspath(os.path.join(out_dir, STATE_DIR)),
+                                 options=ocp.CheckpointManagerOptions(max_to_keep=2))
+
+
+def _restore(manager, template: TrainState) -> TrainState:
+    import orbax.checkpoint as ocp
+
+    return manager.restore(manager.latest_step(), args=ocp.args.StandardRestore(template))
+
+
+def _check_same_run(out_dir: str, record: dict) -> None:
+    """A resumed run must use the same configs as the one that wrote the checkpoint."""
+    path = os.path.join(out_dir, TRAIN_JSON)
+    if not os.path.exists(path):
+        return
+    with open(path) as f:
+        old = json.load(f)
+    for key in ("data", "model", "train"):
+        if old.get(key) != record[key]:
+            raise ValueError(f"{path}: {key} config differs from the checkpointed run's; use a new --out "
+                             f"directory or the same settings (old {old.get(key)}, new {record[key]})")
+
+
+def _trim_metrics(path: str, step: int) -> None:
+    """After a resume, drop logged chunks past the restored step (they will be recomputed)."""
+    if not os.path.exists(path):
+        return
+    with open(path) as f:
+        lines = [line for line in f if line.strip() and json.loads(line).get("step", 0) <= step]
+    write_lines = "".join(lines)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.write(write_lines)
+    os.replace(tmp, path)
+
+
+def prepare(dataset: OfflineDataset, data_cfg: DataConfig):
+    """Episodes -> (discretizer fitted on all rows, train episodes, held-out episodes)."""
+    episodes = episodes_from_config(dataset, data_cfg)
+    discretizer = fit(episodes.rows, data_cfg.n_bins, data_cfg.discretizer)
+    train_eps, holdout_eps = split_holdout(episodes, data_cfg.holdout_fraction, data_cfg.seed)
+    return discretizer, train_eps, holdout_eps
+
+
+def holdout_windows(holdout_eps, discretizer: Discretizer, seq_transitions: int, max_windows: int):
+    """Up to ``max_windows`` evenly spaced held-out windows: (inputs, targets) ``[n, L - 1]``."""
+    store = make_token_store(holdout_eps, discretizer, seq_transitions)
+    ids = np.unique(np.linspace(0, store.n_windows - 1, min(max_windows, store.n_windows)).astype(np.int32))
+    return gather_windows(store, jnp.asarray(ids))
+
+
+def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = DataConfig(),
+          model_cfg: ModelConfig | None = None, train_cfg: TrainConfig = TrainConfig(), progress: bool = True,
+          calibration_windows: int = 512, log=print, stop_after: int | None = None) -> TrainedModel | None:
+    """Train TT's GPT on an offline dataset, resumably. Returns the calibrated :class:`TrainedModel`.
+
+    ``stop_after``: checkpoint and return ``None`` once this many steps are done (a time-boxed or interrupted
+    run; calling ``train`` again with the same arguments resumes and continues the same schedule).
+    """
+    from tqdm.auto import tqdm
+
+    if isinstance(dataset, str):
+        dataset_path = dataset
+        dataset = load_dataset(dataset)
+    else:
+        dataset_path = dataset.path
+    base = model_cfg or ModelConfig()
+    model_cfg = dataclasses.replace(base, obs_dim=dataset.obs_dim, act_dim=dataset.act_dim, n_bins=data_cfg.n_bins,
+                                    seq_transitions=data_cfg.seq_transitions)
+    discretizer, train_eps, holdout_eps = prepare(dataset, data_cfg)
+    store = make_token_store(train_eps, discretizer, data_cfg.seq_transitions)
+    warmup, final, total = schedule_steps(train_cfg, store.n_windows)
+    chunk = max(1, min(train_cfg.steps_per_call, total))
+    total = -(-total // chunk) * chunk  # whole compiled chunks
+    record = {"data": to_dict(data_cfg), "model": to_dict(model_cfg), "train": to_dict(train_cfg),
+              "dataset": dataset_path, "env_name": dataset.env_name, "n_windows": int(store.n_windows),
+              "schedule": {"warmup_steps": warmup, "decay_end_steps": final, "total_steps": total}}
+    record = json.loads(json.dumps(record))  # the JSON view (tuples -> lists), as it is stored
+    os.makedirs(out_dir, exist_ok=True)
+    _check_same_run(out_dir, record)
+    write_json_atomic(os.path.join(out_dir, TRAIN_JSON), record)
+    log(f"[train] {dataset.summary() if hasattr(dataset, 'summary') else dataset_path}")
+    log(f"[train] {store.n_windows} windows, T={model_cfg.transition_dim}, {total} steps of batch "
+        f"{train_cfg.batch_size} ({chunk} per compiled call); held-out episodes: {holdout_eps.n_episodes}")
+
+    model = GPT(model_cfg)
+    tx = make_optimizer(train_cfg, store.n_windows)
+    weights = column_weights(model_cfg, train_cfg)
+    key_init, key_train = jax.random.split(jax.random.PRNGKey(train_cfg.seed))
+    state = init_train_state(init_params(model_cfg, key_init), tx, key_train)
+    manager = _manager(out_dir)
+    metrics_path = os.path.join(out_dir, METRICS)
+    if manager.latest_step() is not None:
+        state = _restore(manager, state)
+        log(f"[train] resumed from step {int(state.step)}")
+        _trim_metrics(metrics_path, int(state.step))
+
+    step_fn = jax.jit(functools.partial(train_steps, model=model, tx=tx, weights=weights,
+                                        batch_size=train_cfg.batch_size, n_steps=chunk), donate_argnums=(0,))
+    lr = learning_rate_schedule(train_cfg, store.n_windows)
+    tokens_per_step = train_cfg.batch_size * (model_cfg.block_size)
+    bar = tqdm(total=total, initial=int(state.step), disable=not progress, desc="train", unit="step")
+    last_saved = int(state.step)
+    while int(state.step) < total:
+        t0 = time.perf_counter()
+        state, metrics = step_fn(state, store)
+        loss = float(metrics["train/loss"])  # blocks
+        seconds = time.perf_counter() - t0
+        step = int(state.step)
+        entry = {"step": step, "train/loss": loss, "train/grad_norm": float(metrics["train/grad_norm"]),
+                 "train/lr": float(lr(step)), "train/tokens_per_s": tokens_per_step * chunk / seconds,
+                 "train/seconds": seconds}
+        with open(metrics_path, "a") as f:
+            f.write(json.dumps(entry) + "\n")
+        bar.set_postfix(loss=f"{loss:.3f}", tok_s=f"{entry['train/tokens_per_s']:.3g}")
+        bar.update(chunk)
+        if step - last_saved >= train_cfg.checkpoint_every or step >= total:
+            manager.save(step, args=_standard_save(state))
+            manager.wait_until_finished()
+            last_saved = step
+        if stop_after is not None and step >= stop_after and step < total:
+            if last_saved != step:
+                manager.save(step, args=_standard_save(state))
+                manager.wait_until_finished()
+            bar.close()
+            log(f"[train] stopped at step {step} of {total}; rerun to resume")
+            return None
+    bar.close()
+    if manager.latest_step() != int(state.step):
+        manager.save(int(state.step), args=_standard_save(state))
+        manager.wait_until_finished()
+
+    report = {"temperature": 1.0}
+    if holdout_eps.n_episodes > 0:
+        inputs, targets = holdout_windows(holdout_eps, discretizer, data_cfg.seq_transitions, calibration_windows)
+        logits = jax.jit(lambda p, x: model.apply({"params": p}, x))(state.params, inputs)
+        report = calibration.calibration_report(logits.reshape(-1, logits.shape[-1]), targets.reshape(-1))
+        report["holdout/loss"] = float(eval_loss(state.params, model, inputs, targets, weights))
+        write_json_atomic(os.path.join(out_dir, "calibration.json"), report)
+        log(f"[train] calibration: temperature {report['temperature']:.3f}, NLL {report['nll_before']:.4f} -> "
+            f"{report['nll_after']:.4f}, ECE {report['ece_before']:.4f} -> {report['ece_after']:.4f}")
+    trained = TrainedModel(config=model_cfg, params=jax.device_get(state.params), discretizer=discretizer,
+                           temperature=report["temperature"],
+                           metadata={"dataset": dataset_path, "env_name": dataset.env_name, "steps": int(state.step),
+                                     "calibration": report})
+    trained.save(out_dir)
+    return trained
+
+
+def _standard_save(state: TrainState) -> Any:
+    import orbax.checkpoint as ocp
+
+    return ocp.args.StandardSave(state)
