@@ -1,0 +1,167 @@
+"""MPC rollouts: context buffer, scan vs Python loop, early termination, resume, Brax halfcheetah end to end."""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wsts_jax.configs import EvalConfig, ModelConfig, PlannerConfig
+from wsts_jax.data import fit
+from wsts_jax.envs import make_env
+from wsts_jax.evaluation.evaluate import evaluate
+from wsts_jax.evaluation.rollout import (
+    context_init,
+    context_push,
+    init_carry,
+    make_rollout,
+    mpc_step,
+    transition_tokens,
+)
+from wsts_jax.model.checkpoint import TrainedModel
+from wsts_jax.model.gpt import init_params
+from wsts_jax.planning.beam_search import PlanInfo
+from wsts_jax.planning.planners import make_gpt_planner
+from wsts_jax.types import TokenLayout
+
+TOY = TokenLayout(obs_dim=2, act_dim=1, n_bins=10)
+TOY_MODEL = ModelConfig(obs_dim=2, act_dim=1, n_bins=10, seq_transitions=6, n_layer=1, n_head=2, n_embd=16)
+TINY_PLAN = PlannerConfig(method="wsts", horizon=2, beam_width=2, n_expand=2, delta=1.0)
+
+
+def toy_model(seed=0) -> TrainedModel:
+    rows = np.random.default_rng(seed).normal(size=(500, TOY.transition_dim)).astype(np.float32)
+    return TrainedModel(config=TOY_MODEL, params=init_params(TOY_MODEL, jax.random.PRNGKey(seed)),
+                        discretizer=fit(rows, 10), temperature=1.0, metadata={"env_name": "toy"})
+
+
+def test_context_push_matches_list_reference():
+    context = context_init(TOY, 3)
+    reference = []
+    for i in range(7):
+        row = jnp.full((TOY.transition_dim,), i)
+        context = context_push(context, row)
+        reference = (reference + [[i] * TOY.transition_dim])[-3:]  # TT: context[-max_context_transitions:]
+        n = int(context.n_past)
+        assert n == len(reference)
+        np.testing.assert_array_equal(np.asarray(context.past[:n]), reference)
+
+
+def test_transition_tokens_use_value_placeholder():
+    model = toy_model()
+    tok = transition_tokens(TOY, model.discretizer, jnp.array([0.1, -0.2]), jnp.array([0.3]), jnp.array(1.5))
+    assert int(tok[TOY.value_col]) == TOY.context_value_bin == 9
+    np.testing.assert_array_equal(tok[:4], model.discretizer.encode(np.array([0.1, -0.2, 0.3, 1.5])))
+
+
+def _planner_factory(model, config=TINY_PLAN):
+    centers = jnp.asarray(model.discretizer.centers)
+    return lambda delta: make_gpt_planner(config, model.config, centers, model.temperature, delta=delta)
+
+
+def test_scan_rollout_equals_python_loop():
+    model = toy_model()
+    env = make_env("toy", max_steps=50)
+    make_plan = _planner_factory(model)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    carry = jax.vmap(lambda k: init_carry(env, TOY, 5, k, 1.0))(keys)
+    run = jax.jit(make_rollout(env, TOY, model.discretizer, make_plan, 5, chunk_steps=6))
+    scanned = run(model.params, carry)
+    step = jax.jit(lambda c: mpc_step(model.params, c, env, TOY, model.discretizer, make_plan, 5))
+    for i in range(2):
+        one = jax.tree_util.tree_map(lambda x, i=i: x[i], carry)
+        for _ in range(6):
+            one = step(one)
+        np.testing.assert_allclose(float(scanned.episode_return[i]), float(one.episode_return), rtol=1e-5)
+        np.testing.assert_array_equal(np.asarray(scanned.context.past[i]), np.asarray(one.context.past))
+        np.testing.assert_allclose(np.asarray(scanned.env.obs[i]), np.asarray(one.env.obs), rtol=1e-5, atol=1e-6)
+
+
+def _push_right(delta):
+    """A fake planner: always push with force +1."""
+
+    def plan(params, tokens, length, key):
+        info = PlanInfo(plan=jnp.zeros((1, TOY.transition_dim), jnp.int32), predicted_return=jnp.float32(1.0),
+                        predicted_std=jnp.float32(0.0), weights=jnp.ones(1), mu=jnp.ones(1), var=jnp.zeros(1),
+                        n_distinct=jnp.ones(1, jnp.int32))
+        return jnp.ones((1,)), info
+
+    return plan
+
+
+def test_early_termination_masks_return_and_length():
+    """Pushing right terminates the point mass after ~14 steps; later steps add nothing."""
+    model = toy_model()
+    env = make_env("toy", max_steps=100)
+    carry = init_carry(env, TOY, 5, jax.random.PRNGKey(3))
+    run = jax.jit(make_rollout(env, TOY, model.discretizer, _push_right, 5, chunk_steps=40))
+    out = run(None, jax.tree_util.tree_map(lambda x: x[None], carry))
+    # Python reference of the same episode
+    state, total, length = carry.env, 0.0, 0
+    while not bool(state.done):
+        state = env.step(state, jnp.ones((1,)))
+        total += float(state.reward)
+        length += 1
+    assert 10 <= length < 40 and bool(out.env.terminated[0])
+    assert int(out.length[0]) == length
+    np.testing.assert_allclose(float(out.episode_return[0]), total, rtol=1e-5)
+    assert int(out.context.n_past[0]) == 5
+
+
+def test_evaluate_resumes_after_interruption(tmp_path):
+    model = toy_model()
+    cfg = EvalConfig(env="toy", physics=None, n_seeds=3, max_steps=12, chunk_steps=4)
+    ref = (0.0, 12.0)
+    full = evaluate(model, TINY_PLAN, cfg, str(tmp_path / "full.json"), ref_returns=ref, progress=False,
+                    log=lambda *_: None)[0]
+    out = str(tmp_path / "part.json")
+    partial = evaluate(model, TINY_PLAN, cfg, out, ref_returns=ref, progress=False, log=lambda *_: None,
+                       stop_after_chunks=1)[0]
+    assert not partial["complete"] and partial["steps_done"] == 4
+    assert os.path.exists(out + ".state.npz")
+    on_disk = json.load(open(out))
+    assert on_disk["complete"] is False and len(on_disk["seeds"]) == 3
+    resumed = evaluate(model, TINY_PLAN, cfg, out, ref_returns=ref, progress=False, log=lambda *_: None)[0]
+    assert resumed["complete"] and not os.path.exists(out + ".state.npz")
+    assert [s["seed"] for s in resumed["seeds"]] == [s["seed"] for s in full["seeds"]] == [0, 1, 2]
+    np.testing.assert_allclose([s["return"] for s in resumed["seeds"]], [s["return"] for s in full["seeds"]],
+                               rtol=1e-5)
+    np.testing.assert_allclose([s["score"] for s in full["seeds"]],
+                               [100 * s["return"] / 12.0 for s in full["seeds"]], rtol=1e-6)
+    evaluate(model, TINY_PLAN, cfg, out, ref_returns=ref, progress=False, log=lambda *_: None,
+             stop_after_chunks=1)
+    with pytest.raises(ValueError, match="other settings"):
+        evaluate(model, PlannerConfig(method="embs", horizon=2, beam_width=2, n_expand=2), cfg, out,
+                 ref_returns=ref, progress=False, log=lambda *_: None)
+
+
+def test_delta_sweep_writes_one_file_per_delta(tmp_path):
+    model = toy_model()
+    cfg = EvalConfig(env="toy", physics=None, n_seeds=2, max_steps=4, chunk_steps=4)
+    results = evaluate(model, TINY_PLAN, cfg, str(tmp_path / "sweep.json"), deltas=[0.1, 2.0],
+                       ref_returns=(0.0, 4.0), progress=False, log=lambda *_: None)
+    assert [r["delta"] for r in results] == [0.1, 2.0]
+    assert os.path.exists(tmp_path / "sweep.delta-0.1.json") and os.path.exists(tmp_path / "sweep.delta-2.json")
+
+
+def test_model_env_mismatch_is_an_error(tmp_path):
+    with pytest.raises(ValueError, match="obs"):
+        evaluate(toy_model(), TINY_PLAN, EvalConfig(env="halfcheetah", physics="brax", n_seeds=1, max_steps=2),
+                 str(tmp_path / "x.json"), progress=False)
+
+
+def test_brax_halfcheetah_mpc_end_to_end(tmp_path):
+    """A few MPC steps of a tiny random model in Brax's halfcheetah (MJX) with WSTS (EM-BS shares the code)."""
+    cfg_model = ModelConfig(obs_dim=17, act_dim=6, n_bins=8, seq_transitions=6, n_layer=1, n_head=1, n_embd=8)
+    rows = np.random.default_rng(0).normal(size=(300, cfg_model.transition_dim)).astype(np.float32)
+    model = TrainedModel(config=cfg_model, params=init_params(cfg_model, jax.random.PRNGKey(0)),
+                         discretizer=fit(rows, 8), metadata={"env_name": "halfcheetah-toy"})
+    cfg = EvalConfig(env="halfcheetah", physics="brax", n_seeds=2, max_steps=3, chunk_steps=3)
+    for method in ("wsts",):
+        plan_cfg = PlannerConfig(method=method, horizon=2, beam_width=2, n_expand=2)
+        result = evaluate(model, plan_cfg, cfg, str(tmp_path / f"{method}.json"), progress=False,
+                          log=lambda *_: None)[0]
+        assert result["complete"] and [s["length"] for s in result["seeds"]] == [3, 3]
+        assert all(np.isfinite(s["return"]) for s in result["seeds"])

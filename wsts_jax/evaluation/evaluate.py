@@ -1,0 +1,207 @@
+"""The host side of an MPC evaluation (impure: files, progress): chunks of the compiled rollout, partial
+results written atomically after every chunk, and exact resume after a kill.
+
+Files for ``--out results/hopper-medium.wsts.json``:
+
+* the result JSON (``wsts_jax.evaluation.report`` format), rewritten after every chunk, ``"complete": false``
+  until the episodes end; a delta sweep writes one file per delta (``<stem>.delta-<d>.json``);
+* ``<out>.state.npz``: the whole batched rollout carry (environment, context, keys, returns) after the
+  last finished chunk, as plain arrays (no pickle). A rerun with the same settings restores it and goes on
+  from there, so no seed is repeated or lost; it is removed when the evaluation completes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wsts_jax.configs import EvalConfig, PlannerConfig, to_dict
+from wsts_jax.envs import make_env
+from wsts_jax.envs.registry import check_dataset_matches_env
+from wsts_jax.evaluation.rollout import init_carry, make_rollout
+from wsts_jax.evaluation.stats import normalized_score
+from wsts_jax.model.checkpoint import TrainedModel, write_json_atomic
+from wsts_jax.planning.planners import make_gpt_planner
+
+
+def _device_name() -> str:
+    return jax.devices()[0].device_kind
+
+
+def _write_bytes_atomic(path: str, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)) or ".", prefix=".tmp-")
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def save_carry(path: str, carry: Any) -> None:
+    """Write every array leaf of a pytree to an ``.npz`` (no pickle), atomically."""
+    import io
+
+    leaves = jax.tree_util.tree_leaves(jax.device_get(carry))
+    buffer = io.BytesIO()
+    np.savez(buffer, **{f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves)})
+    _write_bytes_atomic(path, buffer.getvalue())
+
+
+def load_carry(path: str, template: Any) -> Any:
+    """Inverse of :func:`save_carry`, checked leaf by leaf against ``template``'s shapes and dtypes."""
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    with np.load(path, allow_pickle=False) as data:
+        if len(data.files) != len(leaves):
+            raise ValueError(f"{path}: {len(data.files)} arrays saved, the rollout state has {len(leaves)}")
+        restored = []
+        for i, want in enumerate(leaves):
+            got = data[f"leaf_{i:05d}"]
+            if got.shape != np.shape(want) or got.dtype != np.asarray(want).dtype:
+                raise ValueError(f"{path}: array {i} is {got.dtype}{list(got.shape)}, expected "
+                                 f"{np.asarray(want).dtype}{list(np.shape(want))}")
+            restored.append(jnp.asarray(got))
+    return jax.tree_util.tree_unflatten(treedef, restored)
+
+
+def result_paths(out: str, deltas: list[float] | None) -> list[str]:
+    if not deltas or len(deltas) == 1:
+        return [out]
+    stem = out[:-5] if out.endswith(".json") else out
+    return [f"{stem}.delta-{d:g}.json" for d in deltas]
+
+
+def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConfig, out: str,
+             dataset: str | None = None, deltas: list[float] | None = None,
+             ref_returns: tuple[float, float] | None = None, progress: bool = True, log=print,
+             stop_after_chunks: int | None = None) -> list[dict]:
+    """Evaluate a planner by MPC for ``eval_cfg.n_seeds`` seeds (times ``deltas``) in one compiled batch.
+
+    Args:
+      model: the trained (or imported) model.
+      planner_cfg: planning hyper-parameters (``method`` picks EM-BS or WSTS).
+      eval_cfg: environment, physics, seeds, episode length, chunking.
+      out: result JSON path (see module docstring).
+      dataset: dataset name recorded in the result (default: the model's metadata or the env name).
+      deltas: WSTS risk aversions to sweep (vmapped with the seeds); default ``[planner_cfg.delta]``.
+      ref_returns: (random, expert) returns for the normalized score; default D4RL's for the env.
+      stop_after_chunks: stop (resumably) after this many chunks, for time-boxed runs and tests.
+
+    Returns:
+      One result dict per delta (the contents of the result files).
+    """
+    from tqdm.auto import tqdm
+
+    from wsts_jax.envs.registry import D4RL_REF
+
+    env = make_env(eval_cfg.env, eval_cfg.physics, max_steps=eval_cfg.max_steps)
+    check_dataset_matches_env(model.config.obs_dim, model.config.act_dim, None, env)
+    if ref_returns is None:
+        if eval_cfg.env not in D4RL_REF:
+            raise ValueError(f"no reference returns for env {eval_cfg.env!r}: pass ref_returns=(random, expert)")
+        ref_returns = D4RL_REF[eval_cfg.env]
+    deltas = [float(planner_cfg.delta)] if not deltas else [float(d) for d in deltas]
+    if planner_cfg.method == "embs":
+        deltas = deltas[:1]
+    n_seeds, n_deltas = eval_cfg.n_seeds, len(deltas)
+    dataset = dataset or model.metadata.get("env_name") or eval_cfg.env
+    layout = model.layout
+    centers = jnp.asarray(model.discretizer.centers)
+
+    def make_plan(delta):
+        return make_gpt_planner(planner_cfg, model.config, centers, model.temperature, delta=delta)
+
+    run_chunk = jax.jit(make_rollout(env, layout, model.discretizer, make_plan, planner_cfg.context_transitions,
+                                     eval_cfg.chunk_steps))
+    seeds = np.tile(np.arange(eval_cfg.seed, eval_cfg.seed + n_seeds), n_deltas)
+    batch_deltas = np.repeat(np.asarray(deltas, np.float32), n_seeds)
+    keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(eval_cfg.seed), s))(jnp.asarray(seeds))
+    carry = jax.vmap(lambda k, d: init_carry(env, layout, planner_cfg.context_transitions, k, d))(
+        keys, jnp.asarray(batch_deltas))
+
+    settings = {"planner": to_dict(planner_cfg), "eval": to_dict(eval_cfg), "deltas": deltas,
+                "model": to_dict(model.config), "temperature": model.temperature}
+    fingerprint = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+    state_path = out + ".state.npz"
+    meta_path = out + ".state.json"
+    steps_done, timing = 0, {"compile_s": 0.0, "run_s": 0.0}
+    if os.path.exists(state_path) and os.path.exists(meta_path):
+        with open(meta_path) as f:
+            meta = json.load(f)
+        if meta.get("fingerprint") != fingerprint:
+            raise ValueError(f"{state_path}: saved by an evaluation with other settings; delete it or use the "
+                             f"same settings (saved {meta.get('settings')}, now {settings})")
+        carry = load_carry(state_path, carry)
+        steps_done, timing = meta["steps_done"], meta["timing"]
+        log(f"[evaluate] resumed at step {steps_done}")
+
+    os.makedirs(os.path.dirname(os.path.abspath(out)) or ".", exist_ok=True)
+    paths = result_paths(out, deltas if n_deltas > 1 else None)
+
+    def results(complete: bool) -> list[dict]:
+        host = jax.device_get(carry)
+        returns = np.asarray(host.episode_return, np.float64)
+        lengths = np.asarray(host.length)
+        scores = normalized_score(returns, *ref_returns)
+        out_list = []
+        for j, delta in enumerate(deltas):
+            rows = []
+            for i in range(j * n_seeds, (j + 1) * n_seeds):
+                steps = max(int(lengths[i]), 1)
+                rows.append({"seed": int(seeds[i]), "return": float(returns[i]), "score": float(scores[i]),
+                             "length": int(lengths[i]), "terminated": bool(host.env.terminated[i]),
+                             "done": bool(host.env.done[i]),
+                             "plan/mean_predicted_return": float(host.plan_return[i]) / steps,
+                             "plan/mean_distinct_beams": float(host.plan_distinct[i]) / steps})
+            out_list.append({
+                "dataset": dataset, "env": eval_cfg.env, "physics": eval_cfg.physics,
+                "planner": planner_cfg.method, "delta": delta if planner_cfg.method == "wsts" else None,
+                "seeds": rows, "device": _device_name(), "complete": complete, "steps_done": steps_done,
+                "reference_returns": list(ref_returns), "planner_config": to_dict(planner_cfg),
+                "eval_config": to_dict(eval_cfg), "temperature": model.temperature, "timing": dict(timing),
+            })
+        return out_list
+
+    bar = tqdm(total=eval_cfg.max_steps, initial=steps_done, disable=not progress, desc="evaluate", unit="step")
+    chunks = 0
+    while steps_done < eval_cfg.max_steps and not bool(jnp.all(carry.env.done)):
+        t0 = time.perf_counter()
+        carry = run_chunk(model.params, carry)
+        carry.episode_return.block_until_ready()
+        seconds = time.perf_counter() - t0
+        # the first chunk of a process includes the compile; it is recorded apart from the run time
+        timing["compile_s" if chunks == 0 and timing["run_s"] == 0.0 else "run_s"] += seconds
+        steps_done += eval_cfg.chunk_steps
+        chunks += 1
+        batch = n_seeds * n_deltas
+        timing["env_steps_per_s"] = (steps_done - eval_cfg.chunk_steps) * batch / max(timing["run_s"], 1e-9)
+        save_carry(state_path, carry)
+        write_json_atomic(meta_path, {"fingerprint": fingerprint, "settings": settings, "steps_done": steps_done,
+                                      "timing": timing})
+        for path, result in zip(paths, results(False), strict=True):
+            write_json_atomic(path, result)
+        mean_return = float(jnp.mean(carry.episode_return))
+        bar.set_postfix(mean_return=f"{mean_return:.1f}", alive=int(jnp.sum(~carry.env.done)))
+        bar.update(eval_cfg.chunk_steps)
+        if stop_after_chunks is not None and chunks >= stop_after_chunks:
+            bar.close()
+            log(f"[evaluate] stopped after {chunks} chunks at step {steps_done}; rerun to resume")
+            return results(False)
+    bar.close()
+    final = results(True)
+    for path, result in zip(paths, final, strict=True):
+        write_json_atomic(path, result)
+    for path in (state_path, meta_path):
+        if os.path.exists(path):
+            os.remove(path)
+    return final
+
+
+def planner_with_overrides(config: PlannerConfig, **overrides: Any) -> PlannerConfig:
+    return dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
