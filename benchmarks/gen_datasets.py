@@ -1,0 +1,231 @@
+"""Behaviour policies and D4RL-style datasets for hopper, walker2d and halfcheetah in MJX (the GPU script).
+
+Per environment (each in its own try/except; results are written after every stage):
+
+1. random level: uniform random actions, ``--eval-episodes`` episodes -> the random reference return;
+2. train a behaviour policy with Brax (``--algo ppo`` by default, or ``sac``), time-boxed by ``--budget-s``,
+   a snapshot at every Brax evaluation;
+3. levels as D4RL: expert = best snapshot, medium = the earlier snapshot closest to one third of the way from
+   random to expert, medium-replay = snapshots from the first to the medium one;
+4. evaluate medium and expert over ``--eval-episodes`` episodes (stochastic actions, as the data are made);
+5. with ``--write-datasets``: generate random / medium / expert / medium-expert / medium-replay and write them
+   as D4RL hdf5 files.
+
+Output under ``--out`` (small by default: at most 8 files come back from the GPU machine)::
+
+    results.json                  device, per-env returns, choices, timings, dataset sizes
+    <env>_policies.tar.gz         <env>/{expert,medium,replay/step_*}/ policy dirs + <env>/reference_returns.json
+    <env>_returns.png             episode-return histograms per level + the training curve
+    datasets/<env>-<kind>-....hdf5  only with --write-datasets
+
+    source benchmarks/gpu_env.sh && python3 -m benchmarks.gen_datasets --out $OUT
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import tarfile
+import tempfile
+import time
+import traceback
+
+from benchmarks.common import device_info, write_json_atomic
+from wsts_jax.behavior import (
+    brax_policy,
+    choose_levels,
+    dataset_path,
+    evaluate_policy,
+    generate_dataset,
+    random_policy,
+    train_behavior_policy,
+    write_dataset,
+)
+from wsts_jax.behavior.train import save_snapshot
+from wsts_jax.envs import make_env
+
+
+def _plot(path: str, env_name: str, evals: dict, steps, curve) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_hist, ax_curve) = plt.subplots(1, 2, figsize=(11, 4))
+    for level, ev in evals.items():
+        ax_hist.hist(ev["returns"], bins=30, alpha=0.6, label=f"{level} ({ev['mean']:.0f} ± {ev['std']:.0f})")
+    ax_hist.set_xlabel("episode return")
+    ax_hist.set_ylabel("episodes")
+    ax_hist.legend()
+    ax_hist.set_title(f"{env_name}: returns per level")
+    ax_curve.plot(steps, curve, marker=".")
+    ax_curve.set_xlabel("training env steps")
+    ax_curve.set_ylabel("Brax eval return")
+    ax_curve.set_title("training")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def _tar(path: str, root: str, name: str) -> None:
+    tmp = path + ".tmp"
+    with tarfile.open(tmp, "w:gz") as tar:
+        tar.add(os.path.join(root, name), arcname=name)
+    os.replace(tmp, path)
+
+
+def run_env(env_name: str, args, results: dict, save) -> None:
+    rec = results["envs"].setdefault(env_name, {"stages_s": {}})
+    stages = rec["stages_s"]
+    physics = None if env_name == "toy" else args.physics  # the toy (CPU smoke runs) is pure JAX
+    env = make_env(env_name, physics)
+
+    t0 = time.perf_counter()
+    rand = random_policy(env)
+    evals = {"random": evaluate_policy(env, rand, args.eval_episodes, args.seed)}
+    stages["eval_random"] = time.perf_counter() - t0
+    rec["random"] = {k: v for k, v in evals["random"].items() if k != "returns"}
+    save()
+
+    t0 = time.perf_counter()
+    train_kwargs = {"num_timesteps": args.max_timesteps}
+    if args.num_envs:
+        train_kwargs["num_envs"] = args.num_envs
+    train_kwargs.update(json.loads(args.train_kwargs))
+    result = train_behavior_policy(env_name, physics, args.algo, train_kwargs, budget_s=args.budget_s,
+                                   num_evals=args.num_evals, seed=args.seed, env=env)
+    stages["train"] = time.perf_counter() - t0
+    rec["training"] = result.summary()
+    save()
+
+    choice = choose_levels(result.returns, evals["random"]["mean"])
+    rec["choice"] = {"expert_step": result.snapshots[choice.expert].step,
+                     "medium_step": result.snapshots[choice.medium].step,
+                     "replay_steps": [result.snapshots[i].step for i in choice.replay],
+                     "medium_target": choice.medium_target}
+    t0 = time.perf_counter()
+    level_policy = {}
+    for level, idx in (("medium", choice.medium), ("expert", choice.expert)):
+        snap = result.snapshots[idx]
+        level_policy[level] = brax_policy(result.config, snap.tree, f"{args.algo}@step={snap.step}",
+                                          {"step": snap.step, "brax_eval_return": snap.eval_return})
+        evals[level] = evaluate_policy(env, level_policy[level], args.eval_episodes, args.seed + 1)
+        rec[level] = {k: v for k, v in evals[level].items() if k != "returns"}
+    stages["eval_levels"] = time.perf_counter() - t0
+    refs = {"random": evals["random"]["mean"], "expert": evals["expert"]["mean"]}
+    rec["reference_returns"] = refs
+    save()
+
+    # Policies (+ returns JSON) into one archive per env; the training curve and histograms into one PNG.
+    with tempfile.TemporaryDirectory() as tmp:
+        base = os.path.join(tmp, env_name)
+        for level, idx in (("medium", choice.medium), ("expert", choice.expert)):
+            save_snapshot(os.path.join(base, level), result, result.snapshots[idx], name=f"{env_name}-{level}")
+        for i in choice.replay:
+            snap = result.snapshots[i]
+            save_snapshot(os.path.join(base, "replay", f"step_{snap.step}"), result, snap)
+        write_json_atomic(os.path.join(base, "reference_returns.json"), {
+            "env": env_name, "physics": env.physics, "algo": args.algo, "seed": args.seed,
+            "eval_episodes": args.eval_episodes, "reference_returns": refs,
+            "levels": {lvl: rec[lvl] for lvl in ("random", "medium", "expert")}, "choice": rec["choice"]})
+        _tar(os.path.join(args.out, f"{env_name}_policies.tar.gz"), tmp, env_name)
+    _plot(os.path.join(args.out, f"{env_name}_returns.png"), env_name, evals,
+          [s.step for s in result.snapshots], result.returns)
+    save()
+
+    if not args.write_datasets:
+        return
+    replay = [brax_policy(result.config, result.snapshots[i].tree, f"{args.algo}@step={result.snapshots[i].step}",
+                          {"step": result.snapshots[i].step}) for i in choice.replay]
+    plan = {"random": (None, args.n_random), "medium": (level_policy["medium"], args.n_medium),
+            "expert": (level_policy["expert"], args.n_expert),
+            "medium-expert": ((level_policy["medium"], level_policy["expert"]), args.n_medium + args.n_expert),
+            "medium-replay": (replay, args.n_replay)}
+    rec["datasets"] = {}
+    for kind in args.kinds.split(","):
+        policy, n = plan[kind]
+        t0 = time.perf_counter()
+        ds = generate_dataset(env_name, kind, policy, n, args.seed, physics, n_streams=args.n_streams,
+                              reference_returns=refs, env=env)
+        gen_s = time.perf_counter() - t0
+        path = write_dataset(dataset_path(os.path.join(args.out, "datasets"), env_name, kind, physics, n,
+                                          args.seed), ds)
+        attrs = ds.metadata["attrs"]
+        rec["datasets"][kind] = {"path": os.path.relpath(path, args.out), "n_transitions": ds.n_transitions,
+                                 "n_episodes": attrs["n_episodes"], "n_forced_timeouts": attrs["n_forced_timeouts"],
+                                 "episode_return_mean": attrs["episode_return_mean"], "generate_s": gen_s,
+                                 "write_s": time.perf_counter() - t0 - gen_s,
+                                 "mb": os.path.getsize(path) / 2**20}
+        stages[f"dataset_{kind}"] = time.perf_counter() - t0
+        save()
+
+
+def print_table(results: dict) -> None:
+    print(f"\n{'env':<12} {'level':<8} {'mean ± std':>22} {'episodes':>8}  dataset sizes / seconds")
+    for env_name, rec in results["envs"].items():
+        sizes = {k: v["n_transitions"] for k, v in rec.get("datasets", {}).items()}
+        for level in ("random", "medium", "expert"):
+            if level in rec:
+                ev = rec[level]
+                print(f"{env_name:<12} {level:<8} {ev['mean']:>11.1f} ± {ev['std']:<8.1f} {ev['n_episodes']:>8}")
+        if "error" in rec:
+            print(f"{env_name:<12} ERROR {rec['error']}")
+        print(f"{'':<12} datasets {sizes}")
+        print(f"{'':<12} stages_s " + ", ".join(f"{k} {v:.1f}" for k, v in rec["stages_s"].items()))
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", required=True, help="output directory (the lead passes $OUT)")
+    parser.add_argument("--envs", default="hopper,walker2d,halfcheetah")
+    parser.add_argument("--physics", default="gym", choices=("gym", "brax"))
+    parser.add_argument("--algo", default="ppo", choices=("ppo", "sac"))
+    parser.add_argument("--budget-s", type=float, default=100.0, help="training wall-time box per env (compile incl.)")
+    parser.add_argument("--max-timesteps", type=int, default=20_000_000, help="Brax num_timesteps (upper bound)")
+    parser.add_argument("--num-evals", type=int, default=41, help="Brax evaluations = snapshots")
+    parser.add_argument("--num-envs", type=int, default=0, help="override the trainer's num_envs (0: defaults)")
+    parser.add_argument("--train-kwargs", default="{}",
+                        help='JSON overrides for Brax train, e.g. \'{"batch_size": 256}\'')
+    parser.add_argument("--eval-episodes", type=int, default=128, help=">= 100 episodes per level")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--write-datasets", action="store_true", help="also write the hdf5 datasets")
+    parser.add_argument("--kinds", default="random,medium,expert,medium-expert,medium-replay")
+    parser.add_argument("--n-medium", type=int, default=1_000_000)
+    parser.add_argument("--n-expert", type=int, default=1_000_000)
+    parser.add_argument("--n-random", type=int, default=1_000_000)
+    parser.add_argument("--n-replay", type=int, default=300_000)
+    parser.add_argument("--n-streams", type=int, default=1000, help="parallel envs in the dataset rollout")
+    parser.add_argument("--deadline-s", type=float, default=450.0, help="start no new env after this many seconds")
+    args = parser.parse_args()
+    if args.eval_episodes < 100:
+        parser.error("--eval-episodes must be >= 100 (D4RL-style reference returns)")
+
+    start = time.perf_counter()
+    os.makedirs(args.out, exist_ok=True)
+    results = {"device": device_info(), "args": vars(args), "envs": {}}
+    print(results["device"], flush=True)
+    json_path = os.path.join(args.out, "results.json")
+
+    def save():
+        results["wall_s"] = time.perf_counter() - start
+        write_json_atomic(json_path, results)
+
+    for env_name in args.envs.split(","):
+        if time.perf_counter() - start > args.deadline_s:
+            results["envs"].setdefault(env_name, {"stages_s": {}})["error"] = "skipped: deadline reached"
+            continue
+        try:
+            run_env(env_name, args, results, save)
+        except Exception as err:  # one env's failure must not lose the others
+            traceback.print_exc()
+            results["envs"].setdefault(env_name, {"stages_s": {}})["error"] = f"{type(err).__name__}: {err}"
+        save()
+    print_table(results)
+    if shutil.which("nvidia-smi") is None:
+        print("(no nvidia-smi: not a GPU machine)")
+
+
+if __name__ == "__main__":
+    main()

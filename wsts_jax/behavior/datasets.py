@@ -1,0 +1,266 @@
+"""D4RL-style datasets made in the MJX environments: random, medium, expert, medium-expert, medium-replay.
+
+A dataset is one compiled rollout (:func:`wsts_jax.behavior.rollout.collect`, vmapped over the behaviour
+policies that make it: one for random / medium / expert, two for medium-expert, the training snapshots for
+medium-replay). Rows are laid out as D4RL's are: each stream's episodes contiguous in time order, streams one
+after another, policies in the order given (medium before expert; snapshots from earliest to latest).
+
+Where a stream is cut before its episode ended (the collection budget ran out, not the time limit), the last
+kept row is marked as a **timeout**, so no two streams' pieces merge into one episode; the number of such
+rows is stored as ``n_forced_timeouts`` (D4RL leaves one such unfinished episode at the very end, unflagged).
+
+The returned :class:`~wsts_jax.data.dataset.OfflineDataset` has ``source="generated"``; its
+``metadata["infos"]`` holds ``qpos [N, nq]``, ``qvel [N, nv]`` and ``action_log_probs [N]`` (written as
+``infos/*`` by :func:`write_dataset`), and ``metadata["attrs"]`` the file attributes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+from collections.abc import Sequence
+from typing import Any
+
+import h5py
+import jax
+import numpy as np
+
+from wsts_jax.behavior import policies as pol
+from wsts_jax.behavior.rollout import collect
+from wsts_jax.data.dataset import OfflineDataset, save_d4rl_hdf5
+from wsts_jax.envs import make_env
+from wsts_jax.envs.functional import FunctionalEnv
+
+KINDS = ("random", "medium", "expert", "medium-expert", "medium-replay")
+INFO_KEYS = ("qpos", "qvel", "action_log_probs")
+DEFAULT_STREAMS = 1000
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Policy:
+    """A behaviour policy ready for the rollout.
+
+    Attributes:
+      act: ``act(params, obs [obs_dim], key) -> (action [act_dim], log_prob [])`` (see ``policies``).
+      params: its parameters (a pytree; ``None`` for the random policy).
+      name: a label stored in the file attributes (e.g. ``"ppo@step=3276800"``).
+      metadata: plain-JSON extras (training step, evaluation return, ...).
+    """
+
+    act: Any
+    params: Any
+    name: str
+    metadata: dict = dataclasses.field(default_factory=dict)
+
+
+def random_policy(env: FunctionalEnv) -> Policy:
+    """Uniform random actions within the env's bounds (D4RL's random level)."""
+    return Policy(pol.make_random_act(env.action_low, env.action_high), None, "uniform-random")
+
+
+def brax_policy(config: pol.PolicyConfig, tree: dict, name: str = "brax", metadata: dict | None = None,
+                deterministic: bool = False) -> Policy:
+    """A trained Brax policy (``tree`` as ``policies.brax_params_to_tree`` makes it), stochastic by default."""
+    return Policy(pol.make_brax_act(config, deterministic), tree, name, dict(metadata or {}))
+
+
+def policy_from_dir(directory: str, deterministic: bool = False) -> Policy:
+    """A policy saved by ``policies.save_policy``."""
+    config, tree, meta = pol.load_policy(directory)
+    return brax_policy(config, tree, name=meta.get("name", os.path.basename(os.path.normpath(directory))),
+                       metadata=meta, deterministic=deterministic)
+
+
+def _stack(trees: Sequence[Any]):
+    return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)
+
+
+def _shares(n_total: int, n_parts: int) -> list[int]:
+    """``n_total`` rows split as evenly as possible over ``n_parts`` (earlier parts get the smaller shares)."""
+    return [n_total * (i + 1) // n_parts - n_total * i // n_parts for i in range(n_parts)]
+
+
+def rollout_policies(env: FunctionalEnv, policies: Sequence[Policy], rows: Sequence[int], key: jax.Array,
+                     n_streams: int = DEFAULT_STREAMS) -> dict[str, np.ndarray]:
+    """Collect ``rows[i]`` transitions with ``policies[i]``, all in one compiled call.
+
+    The policies must share one ``act`` (one network shape); their params are stacked and the collection is
+    vmapped over them. Each policy gets ``max(1, n_streams // len(policies))`` streams of
+    ``ceil(max(rows) / streams)`` steps. Returns flat numpy arrays (``StepRecord`` fields, ``N = sum(rows)``
+    rows in the layout described in the module docstring) plus ``forced_timeouts [N] bool``.
+    """
+    if len(policies) != len(rows) or not policies:
+        raise ValueError(f"need one row count per policy, got {len(policies)} policies and {len(rows)} counts")
+    act = policies[0].act
+    if any(p.act is not act for p in policies):
+        raise ValueError("the policies of one dataset must share one act function (stack-able parameters)")
+    streams = max(1, min(n_streams // len(policies), max(rows)))
+    steps = max(1, math.ceil(max(rows) / streams))
+    params = _stack([p.params for p in policies]) if policies[0].params is not None else None
+    keys = jax.random.split(key, len(policies))
+
+    def run(p, k):
+        return collect(env, act, p, k, streams, steps)
+
+    records = jax.jit(jax.vmap(run, in_axes=(None if params is None else 0, 0)))(params, keys)
+    records = jax.device_get(records)  # fields [n_policies, streams, steps, ...]
+    out: dict[str, list[np.ndarray]] = {}
+    for i, n_rows in enumerate(rows):
+        part = {f.name: np.asarray(getattr(records, f.name)[i]) for f in dataclasses.fields(records)}
+        flat = {k: v.reshape(streams * steps, *v.shape[2:])[:n_rows] for k, v in part.items()}  # [n_rows, ...]
+        cut = np.zeros(n_rows, bool)
+        ends = np.arange(steps - 1, streams * steps, steps)  # last row of every stream
+        cut[ends[ends < n_rows]] = True
+        cut[n_rows - 1] = True
+        cut &= ~(flat["terminals"] | flat["timeouts"])
+        flat["timeouts"] = flat["timeouts"] | cut
+        flat["forced_timeouts"] = cut
+        for k, v in flat.items():
+            out.setdefault(k, []).append(v)
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def _policies_for(kind: str, policy, env: FunctionalEnv) -> list[Policy]:
+    if kind == "random":
+        return [random_policy(env)]
+    if policy is None:
+        raise ValueError(f"dataset kind {kind!r} needs a behaviour policy")
+    items = list(policy) if isinstance(policy, (list, tuple)) else [policy]
+    items = [policy_from_dir(p) if isinstance(p, (str, os.PathLike)) else p for p in items]
+    if kind in ("medium", "expert") and len(items) != 1:
+        raise ValueError(f"dataset kind {kind!r} takes one policy, got {len(items)}")
+    if kind == "medium-expert" and len(items) != 2:
+        raise ValueError(f"'medium-expert' takes (medium, expert) policies, got {len(items)}")
+    if kind == "medium-replay" and len(items) < 1:
+        raise ValueError("'medium-replay' takes the training snapshots up to the medium one, earliest first")
+    return items
+
+
+def _attr_value(value: Any):
+    """A value hdf5 attributes can hold: numbers and strings as they are, anything else as JSON text."""
+    if isinstance(value, (bool, int, float, str, np.integer, np.floating)):
+        return value
+    return json.dumps(value, sort_keys=True, default=float)
+
+
+def generate_dataset(env_name: str, kind: str, policy=None, n_transitions: int = 1_000_000, seed: int = 0,
+                     physics: str | None = "gym", n_streams: int = DEFAULT_STREAMS,
+                     reference_returns: dict | None = None, env: FunctionalEnv | None = None) -> OfflineDataset:
+    """One D4RL-style dataset of ``n_transitions`` rows.
+
+    Args:
+      env_name: ``"hopper" | "walker2d" | "halfcheetah" | "toy"``.
+      kind: one of ``KINDS``.
+      policy: ``None`` for random; a :class:`Policy` or a policy directory for medium / expert; ``(medium,
+        expert)`` for medium-expert (``n_transitions`` split half/half, medium first); the training snapshots
+        from the earliest up to the medium one for medium-replay (equal shares, in training order).
+      n_transitions: total rows.
+      seed: everything random (resets, actions) derives from ``jax.random.key(seed)``.
+      physics: the env's physics variant (``"gym"`` by default; ignored for the toy).
+      n_streams: parallel environments in the rollout (split over the policies).
+      reference_returns: optional ``{"random": R, "expert": R}`` stored in the attrs (normalized scores).
+      env: an already-made env (else ``make_env(env_name, physics)``).
+
+    Returns:
+      ``OfflineDataset`` (``source="generated"``, ``env_name="<env>-<kind>"``) with ``metadata["infos"]``
+      (qpos, qvel, action_log_probs) and ``metadata["attrs"]`` (env, physics, kind, seed, policies, ...).
+    """
+    if kind not in KINDS:
+        raise ValueError(f"unknown dataset kind {kind!r}; known: {KINDS}")
+    if n_transitions < 1:
+        raise ValueError(f"n_transitions must be >= 1, got {n_transitions}")
+    if env is None:
+        env = make_env(env_name, None if env_name == "toy" else physics)
+    items = _policies_for(kind, policy, env)
+    rows = _shares(n_transitions, len(items))
+    arrays = rollout_policies(env, items, rows, jax.random.key(seed), n_streams)
+    episode_returns = _episode_returns(arrays["rewards"], arrays["terminals"] | arrays["timeouts"])
+    attrs = {
+        "env": env_name,
+        "physics": env.physics,
+        "kind": kind,
+        "seed": int(seed),
+        "n_transitions": int(n_transitions),
+        "n_streams": int(n_streams),
+        "max_steps": int(env.max_steps),
+        "policies": [p.name for p in items],
+        "policy_rows": rows,
+        "policy_metadata": [p.metadata for p in items],
+        "n_episodes": int(np.count_nonzero(arrays["terminals"] | arrays["timeouts"])),
+        "n_terminals": int(np.count_nonzero(arrays["terminals"])),
+        "n_timeouts": int(np.count_nonzero(arrays["timeouts"])),
+        "n_forced_timeouts": int(np.count_nonzero(arrays["forced_timeouts"])),
+        "episode_return_mean": float(np.mean(episode_returns)) if episode_returns.size else float("nan"),
+        "episode_return_std": float(np.std(episode_returns)) if episode_returns.size else float("nan"),
+        "flags": "timeouts: step limit reached (checked first) or stream cut (n_forced_timeouts); "
+                 "terminals: true termination otherwise",
+    }
+    for level, value in (reference_returns or {}).items():
+        attrs[f"ref_{level}_return"] = float(value)
+    infos = {"qpos": arrays["qpos"], "qvel": arrays["qvel"], "action_log_probs": arrays["log_probs"]}
+    return OfflineDataset.from_arrays(
+        arrays["observations"], arrays["actions"], arrays["rewards"], arrays["terminals"], arrays["timeouts"],
+        arrays["next_observations"], source="generated", env_name=f"{env_name}-{kind}",
+        metadata={"attrs": attrs, "infos": infos},
+    )
+
+
+def _episode_returns(rewards: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Returns of the flagged episodes of a flat array (``rewards [N]``, ``ends [N] bool``)."""
+    idx = np.flatnonzero(ends)
+    if idx.size == 0:
+        return np.zeros(0, np.float64)
+    sums = np.add.reduceat(rewards.astype(np.float64), np.concatenate([[0], idx[:-1] + 1]))
+    return sums
+
+
+def write_dataset(path: str | os.PathLike, dataset: OfflineDataset, extra_attrs: dict | None = None) -> str:
+    """Write a generated dataset as a D4RL-layout hdf5 file, atomically; ``load_dataset`` reads it back.
+
+    Keys: observations, actions, rewards, terminals, timeouts, next_observations (``save_d4rl_hdf5``), then
+    ``infos/qpos``, ``infos/qvel``, ``infos/action_log_probs`` from ``dataset.metadata["infos"]``. File attrs:
+    ``metadata["attrs"]`` plus ``extra_attrs`` (non-scalar values as JSON text). The file is written under a
+    temporary name in the same directory and renamed into place once complete.
+    """
+    path = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    attrs = {**dataset.metadata.get("attrs", {}), **(extra_attrs or {})}
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".hdf5", dir=directory)
+    os.close(fd)
+    try:
+        save_d4rl_hdf5(tmp, dataset, {k: _attr_value(v) for k, v in attrs.items()})
+        with h5py.File(tmp, "a") as f:
+            for key in INFO_KEYS:
+                value = dataset.metadata.get("infos", {}).get(key)
+                if value is not None:
+                    f.create_dataset(f"infos/{key}", data=np.asarray(value, np.float32))
+        os.chmod(tmp, 0o644)  # mkstemp makes the file private; datasets are meant to be shared
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return path
+
+
+def dataset_path(cache_dir: str | os.PathLike, env_name: str, kind: str, physics: str | None, n_transitions: int,
+                 seed: int) -> str:
+    """Where the cache keeps one dataset: ``<cache_dir>/<env>-<kind>-<physics>-n<N>-s<seed>.hdf5``."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown dataset kind {kind!r}; known: {KINDS}")
+    variant = "jax" if env_name == "toy" else (physics or "gym")
+    return os.path.join(os.fspath(cache_dir), f"{env_name}-{kind}-{variant}-n{int(n_transitions)}-s{int(seed)}.hdf5")
+
+
+def cached_dataset(cache_dir: str | os.PathLike, env_name: str, kind: str, policy=None,
+                   n_transitions: int = 1_000_000, seed: int = 0, physics: str | None = "gym", **kwargs) -> str:
+    """The path of the cached dataset, generating and writing it first if it is not there yet."""
+    path = dataset_path(cache_dir, env_name, kind, physics, n_transitions, seed)
+    if not os.path.isfile(path):
+        dataset = generate_dataset(env_name, kind, policy, n_transitions, seed, physics, **kwargs)
+        write_dataset(path, dataset)
+    return path

@@ -1,0 +1,246 @@
+"""Behaviour-policy training with Brax's PPO or SAC, time-boxed, keeping a snapshot at every evaluation.
+
+This is the one impure module of ``behavior``: it drives Brax's host loop and writes files. The environment
+is ``make_env(env_name, physics).brax_env`` (the plain Brax env, wrapped by Brax's own training wrappers with
+1000-step episodes).
+
+Snapshots: PPO hands the parameters to ``policy_params_fn`` after every epoch and the evaluation metrics to
+``progress_fn`` right after; SAC has no parameter callback, so its snapshots are read back from the
+checkpoints it writes to ``checkpoint_logdir`` at every evaluation. Each :class:`Snapshot` keeps the
+normalizer + policy parameters (as ``policies.brax_params_to_tree`` lays them out) and Brax's evaluation
+return (``num_eval_envs`` stochastic episodes unless ``deterministic_eval``).
+
+Time box: when ``budget_s`` of wall time has passed at an evaluation, training stops there (an exception
+raised from ``progress_fn`` and caught here); the snapshots so far are the result.
+
+Level choice (D4RL's recipe): ``expert`` = the snapshot with the highest evaluation return; ``medium`` = the
+earlier snapshot whose return is closest to ``R_random + (R_expert - R_random) / 3``; ``medium-replay`` uses
+every snapshot from the first up to the medium one, in order.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from wsts_jax.behavior import policies as pol
+from wsts_jax.behavior.brax_compat import brax_jax_compat
+from wsts_jax.envs import make_env
+
+#: PPO settings in the style of Brax's published locomotion configs (1000-step episodes, observation
+#: normalisation, 2048 parallel envs), used unless overridden; ``num_timesteps`` is an upper bound, the time
+#: box usually ends training first.
+PPO_DEFAULTS: dict[str, dict[str, Any]] = {
+    "halfcheetah": dict(num_timesteps=50_000_000, reward_scaling=1.0, unroll_length=20, num_minibatches=32,
+                        num_updates_per_batch=8, discounting=0.95, learning_rate=3e-4, entropy_cost=1e-3,
+                        num_envs=2048, batch_size=512),
+    "hopper": dict(num_timesteps=50_000_000, reward_scaling=10.0, unroll_length=5, num_minibatches=32,
+                   num_updates_per_batch=4, discounting=0.97, learning_rate=3e-4, entropy_cost=1e-2,
+                   num_envs=2048, batch_size=1024),
+    "walker2d": dict(num_timesteps=50_000_000, reward_scaling=5.0, unroll_length=10, num_minibatches=32,
+                     num_updates_per_batch=8, discounting=0.97, learning_rate=6e-4, entropy_cost=1e-2,
+                     num_envs=2048, batch_size=1024),
+}
+
+#: SAC settings in the style of Brax's published configs for hopper / walker2d.
+SAC_DEFAULTS: dict[str, Any] = dict(num_timesteps=5_000_000, reward_scaling=30.0, discounting=0.997,
+                                    learning_rate=6e-4, num_envs=128, batch_size=512, grad_updates_per_step=64,
+                                    max_replay_size=1_048_576, min_replay_size=8192)
+
+#: Policy-network settings recorded in ``PolicyConfig.network`` (Brax's defaults, written out).
+PPO_NETWORK: dict[str, Any] = dict(policy_hidden_layer_sizes=[32, 32, 32, 32],
+                                   value_hidden_layer_sizes=[256, 256, 256, 256, 256], activation="swish")
+SAC_NETWORK: dict[str, Any] = dict(hidden_layer_sizes=[256, 256], activation="relu")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Snapshot:
+    """Policy parameters at one evaluation of a training run.
+
+    Attributes:
+      step: environment steps of training so far.
+      wall_s: seconds since training started.
+      eval_return: Brax's evaluation mean return (``nan`` if the evaluation did not run).
+      eval_return_std: its standard deviation over the evaluation episodes.
+      tree: ``{"normalizer": ..., "policy": ...}`` numpy parameters.
+    """
+
+    step: int
+    wall_s: float
+    eval_return: float
+    eval_return_std: float
+    tree: dict
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TrainResult:
+    """A training run: the network config, the snapshots in order, and timings."""
+
+    env_name: str
+    physics: str
+    algo: str
+    config: pol.PolicyConfig
+    snapshots: list[Snapshot]
+    train_kwargs: dict
+    wall_s: float
+    stopped_by_budget: bool
+
+    @property
+    def returns(self) -> np.ndarray:
+        """``[n_snapshots]`` evaluation returns."""
+        return np.array([s.eval_return for s in self.snapshots], np.float64)
+
+    def summary(self) -> dict:
+        return {"env": self.env_name, "physics": self.physics, "algo": self.algo, "wall_s": self.wall_s,
+                "stopped_by_budget": self.stopped_by_budget, "train_kwargs": self.train_kwargs,
+                "snapshots": [{"step": s.step, "wall_s": s.wall_s, "eval_return": s.eval_return,
+                               "eval_return_std": s.eval_return_std} for s in self.snapshots]}
+
+
+class _BudgetReached(Exception):
+    """Raised from Brax's progress callback to end a time-boxed run."""
+
+
+def _metric(metrics: dict, key: str) -> float:
+    value = metrics.get(key)
+    return float(np.asarray(value)) if value is not None else float("nan")
+
+
+def train_behavior_policy(env_name: str, physics: str | None = "gym", algo: str = "ppo",
+                          train_kwargs: dict | None = None, out_dir: str | None = None,
+                          budget_s: float | None = None, num_evals: int = 40, seed: int = 0,
+                          network: dict | None = None, env=None, log=print) -> TrainResult:
+    """Train a behaviour policy with Brax's ``ppo.train`` or ``sac.train`` and keep every evaluation's snapshot.
+
+    Args:
+      env_name: task name (see ``wsts_jax.envs.ENV_NAMES``).
+      physics: physics variant for ``make_env``.
+      algo: ``"ppo"`` or ``"sac"``.
+      train_kwargs: keyword arguments for Brax's ``train`` over the defaults (``PPO_DEFAULTS[env_name]`` /
+        ``SAC_DEFAULTS``); ``episode_length`` defaults to the env's step limit.
+      out_dir: if given, every snapshot is saved under ``<out_dir>/snapshots/step_<step>/`` (policy layout).
+      budget_s: wall-time box; ``None`` runs to ``num_timesteps``.
+      num_evals: Brax's ``num_evals`` (snapshots = evaluations, the initial one included).
+      seed: Brax's seed.
+      network: the factory keyword arguments (``PPO_NETWORK`` / ``SAC_NETWORK`` by default).
+      env: an already-made ``FunctionalEnv`` (else ``make_env(env_name, physics)``).
+      log: where progress lines go.
+    """
+    if algo not in pol.ALGOS:
+        raise ValueError(f"unknown algo {algo!r}; known: {pol.ALGOS}")
+    env = make_env(env_name, physics) if env is None else env
+    defaults = PPO_DEFAULTS.get(env_name, PPO_DEFAULTS["hopper"]) if algo == "ppo" else SAC_DEFAULTS
+    kwargs = {**defaults, "episode_length": env.max_steps, "normalize_observations": True,
+              "num_evals": num_evals, "seed": seed, **(train_kwargs or {})}
+    config = pol.PolicyConfig(algo=algo, obs_dim=env.obs_dim, act_dim=env.act_dim,
+                              normalize_observations=bool(kwargs["normalize_observations"]),
+                              network=dict(network or (PPO_NETWORK if algo == "ppo" else SAC_NETWORK)))
+    start = time.perf_counter()
+    params_at: dict[int, dict] = {}
+    metrics_at: dict[int, dict] = {}
+    wall_at: dict[int, float] = {}
+
+    def progress_fn(step, metrics):
+        step = int(step)
+        metrics_at[step] = {k: float(np.asarray(v)) for k, v in metrics.items() if np.ndim(v) == 0}
+        wall_at.setdefault(step, time.perf_counter() - start)
+        log(f"[{env_name}/{algo}] step {step:>10d}  eval return {_metric(metrics, 'eval/episode_reward'):9.1f}"
+            f"  t {time.perf_counter() - start:6.1f}s")
+        if budget_s is not None and step > 0 and time.perf_counter() - start > budget_s:
+            raise _BudgetReached
+
+    def policy_params_fn(step, make_policy, params):
+        del make_policy
+        params_at[int(step)] = pol.brax_params_to_tree(params[0], params[1])
+        wall_at[int(step)] = time.perf_counter() - start
+
+    stopped = False
+    with brax_jax_compat(), tempfile.TemporaryDirectory() as ckpt_dir:
+        try:
+            if algo == "ppo":
+                from brax.training.agents.ppo import train as ppo
+
+                ppo.train(environment=env.brax_env, network_factory=pol.network_factory(config),
+                          progress_fn=progress_fn, policy_params_fn=policy_params_fn, **kwargs)
+            else:
+                from brax.training.agents.sac import train as sac
+
+                sac.train(environment=env.brax_env, network_factory=pol.network_factory(config),
+                          progress_fn=progress_fn, checkpoint_logdir=ckpt_dir, **kwargs)
+        except _BudgetReached:
+            stopped = True
+        if algo == "sac":
+            params_at.update(_sac_checkpoints(ckpt_dir))
+    wall = time.perf_counter() - start
+    snapshots = [
+        Snapshot(step=s, wall_s=float(wall_at.get(s, float("nan"))),
+                 eval_return=_metric(metrics_at.get(s, {}), "eval/episode_reward"),
+                 eval_return_std=_metric(metrics_at.get(s, {}), "eval/episode_reward_std"), tree=params_at[s])
+        for s in sorted(params_at)
+    ]
+    result = TrainResult(env_name=env_name, physics=env.physics, algo=algo, config=config, snapshots=snapshots,
+                         train_kwargs=_plain(kwargs), wall_s=wall, stopped_by_budget=stopped)
+    if out_dir is not None:
+        for snap in snapshots:
+            save_snapshot(os.path.join(out_dir, "snapshots", f"step_{snap.step}"), result, snap)
+    return result
+
+
+def _sac_checkpoints(ckpt_dir: str) -> dict[int, dict]:
+    """SAC's per-evaluation checkpoints (``<ckpt_dir>/<step as 12 digits>/``) as snapshot trees."""
+    from brax.training import checkpoint as brax_checkpoint
+
+    out = {}
+    for name in sorted(os.listdir(ckpt_dir)):
+        if name.isdigit():
+            normalizer, policy = brax_checkpoint.load(os.path.join(ckpt_dir, name))[:2]
+            out[int(name)] = pol.brax_params_to_tree(normalizer, policy)
+    return out
+
+
+def _plain(kwargs: dict) -> dict:
+    return {k: (v if isinstance(v, (bool, int, float, str, type(None))) else repr(v)) for k, v in kwargs.items()}
+
+
+def save_snapshot(directory: str, result: TrainResult, snap: Snapshot, name: str | None = None) -> str:
+    """Save one snapshot in the policy layout (``policies.save_policy``) with its training metadata."""
+    meta = {"name": name or f"{result.algo}@step={snap.step}", "env": result.env_name, "physics": result.physics,
+            "algo": result.algo, "step": snap.step, "wall_s": snap.wall_s, "eval_return": snap.eval_return,
+            "eval_return_std": snap.eval_return_std}
+    return pol.save_policy(directory, result.config, snap.tree, meta)
+
+
+@dataclasses.dataclass(frozen=True)
+class LevelChoice:
+    """Indices into ``TrainResult.snapshots`` for the D4RL levels."""
+
+    expert: int
+    medium: int
+    replay: tuple[int, ...]  # earliest .. medium, inclusive
+    medium_target: float
+
+
+def choose_levels(returns: Sequence[float], random_return: float, fraction: float = 1.0 / 3.0) -> LevelChoice:
+    """Pick expert / medium snapshots from evaluation returns (see the module docstring).
+
+    ``medium`` is the snapshot before the expert whose return is closest to ``random + fraction * (expert -
+    random)`` (the expert itself when it is the only one); NaN returns are never picked.
+    """
+    returns = np.asarray(returns, np.float64)
+    if returns.size == 0 or np.all(np.isnan(returns)):
+        raise ValueError("no evaluated snapshots to choose levels from")
+    scored = np.where(np.isnan(returns), -np.inf, returns)
+    expert = int(np.argmax(scored))
+    target = random_return + fraction * (returns[expert] - random_return)
+    before = np.where(np.isnan(returns[: expert + 1]), np.inf, np.abs(returns[: expert + 1] - target))
+    if expert > 0:
+        before[expert] = np.inf
+    medium = int(np.argmin(before))
+    return LevelChoice(expert=expert, medium=medium, replay=tuple(range(medium + 1)), medium_target=float(target))
+
