@@ -1,0 +1,47 @@
+"""The CLI: config flags map onto the frozen configs; train/evaluate/report run end to end on a tiny dataset."""
+
+import json
+import os
+
+import numpy as np
+
+from wsts_jax import cli
+from wsts_jax.configs import PlannerConfig, TrainConfig
+from wsts_jax.data import save_d4rl_hdf5
+
+from .test_training import learnable_dataset
+
+
+def test_config_flags_override_presets():
+    parser = cli.build_parser()
+    args = parser.parse_args(["evaluate", "--model", "m", "--out", "o.json", "--preset", "walker2d-medium-replay",
+                              "--plan-horizon", "3", "--plan-cdf-act", "none", "--plan-delta", "0.25"])
+    base = PlannerConfig(horizon=20, cdf_act=0.6)
+    cfg = cli.config_from_args(PlannerConfig, args, base, prefix="plan-")
+    assert (cfg.horizon, cfg.cdf_act, cfg.delta) == (3, None, 0.25)
+    args = parser.parse_args(["train", "--dataset", "d", "--out", "o", "--train-betas", "0.8,0.9",
+                              "--train-max-steps", "5"])
+    tcfg = cli.config_from_args(TrainConfig, args, prefix="train-")
+    assert tcfg.betas == (0.8, 0.9) and tcfg.max_steps == 5
+
+
+def test_train_evaluate_report_end_to_end(tmp_path, capsys):
+    data = str(tmp_path / "d.hdf5")
+    save_d4rl_hdf5(data, learnable_dataset(n_episodes=6, length=20))
+    model = str(tmp_path / "model")
+    assert cli.main(["train", "--dataset", data, "--out", model, "--no-progress", "--data-n-bins", "8",
+                     "--data-seq-transitions", "3", "--model-n-layer", "1", "--model-n-embd", "16",
+                     "--model-n-head", "1", "--train-max-steps", "20", "--train-steps-per-call", "10",
+                     "--train-batch-size", "8"]) == 0
+    assert os.path.exists(os.path.join(model, "model.json"))
+    out = str(tmp_path / "r.json")
+    # the toy env has the learnable data's shapes (obs 2, act 1)
+    assert cli.main(["evaluate", "--model", model, "--planner", "wsts", "--env", "toy", "--physics", "none",
+                     "--seeds", "2", "--max-steps", "4", "--chunk-steps", "2", "--ref-returns", "0,4",
+                     "--plan-horizon", "2", "--plan-beam-width", "2", "--plan-context-transitions", "2", "--out", out, "--no-progress"]) == 0
+    result = json.load(open(out))
+    assert result["complete"] and len(result["seeds"]) == 2 and result["planner"] == "wsts"
+    assert all(np.isfinite(s["score"]) for s in result["seeds"])
+    assert cli.main(["report", out, "--out", str(tmp_path / "report"), "--reps", "200"]) == 0
+    printed = capsys.readouterr().out
+    assert "| dataset | env | EM-BS | WSTS | delta |" in printed

@@ -1,0 +1,233 @@
+"""``wsts-jax``: one entry point with subcommands. It only parses configuration and calls library functions.
+
+    wsts-jax demo                                   the whole pipeline on a built-in toy default (CPU, minutes)
+    wsts-jax train --dataset D.hdf5 --out DIR       train TT's GPT (--preset hopper-medium, config overrides)
+    wsts-jax evaluate --model DIR --planner wsts    MPC evaluation of EM-BS or WSTS for many seeds
+    wsts-jax report RESULTS.json ...                the paper's table and figures from result files
+    wsts-jax generate --env hopper --dataset medium D4RL-style datasets from MJX behaviour policies
+    wsts-jax import-tt --checkpoint DIR ...         import a released Trajectory Transformer
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import inspect
+import re
+import sys
+import typing
+
+from wsts_jax import configs
+from wsts_jax.configs import DataConfig, EvalConfig, ModelConfig, PlannerConfig, TrainConfig
+
+_FIELD_COMMENT = re.compile(r"^\s+(\w+):[^#]*#\s*(.+)$")
+
+
+def _field_help(cls) -> dict[str, str]:
+    """The comment after each field in the config's source becomes its ``--help`` text."""
+    helps = {}
+    for line in inspect.getsource(cls).splitlines():
+        match = _FIELD_COMMENT.match(line)
+        if match:
+            helps[match.group(1)] = match.group(2).strip()
+    return helps
+
+
+def _parse_value(text: str, annotation):
+    if text.lower() in ("none", "null"):
+        return None
+    if typing.get_origin(annotation) is tuple:
+        return tuple(float(x) for x in text.split(","))
+    kinds = [a for a in typing.get_args(annotation) if a is not type(None)] or [annotation]
+    for kind in kinds:
+        if kind is bool or kind == "bool":
+            return text.lower() in ("1", "true", "yes")
+        for cast in (int, float):
+            if kind is cast or kind == cast.__name__:
+                return cast(text)
+    return text
+
+
+def add_config_args(parser: argparse.ArgumentParser, cls, prefix: str = "", skip: tuple[str, ...] = ()) -> None:
+    """One ``--<prefix><field>`` option per dataclass field (default: the preset's value)."""
+    hints = typing.get_type_hints(cls)
+    helps = _field_help(cls)
+    group = parser.add_argument_group(f"{cls.__name__} overrides")
+    for field in dataclasses.fields(cls):
+        if field.name in skip:
+            continue
+        flag = "--" + prefix + field.name.replace("_", "-")
+        group.add_argument(flag, dest=prefix.replace("-", "_") + field.name, default=argparse.SUPPRESS, metavar="V",
+                           type=lambda s, a=hints[field.name]: _parse_value(s, a),
+                           help=f"{helps.get(field.name, '')} (default {field.default!r})")
+
+
+def config_from_args(cls, args: argparse.Namespace, base=None, prefix: str = ""):
+    base = base if base is not None else cls()
+    overrides = {}  # only flags actually given (absent flags are suppressed); "none" sets None
+    for field in dataclasses.fields(cls):
+        dest = prefix.replace("-", "_") + field.name
+        if hasattr(args, dest):
+            overrides[field.name] = getattr(args, dest)
+    return dataclasses.replace(base, **overrides)
+
+
+# ---- subcommands ----------------------------------------------------------------------------------------------
+
+
+def cmd_demo(args) -> int:
+    from wsts_jax.demo import run_demo
+
+    run_demo(args.out, args.preset)
+    return 0
+
+
+def cmd_train(args) -> int:
+    from wsts_jax.training.loop import train
+
+    model_base = configs.model_preset(args.preset) if args.preset else ModelConfig()
+    train_base = configs.train_preset(args.preset) if args.preset else TrainConfig()
+    data_cfg = config_from_args(DataConfig, args, prefix="data-")
+    model_cfg = config_from_args(ModelConfig, args, model_base, prefix="model-")
+    train_cfg = config_from_args(TrainConfig, args, train_base, prefix="train-")
+    train(args.dataset, args.out, data_cfg, model_cfg, train_cfg, progress=not args.no_progress,
+          stop_after=args.stop_after)
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    import json
+
+    from wsts_jax.evaluation.evaluate import evaluate
+    from wsts_jax.model.checkpoint import load_model
+
+    model = load_model(args.model)
+    dataset = args.dataset_name or args.preset or model.metadata.get("env_name")
+    if args.preset:
+        env, _ = configs.split_dataset_name(args.preset)
+        planner_base = configs.planner_preset(args.preset, args.planner)
+    else:
+        env = args.env
+        planner_base = PlannerConfig(method=args.planner)
+    if env is None:
+        raise SystemExit("evaluate: give --preset (e.g. hopper-medium) or --env")
+    planner_cfg = config_from_args(PlannerConfig, args, planner_base, prefix="plan-")
+    planner_cfg = dataclasses.replace(planner_cfg, method=args.planner)
+    physics = None if args.physics.lower() == "none" else args.physics
+    eval_cfg = EvalConfig(env=env, physics=physics, n_seeds=args.seeds, max_steps=args.max_steps,
+                          chunk_steps=args.chunk_steps, seed=args.seed)
+    ref = None
+    if args.ref_returns:
+        ref = tuple(float(x) for x in args.ref_returns.split(","))
+    elif model.metadata.get("reference_returns"):
+        ref = tuple(model.metadata["reference_returns"])
+    deltas = [float(d) for d in args.deltas.split(",")] if args.deltas else None
+    results = evaluate(model, planner_cfg, eval_cfg, args.out, dataset=dataset, deltas=deltas, ref_returns=ref,
+                       progress=not args.no_progress)
+    for r in results:
+        scores = [s["score"] for s in r["seeds"]]
+        print(json.dumps({"dataset": r["dataset"], "planner": r["planner"], "delta": r["delta"],
+                          "mean_score": sum(scores) / len(scores), "n": len(scores)}))
+    return 0
+
+
+def cmd_report(args) -> int:
+    from wsts_jax.evaluation.report import load_results, results_table, write_report
+
+    results = load_results(args.results)
+    print(results_table(results))
+    if args.out:
+        paths = write_report(results, args.out, reps=args.reps)
+        print("\n".join(f"{k}: {v}" for k, v in paths.items()))
+    return 0
+
+
+def cmd_generate(args) -> int:
+    from wsts_jax import behavior
+
+    if not hasattr(behavior, "write_dataset"):
+        raise SystemExit("generate: behaviour-policy datasets are not available in this build")
+    behavior.write_dataset(args.out, env_name=args.env, kind=args.dataset, n_transitions=args.n,
+                           seed=args.seed, physics=args.physics)
+    return 0
+
+
+def cmd_import_tt(args) -> int:
+    from wsts_jax.model.tt_import import import_tt
+
+    model = import_tt(args.checkpoint, args.dataset, args.out, epoch=args.epoch)
+    print(f"imported {args.checkpoint} -> {args.out}: {model.config}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="wsts-jax", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("demo", help="the whole pipeline on a built-in toy default")
+    p.add_argument("--out", default="wsts-demo", help="output directory (default wsts-demo)")
+    p.add_argument("--preset", default="small", choices=["small", "large"],
+                   help="small: 2-core CPU in minutes; large: meant for a GPU")
+    p.set_defaults(fn=cmd_demo)
+
+    p = sub.add_parser("train", help="train TT's GPT on an offline dataset")
+    p.add_argument("--dataset", required=True, help="D4RL hdf5 file or Minari dataset directory")
+    p.add_argument("--out", required=True, help="output directory (resumes if it holds a checkpoint)")
+    p.add_argument("--preset", help="D4RL dataset preset, e.g. hopper-medium-replay (TT's epochs and sizes)")
+    p.add_argument("--stop-after", type=int, help="checkpoint and stop after this many steps (resumable)")
+    p.add_argument("--no-progress", action="store_true")
+    add_config_args(p, DataConfig, prefix="data-")
+    add_config_args(p, ModelConfig, prefix="model-", skip=("obs_dim", "act_dim", "n_bins", "seq_transitions"))
+    add_config_args(p, TrainConfig, prefix="train-")
+    p.set_defaults(fn=cmd_train)
+
+    p = sub.add_parser("evaluate", help="MPC evaluation of a planner for many seeds")
+    p.add_argument("--model", required=True, help="model directory (train or import-tt output)")
+    p.add_argument("--planner", choices=["embs", "wsts"], default="wsts")
+    p.add_argument("--preset", help="D4RL dataset name: sets env, TT's planning config and the paper's delta")
+    p.add_argument("--env", help="environment when no preset is given (hopper, walker2d, halfcheetah, toy)")
+    p.add_argument("--physics", default="gym", help="gym (Gymnasium XML in MJX, default) or brax")
+    p.add_argument("--seeds", type=int, default=15)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=1000)
+    p.add_argument("--chunk-steps", type=int, default=50)
+    p.add_argument("--deltas", help="comma-separated WSTS deltas to sweep (vmapped)")
+    p.add_argument("--ref-returns", help="random,expert returns for normalized scores (default D4RL's)")
+    p.add_argument("--dataset-name", help="dataset name recorded in the results")
+    p.add_argument("--out", required=True, help="result JSON (resumes from <out>.state.npz)")
+    p.add_argument("--no-progress", action="store_true")
+    add_config_args(p, PlannerConfig, prefix="plan-", skip=("method",))
+    p.set_defaults(fn=cmd_evaluate)
+
+    p = sub.add_parser("report", help="table and figures from result files")
+    p.add_argument("results", nargs="+")
+    p.add_argument("--out", help="directory for table.md and the PNG figures")
+    p.add_argument("--reps", type=int, default=50000, help="bootstrap resamples")
+    p.set_defaults(fn=cmd_report)
+
+    p = sub.add_parser("generate", help="generate a D4RL-style dataset in MJX")
+    p.add_argument("--env", required=True, choices=["hopper", "walker2d", "halfcheetah"])
+    p.add_argument("--dataset", required=True, help="random, medium, medium-replay, medium-expert or expert")
+    p.add_argument("--out", required=True, help="hdf5 path")
+    p.add_argument("--n", type=int, default=None, help="transitions (default: D4RL's size)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--physics", default="gym")
+    p.set_defaults(fn=cmd_generate)
+
+    p = sub.add_parser("import-tt", help="import a released Trajectory Transformer checkpoint")
+    p.add_argument("--checkpoint", required=True, help="TT release dir with state_<epoch>.pt and args.json")
+    p.add_argument("--dataset", required=True, help="the D4RL hdf5 the model was trained on")
+    p.add_argument("--out", required=True, help="output model directory")
+    p.add_argument("--epoch", type=int, help="epoch to import (default: the newest)")
+    p.set_defaults(fn=cmd_import_tt)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.fn(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
