@@ -38,7 +38,8 @@ def test_train_evaluate_report_end_to_end(tmp_path, capsys):
     # the toy env has the learnable data's shapes (obs 2, act 1)
     assert cli.main(["evaluate", "--model", model, "--planner", "wsts", "--env", "toy", "--physics", "none",
                      "--seeds", "2", "--max-steps", "4", "--chunk-steps", "2", "--ref-returns", "0,4",
-                     "--plan-horizon", "2", "--plan-beam-width", "2", "--plan-context-transitions", "2", "--out", out, "--no-progress"]) == 0
+                     "--plan-horizon", "2", "--plan-beam-width", "2", "--plan-context-transitions", "2",
+                     "--out", out, "--no-progress"]) == 0
     result = json.load(open(out))
     assert result["complete"] and len(result["seeds"]) == 2 and result["planner"] == "wsts"
     assert all(np.isfinite(s["score"]) for s in result["seeds"])
