@@ -109,11 +109,14 @@ def holdout_windows(holdout_eps, discretizer: Discretizer, seq_transitions: int,
 
 def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = DataConfig(),
           model_cfg: ModelConfig | None = None, train_cfg: TrainConfig = TrainConfig(), progress: bool = True,
-          calibration_windows: int = 512, log=print, stop_after: int | None = None) -> TrainedModel | None:
+          calibration_windows: int = 512, log=print, stop_after: int | None = None,
+          time_budget_s: float | None = None) -> TrainedModel | None:
     """Train TT's GPT on an offline dataset, resumably. Returns the calibrated :class:`TrainedModel`.
 
     ``stop_after``: checkpoint and return ``None`` once this many steps are done (a time-boxed or interrupted
     run; calling ``train`` again with the same arguments resumes and continues the same schedule).
+    ``time_budget_s``: end training early once this much wall time has passed in this call, then calibrate and
+    export the model as usual; ``metadata["stopped_early"]`` records the step reached of the planned total.
     """
     from tqdm.auto import tqdm
 
@@ -159,7 +162,13 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
     tokens_per_step = train_cfg.batch_size * (model_cfg.block_size)
     bar = tqdm(total=total, initial=int(state.step), disable=not progress, desc="train", unit="step")
     last_saved = int(state.step)
+    started = time.perf_counter()
+    stopped_early = None
     while int(state.step) < total:
+        if time_budget_s is not None and time.perf_counter() - started > time_budget_s:
+            stopped_early = {"step": int(state.step), "planned_steps": total, "time_budget_s": time_budget_s}
+            log(f"[train] time budget reached at step {int(state.step)} of {total}")
+            break
         t0 = time.perf_counter()
         state, metrics = step_fn(state, store)
         loss = float(metrics["train/loss"])  # blocks
@@ -200,9 +209,19 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
     trained = TrainedModel(config=model_cfg, params=jax.device_get(state.params), discretizer=discretizer,
                            temperature=report["temperature"],
                            metadata={"dataset": dataset_path, "env_name": dataset.env_name, "steps": int(state.step),
-                                     "calibration": report})
+                                     "calibration": report, "stopped_early": stopped_early,
+                                     "reference_returns": _reference_returns(dataset)})
     trained.save(out_dir)
     return trained
+
+
+def _reference_returns(dataset: OfflineDataset) -> list[float] | None:
+    """(random, expert) returns recorded in a generated dataset's attributes, for normalized scores."""
+    attrs = dataset.metadata.get("attrs", dataset.metadata)
+    for lo, hi in (("random_return", "expert_return"), ("ref_random_return", "ref_expert_return")):
+        if lo in attrs and hi in attrs:
+            return [float(attrs[lo]), float(attrs[hi])]
+    return None
 
 
 def _standard_save(state: TrainState) -> Any:
