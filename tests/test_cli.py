@@ -46,3 +46,19 @@ def test_train_evaluate_report_end_to_end(tmp_path, capsys):
     assert cli.main(["report", out, "--out", str(tmp_path / "report"), "--reps", "200"]) == 0
     printed = capsys.readouterr().out
     assert "| dataset | env | EM-BS | WSTS | delta |" in printed
+
+
+def test_generate_random_dataset_and_missing_policies(tmp_path, capsys):
+    from wsts_jax.data import load_dataset
+
+    out = str(tmp_path / "toy-random.hdf5")
+    assert cli.main(["generate", "--env", "toy", "--dataset", "random", "--n", "3000", "--out", out]) == 0
+    ds = load_dataset(out)
+    assert ds.n_transitions == 3000 and ds.obs_dim == 2 and ds.source == "generated"
+    assert cli.main(["generate", "--env", "toy", "--dataset", "random", "--out", out]) == 0  # cached: made once
+    assert "exists" in capsys.readouterr().out
+    import pytest
+
+    with pytest.raises(SystemExit, match="no behaviour policies"):
+        cli.main(["generate", "--env", "toy", "--dataset", "medium", "--out", str(tmp_path / "m.hdf5"),
+                  "--policies", str(tmp_path)])

@@ -142,13 +142,57 @@ def cmd_report(args) -> int:
     return 0
 
 
-def cmd_generate(args) -> int:
-    from wsts_jax import behavior
+#: D4RL's dataset sizes, the default of ``generate --n``.
+D4RL_SIZES = {"random": 1_000_000, "medium": 1_000_000, "expert": 1_000_000, "medium-expert": 2_000_000,
+              "medium-replay": 300_000}
 
-    if not hasattr(behavior, "write_dataset"):
-        raise SystemExit("generate: behaviour-policy datasets are not available in this build")
-    behavior.write_dataset(args.out, env_name=args.env, kind=args.dataset, n_transitions=args.n,
-                           seed=args.seed, physics=args.physics)
+
+def default_policy_root() -> str:
+    import os
+
+    return os.path.join(os.path.dirname(__file__), "assets", "policies")
+
+
+def behaviour_policies(root: str, env: str, kind: str):
+    """The policy argument of ``generate_dataset`` from a policy tree ``<root>/<env>/{medium,expert,replay/step_*}``
+    (the layout ``benchmarks/gen_datasets.py`` writes), and the reference returns stored beside it."""
+    import glob
+    import json
+    import os
+
+    base = os.path.join(root, env)
+    if kind != "random" and not os.path.isdir(base):
+        raise SystemExit(f"generate: no behaviour policies for {env!r} under {root} (expected {base}/medium, "
+                         f"{base}/expert, {base}/replay/step_*); train them with benchmarks/gen_datasets.py")
+    refs_path = os.path.join(base, "reference_returns.json")
+    refs = json.load(open(refs_path))["reference_returns"] if os.path.exists(refs_path) else None
+    if kind == "random":
+        return None, refs
+    if kind in ("medium", "expert"):
+        return os.path.join(base, kind), refs
+    if kind == "medium-expert":
+        return (os.path.join(base, "medium"), os.path.join(base, "expert")), refs
+    steps = sorted(glob.glob(os.path.join(base, "replay", "step_*")), key=lambda p: int(p.rsplit("_", 1)[1]))
+    if not steps:
+        raise SystemExit(f"generate: no training snapshots under {base}/replay for medium-replay")
+    return steps, refs
+
+
+def cmd_generate(args) -> int:
+    import os
+
+    from wsts_jax.behavior import KINDS, generate_dataset, write_dataset
+
+    if args.dataset not in KINDS:
+        raise SystemExit(f"generate: --dataset must be one of {KINDS}, got {args.dataset!r}")
+    if os.path.exists(args.out) and not args.force:
+        print(f"{args.out} exists (generated once; --force to regenerate)")
+        return 0
+    policy, refs = behaviour_policies(args.policies or default_policy_root(), args.env, args.dataset)
+    n = args.n or D4RL_SIZES[args.dataset]
+    dataset = generate_dataset(args.env, args.dataset, policy, n, args.seed, args.physics, reference_returns=refs)
+    write_dataset(args.out, dataset)
+    print(dataset.summary())
     return 0
 
 
@@ -208,12 +252,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_report)
 
     p = sub.add_parser("generate", help="generate a D4RL-style dataset in MJX")
-    p.add_argument("--env", required=True, choices=["hopper", "walker2d", "halfcheetah"])
+    p.add_argument("--env", required=True, choices=["hopper", "walker2d", "halfcheetah", "toy"])
     p.add_argument("--dataset", required=True, help="random, medium, medium-replay, medium-expert or expert")
     p.add_argument("--out", required=True, help="hdf5 path")
     p.add_argument("--n", type=int, default=None, help="transitions (default: D4RL's size)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--physics", default="gym")
+    p.add_argument("--policies", help="behaviour-policy tree (default: the policies shipped in the package)")
+    p.add_argument("--force", action="store_true", help="regenerate even if --out exists")
     p.set_defaults(fn=cmd_generate)
 
     p = sub.add_parser("import-tt", help="import a released Trajectory Transformer checkpoint")
