@@ -122,8 +122,11 @@ def cmd_evaluate(args) -> int:
     elif model.metadata.get("reference_returns"):
         ref = tuple(model.metadata["reference_returns"])
     deltas = [float(d) for d in args.deltas.split(",")] if args.deltas else None
+    from wsts_jax.sharding import initialize_distributed
+
+    initialize_distributed()
     results = evaluate(model, planner_cfg, eval_cfg, args.out, dataset=dataset, deltas=deltas, ref_returns=ref,
-                       progress=not args.no_progress)
+                       progress=not args.no_progress, n_devices=args.devices)
     for r in results:
         scores = [s["score"] for s in r["seeds"]]
         print(json.dumps({"dataset": r["dataset"], "planner": r["planner"], "delta": r["delta"],
@@ -241,6 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ref-returns", help="random,expert returns for normalized scores (default D4RL's)")
     p.add_argument("--dataset-name", help="dataset name recorded in the results")
     p.add_argument("--out", required=True, help="result JSON (resumes from <out>.state.npz)")
+    p.add_argument("--devices", type=int, help="spread seeds x deltas over this many devices (default: all)")
     p.add_argument("--no-progress", action="store_true")
     add_config_args(p, PlannerConfig, prefix="plan-", skip=("method",))
     p.set_defaults(fn=cmd_evaluate)

@@ -31,6 +31,7 @@ from wsts_jax.evaluation.rollout import init_carry, make_rollout
 from wsts_jax.evaluation.stats import normalized_score
 from wsts_jax.model.checkpoint import TrainedModel, write_json_atomic
 from wsts_jax.planning.planners import make_gpt_planner
+from wsts_jax.sharding import batch_mesh, padded_size, replicate, shard_batch
 
 
 def _device_name() -> str:
@@ -80,7 +81,7 @@ def result_paths(out: str, deltas: list[float] | None) -> list[str]:
 def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConfig, out: str,
              dataset: str | None = None, deltas: list[float] | None = None,
              ref_returns: tuple[float, float] | None = None, progress: bool = True, log=print,
-             stop_after_chunks: int | None = None) -> list[dict]:
+             stop_after_chunks: int | None = None, n_devices: int | None = None) -> list[dict]:
     """Evaluate a planner by MPC for ``eval_cfg.n_seeds`` seeds (times ``deltas``) in one compiled batch.
 
     Args:
@@ -92,6 +93,9 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
       deltas: WSTS risk aversions to sweep (vmapped with the seeds); default ``[planner_cfg.delta]``.
       ref_returns: (random, expert) returns for the normalized score; default D4RL's for the env.
       stop_after_chunks: stop (resumably) after this many chunks, for time-boxed runs and tests.
+      n_devices: spread the batch (seeds x deltas) over this many devices with ``jax.sharding`` (default: all
+        visible devices). The batch is padded to a multiple of the device count; padded episodes are dropped.
+        Results do not depend on the device count.
 
     Returns:
       One result dict per delta (the contents of the result files).
@@ -119,11 +123,18 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
 
     run_chunk = jax.jit(make_rollout(env, layout, model.discretizer, make_plan, planner_cfg.context_transitions,
                                      eval_cfg.chunk_steps))
+    mesh = batch_mesh(n_devices)
+    total = n_seeds * n_deltas
+    pad = padded_size(total, mesh) - total
     seeds = np.tile(np.arange(eval_cfg.seed, eval_cfg.seed + n_seeds), n_deltas)
-    batch_deltas = np.repeat(np.asarray(deltas, np.float32), n_seeds)
+    seeds = np.concatenate([seeds, eval_cfg.seed + n_seeds + np.arange(pad)])  # padding episodes, dropped later
+    batch_deltas = np.concatenate([np.repeat(np.asarray(deltas, np.float32), n_seeds),
+                                   np.full(pad, deltas[0], np.float32)])
     keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(eval_cfg.seed), s))(jnp.asarray(seeds))
     carry = jax.vmap(lambda k, d: init_carry(env, layout, planner_cfg.context_transitions, k, d))(
         keys, jnp.asarray(batch_deltas))
+    carry = shard_batch(carry, mesh)
+    params = replicate(model.params, mesh)
 
     settings = {"planner": to_dict(planner_cfg), "eval": to_dict(eval_cfg), "deltas": deltas,
                 "model": to_dict(model.config), "temperature": model.temperature}
@@ -137,7 +148,7 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
         if meta.get("fingerprint") != fingerprint:
             raise ValueError(f"{state_path}: saved by an evaluation with other settings; delete it or use the "
                              f"same settings (saved {meta.get('settings')}, now {settings})")
-        carry = load_carry(state_path, carry)
+        carry = shard_batch(load_carry(state_path, carry), mesh)
         steps_done, timing = meta["steps_done"], meta["timing"]
         log(f"[evaluate] resumed at step {steps_done}")
 
@@ -165,29 +176,30 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
                 "seeds": rows, "device": _device_name(), "complete": complete, "steps_done": steps_done,
                 "reference_returns": list(ref_returns), "planner_config": to_dict(planner_cfg),
                 "eval_config": to_dict(eval_cfg), "temperature": model.temperature, "timing": dict(timing),
+                "n_devices": int(mesh.devices.size),
             })
         return out_list
 
     bar = tqdm(total=eval_cfg.max_steps, initial=steps_done, disable=not progress, desc="evaluate", unit="step")
     chunks = 0
-    while steps_done < eval_cfg.max_steps and not bool(jnp.all(carry.env.done)):
+    while steps_done < eval_cfg.max_steps and not bool(jnp.all(carry.env.done[:total])):
         t0 = time.perf_counter()
-        carry = run_chunk(model.params, carry)
+        carry = run_chunk(params, carry)
         carry.episode_return.block_until_ready()
         seconds = time.perf_counter() - t0
         # the first chunk of a process includes the compile; it is recorded apart from the run time
         timing["compile_s" if chunks == 0 and timing["run_s"] == 0.0 else "run_s"] += seconds
         steps_done += eval_cfg.chunk_steps
         chunks += 1
-        batch = n_seeds * n_deltas
+        batch = total
         timing["env_steps_per_s"] = (steps_done - eval_cfg.chunk_steps) * batch / max(timing["run_s"], 1e-9)
         save_carry(state_path, carry)
         write_json_atomic(meta_path, {"fingerprint": fingerprint, "settings": settings, "steps_done": steps_done,
                                       "timing": timing})
         for path, result in zip(paths, results(False), strict=True):
             write_json_atomic(path, result)
-        mean_return = float(jnp.mean(carry.episode_return))
-        bar.set_postfix(mean_return=f"{mean_return:.1f}", alive=int(jnp.sum(~carry.env.done)))
+        mean_return = float(jnp.mean(carry.episode_return[:total]))
+        bar.set_postfix(mean_return=f"{mean_return:.1f}", alive=int(jnp.sum(~carry.env.done[:total])))
         bar.update(eval_cfg.chunk_steps)
         if stop_after_chunks is not None and chunks >= stop_after_chunks:
             bar.close()
