@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
-import json
-import os
 import platform
 import statistics
 import subprocess
-import tempfile
 import time
 from collections.abc import Callable
 from typing import Any
 
 import jax
+
+from wsts_jax.io import write_json_atomic  # noqa: F401  (re-exported for the scripts)
 
 
 def device_info() -> dict[str, Any]:
@@ -52,12 +51,3 @@ def time_compiled(fn: Callable, *args, warmup: int = 3, repeats: int = 10) -> di
         times.append(time.perf_counter() - t0)
     return {"compile_s": compile_s, "median_s": statistics.median(times), "min_s": min(times),
             "max_s": max(times), "repeats": repeats}
-
-
-def write_json_atomic(path: str, data: Any) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-    os.replace(tmp, path)

@@ -20,7 +20,6 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from typing import Any
 
@@ -33,6 +32,7 @@ from wsts_jax.behavior.rollout import collect
 from wsts_jax.data.dataset import OfflineDataset, save_d4rl_hdf5
 from wsts_jax.envs import make_env
 from wsts_jax.envs.functional import FunctionalEnv
+from wsts_jax.io import atomic_path
 
 KINDS = ("random", "medium", "expert", "medium-expert", "medium-replay")
 INFO_KEYS = ("qpos", "qvel", "action_log_probs")
@@ -226,24 +226,14 @@ def write_dataset(path: str | os.PathLike, dataset: OfflineDataset, extra_attrs:
     temporary name in the same directory and renamed into place once complete.
     """
     path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
     attrs = {**dataset.metadata.get("attrs", {}), **(extra_attrs or {})}
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".hdf5", dir=directory)
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=".hdf5") as tmp:
         save_d4rl_hdf5(tmp, dataset, {k: _attr_value(v) for k, v in attrs.items()})
         with h5py.File(tmp, "a") as f:
             for key in INFO_KEYS:
                 value = dataset.metadata.get("infos", {}).get(key)
                 if value is not None:
                     f.create_dataset(f"infos/{key}", data=np.asarray(value, np.float32))
-        os.chmod(tmp, 0o644)  # mkstemp makes the file private; datasets are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
     return path
 
 

@@ -33,7 +33,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wsts_jax.model.checkpoint import load_params, save_params, write_json_atomic
+from wsts_jax.io import write_json_atomic
+from wsts_jax.model.checkpoint import load_params, save_params
 
 #: ``act(params, obs [obs_dim], key) -> (action [act_dim] float32, log_prob [] float32)``.
 ActFn = Callable[[Any, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]

@@ -17,12 +17,13 @@ import dataclasses
 import json
 import os
 import re
-import tempfile
 from collections.abc import Iterator, Mapping
 from typing import Any
 
 import h5py
 import numpy as np
+
+from wsts_jax.io import atomic_path
 
 D4RL_REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
 MINARI_EPISODE_KEYS = ("observations", "actions", "rewards", "terminations", "truncations")
@@ -515,11 +516,7 @@ def save_d4rl_hdf5(path: str | os.PathLike, dataset: OfflineDataset, attrs: Mapp
     Returns the path written.
     """
     path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".hdf5", dir=directory)
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=".hdf5") as tmp:
         with h5py.File(tmp, "w") as f:
             f.create_dataset("observations", data=dataset.observations)
             f.create_dataset("actions", data=dataset.actions)
@@ -533,9 +530,4 @@ def save_d4rl_hdf5(path: str | os.PathLike, dataset: OfflineDataset, attrs: Mapp
                 f.attrs["env_name"] = dataset.env_name
             for key, value in (attrs or {}).items():
                 f.attrs[str(key)] = value
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
     return path

@@ -17,13 +17,14 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+
+from wsts_jax.io import atomic_path, write_text_atomic
 
 KINDS = ("quantile", "uniform")
 _FORMAT_VERSION = 1
@@ -150,8 +151,9 @@ class Discretizer:
         directory = os.fspath(directory)
         os.makedirs(directory, exist_ok=True)
         edges = np.asarray(self.edges, np.float32)
-        _atomic_write(os.path.join(directory, _NPZ_NAME), lambda fh: np.savez(fh, edges=edges), binary=True)
-        _atomic_write(os.path.join(directory, _JSON_NAME), lambda fh: fh.write(self.to_json()), binary=False)
+        with atomic_path(os.path.join(directory, _NPZ_NAME), suffix=".npz") as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, edges=edges)
+        write_text_atomic(os.path.join(directory, _JSON_NAME), self.to_json())
         return directory
 
     @classmethod
@@ -288,14 +290,3 @@ def _decode(centers: Any, tokens: Any, n_bins: int) -> Any:
     return jnp.asarray(centers)[jnp.arange(k), tokens]
 
 
-def _atomic_write(path: str, write, *, binary: bool) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=directory)
-    try:
-        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as fh:
-            write(fh)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise

@@ -16,7 +16,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import tempfile
 import time
 from typing import Any
 
@@ -29,20 +28,14 @@ from wsts_jax.envs import make_env
 from wsts_jax.envs.registry import check_dataset_matches_env
 from wsts_jax.evaluation.rollout import init_carry, make_rollout
 from wsts_jax.evaluation.stats import normalized_score
-from wsts_jax.model.checkpoint import TrainedModel, write_json_atomic
+from wsts_jax.io import write_bytes_atomic, write_json_atomic
+from wsts_jax.model.checkpoint import TrainedModel
 from wsts_jax.planning.planners import make_gpt_planner
 from wsts_jax.sharding import batch_mesh, padded_size, replicate, shard_batch
 
 
 def _device_name() -> str:
     return jax.devices()[0].device_kind
-
-
-def _write_bytes_atomic(path: str, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)) or ".", prefix=".tmp-")
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
 
 
 def save_carry(path: str, carry: Any) -> None:
@@ -52,7 +45,7 @@ def save_carry(path: str, carry: Any) -> None:
     leaves = jax.tree_util.tree_leaves(jax.device_get(carry))
     buffer = io.BytesIO()
     np.savez(buffer, **{f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves)})
-    _write_bytes_atomic(path, buffer.getvalue())
+    write_bytes_atomic(path, buffer.getvalue())
 
 
 def load_carry(path: str, template: Any) -> Any:

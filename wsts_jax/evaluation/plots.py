@@ -8,12 +8,13 @@ state.
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+
+from wsts_jax.io import atomic_path
 
 PLANNER_LABELS = {"embs": "EM-BS", "wsts": "WSTS"}
 PLANNER_COLORS = {"embs": "tab:blue", "wsts": "tab:orange"}
@@ -21,20 +22,10 @@ PLANNER_COLORS = {"embs": "tab:blue", "wsts": "tab:orange"}
 
 def _save_atomic(fig: Figure, path: str | os.PathLike) -> str:
     """Render ``fig`` to ``path`` (PNG) via a temp file in the same directory and ``os.replace``."""
-    path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
     FigureCanvasAgg(fig)
-    fd, tmp = tempfile.mkstemp(suffix=".png.tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            fig.savefig(f, format="png", dpi=120, bbox_inches="tight")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    return path
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
+    return os.fspath(path)
 
 
 def _label(planner: str) -> str:

@@ -18,6 +18,7 @@ from collections.abc import Iterable, Mapping, Sequence
 import numpy as np
 
 from wsts_jax.evaluation import plots, stats
+from wsts_jax.io import write_json_atomic, write_text_atomic
 
 REQUIRED_KEYS = ("dataset", "env", "planner", "delta", "seeds", "device")
 REQUIRED_SEED_KEYS = ("seed", "return", "score", "length")
@@ -64,12 +65,7 @@ def load_results(paths: Iterable[str | os.PathLike]) -> list[dict]:
 def save_result(result: Mapping, path: str | os.PathLike) -> str:
     """Validate and write one result file atomically (temp file + ``os.replace``); returns the path."""
     validate_result(result, source=os.fspath(path))
-    path = os.fspath(path)
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(result, f, indent=2)
-    os.replace(tmp, path)
-    return path
+    return write_json_atomic(path, dict(result))
 
 
 def dataset_kind(result: Mapping) -> str:
@@ -153,14 +149,6 @@ def results_table(results: Sequence[Mapping], deltas: Mapping[str, float] | None
     return "\n".join(lines) + "\n"
 
 
-def _write_text_atomic(text: str, path: str) -> str:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-    return path
-
-
 def write_report(
     results: Sequence[Mapping],
     out_dir: str | os.PathLike,
@@ -177,7 +165,7 @@ def write_report(
     """
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
-    paths = {"table": _write_text_atomic(results_table(results, deltas), os.path.join(out_dir, "table.md"))}
+    paths = {"table": write_text_atomic(os.path.join(out_dir, "table.md"), results_table(results, deltas))}
     chosen = select_results(results, deltas)
     paths["box"] = plots.box_plot(list(chosen.values()), os.path.join(out_dir, "box.png"))
 

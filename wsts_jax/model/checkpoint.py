@@ -16,7 +16,6 @@ import dataclasses
 import json
 import os
 import shutil
-import tempfile
 from typing import Any
 
 import jax
@@ -25,26 +24,12 @@ import numpy as np
 
 from wsts_jax.configs import ModelConfig, from_dict, to_dict
 from wsts_jax.data.discretizer import Discretizer
+from wsts_jax.io import write_json_atomic
 from wsts_jax.model.gpt import GPT, layout_of
 from wsts_jax.types import TokenLayout
 
 MODEL_JSON = "model.json"
 PARAMS_DIR = "params"
-
-
-def write_json_atomic(path: str, data: Any) -> None:
-    """Write JSON to a temp file in the same directory, then rename it over ``path``."""
-    directory = os.path.dirname(os.path.abspath(path)) or "."
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".json")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, sort_keys=True)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 def save_params(directory: str, params) -> None:

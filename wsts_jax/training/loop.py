@@ -34,7 +34,8 @@ from wsts_jax.data import (
     make_token_store,
     split_holdout,
 )
-from wsts_jax.model.checkpoint import TrainedModel, write_json_atomic
+from wsts_jax.io import write_json_atomic
+from wsts_jax.model.checkpoint import TrainedModel
 from wsts_jax.model.gpt import GPT, init_params
 from wsts_jax.training import calibration
 from wsts_jax.training.core import (

@@ -1,0 +1,49 @@
+"""Atomic file writes: nothing the project writes is ever seen half written.
+
+Every writer goes through :func:`atomic_path`: the content is written to a temporary file in the destination's
+directory (same filesystem) and renamed over the destination only once complete; on any error the temporary
+file is removed and the destination is left as it was.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from collections.abc import Iterator
+from typing import Any
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[str]:
+    """Yield a temporary path beside ``path``; on success it is renamed to ``path`` (mode 0644)."""
+    path = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=directory)
+    os.close(fd)
+    try:
+        yield tmp
+        os.chmod(tmp, 0o644)  # mkstemp makes the file private; results are meant to be shared
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> str:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(data)
+    return os.fspath(path)
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> str:
+    with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
+    return os.fspath(path)
+
+
+def write_json_atomic(path: str | os.PathLike, data: Any) -> str:
+    return write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True))
