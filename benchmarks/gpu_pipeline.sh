@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # One device call, the whole study on one generated dataset (default halfcheetah medium-replay, gym physics):
 # behaviour policy (Brax PPO) -> D4RL-style dataset -> TT training (time-boxed) -> EM-BS and WSTS, 15 seeds x
-# 1000 MPC steps each. Every stage is time-boxed (seconds below, overridable) and writes to $OUT as it goes.
+# 1000 MPC steps each. Every stage is time-boxed (seconds below, overridable); at most 7 files go to $OUT
+# (the device returns 8): gen_results.json, policies tarball, returns plot, model.tar.gz (with metrics and
+# calibration), the two result JSONs, plus the caller's log.
 #   ENV=halfcheetah PRESET=halfcheetah-medium-replay PPO_S=90 TRAIN_S=100 EVAL_S=120 bash benchmarks/gpu_pipeline.sh
 set -u
 source benchmarks/gpu_env.sh
@@ -17,11 +19,11 @@ echo "dataset: $D ($(( $(date +%s) - t0 )) s)"
 [ -n "$D" ] || exit 1
 timeout $((TRAIN_S + 50)) python3 -m wsts_jax.cli train --dataset "$D" --out $W/model --preset $PRESET \
     --no-progress --time-budget-s $TRAIN_S --train-steps-per-call 250 --train-checkpoint-every 100000
-cp $W/model/metrics.jsonl $OUT/train_metrics.jsonl; cp $W/model/calibration.json $OUT/ 2>/dev/null
 tar czf $OUT/model.tar.gz -C $W --exclude model/train_state model
 echo "trained ($(( $(date +%s) - t0 )) s)"
 for P in wsts embs; do
   timeout $EVAL_S python3 -m wsts_jax.cli evaluate --model $W/model --planner $P --preset $PRESET --seeds 15 \
-      --chunk-steps 100 --dataset-name gen-$PRESET --out $OUT/gen-$PRESET.$P.json --no-progress
+      --chunk-steps 100 --dataset-name gen-$PRESET --out $W/results/gen-$PRESET.$P.json --no-progress
+  cp $W/results/gen-$PRESET.$P.json $OUT/ 2>/dev/null  # (partial if the time box cut it: "complete": false)
   echo "evaluated $P ($(( $(date +%s) - t0 )) s)"
 done
