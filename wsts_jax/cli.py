@@ -90,8 +90,9 @@ def cmd_train(args) -> int:
     data_cfg = config_from_args(DataConfig, args, prefix="data-")
     model_cfg = config_from_args(ModelConfig, args, model_base, prefix="model-")
     train_cfg = config_from_args(TrainConfig, args, train_base, prefix="train-")
+    args.devices = args.devices or None
     train(args.dataset, args.out, data_cfg, model_cfg, train_cfg, progress=not args.no_progress,
-          stop_after=args.stop_after, time_budget_s=args.time_budget_s)
+          stop_after=args.stop_after, time_budget_s=args.time_budget_s, n_devices=args.devices)
     return 0
 
 
@@ -224,6 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", help="D4RL dataset preset, e.g. hopper-medium-replay (TT's epochs and sizes)")
     p.add_argument("--stop-after", type=int, help="checkpoint and stop after this many steps (resumable)")
     p.add_argument("--time-budget-s", type=float, help="end training early after this wall time, then export")
+    p.add_argument("--devices", type=int, default=1, help="data parallelism over this many devices (0: all)")
     p.add_argument("--no-progress", action="store_true")
     add_config_args(p, DataConfig, prefix="data-")
     add_config_args(p, ModelConfig, prefix="model-", skip=("obs_dim", "act_dim", "n_bins", "seq_transitions"))

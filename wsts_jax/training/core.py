@@ -118,10 +118,16 @@ def loss_fn(params, model: GPT, inputs, targets, weights, dropout_key, determini
 
 
 def train_step(state: TrainState, store: TokenStore, model: GPT, tx: optax.GradientTransformation,
-               weights: jax.Array, batch_size: int) -> tuple[TrainState, dict]:
-    """One optimizer step on a batch sampled on device. Returns (state, metrics)."""
+               weights: jax.Array, batch_size: int, batch_sharding=None) -> tuple[TrainState, dict]:
+    """One optimizer step on a batch sampled on device. Returns (state, metrics).
+
+    ``batch_sharding``: a ``NamedSharding`` splitting the batch axis over a device mesh (data parallelism: the
+    compiler partitions the forward/backward and all-reduces the gradients); None on one device.
+    """
     key, key_batch, key_dropout = jax.random.split(state.key, 3)
     inputs, targets = sample_batch(store, key_batch, batch_size)
+    if batch_sharding is not None:
+        inputs, targets = jax.lax.with_sharding_constraint((inputs, targets), batch_sharding)
     loss, grads = jax.value_and_grad(loss_fn)(state.params, model, inputs, targets, weights, key_dropout)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
@@ -130,11 +136,11 @@ def train_step(state: TrainState, store: TokenStore, model: GPT, tx: optax.Gradi
 
 
 def train_steps(state: TrainState, store: TokenStore, model: GPT, tx: optax.GradientTransformation,
-                weights: jax.Array, batch_size: int, n_steps: int) -> tuple[TrainState, dict]:
+                weights: jax.Array, batch_size: int, n_steps: int, batch_sharding=None) -> tuple[TrainState, dict]:
     """``n_steps`` train steps in one ``lax.scan``; metrics are averaged over them."""
 
     def body(state, _):
-        return train_step(state, store, model, tx, weights, batch_size)
+        return train_step(state, store, model, tx, weights, batch_size, batch_sharding)
 
     state, metrics = jax.lax.scan(body, state, None, length=n_steps)
     return state, jax.tree_util.tree_map(jnp.mean, metrics)

@@ -22,6 +22,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
 from wsts_jax.configs import DataConfig, ModelConfig, TrainConfig, to_dict
 from wsts_jax.data import (
@@ -37,6 +38,7 @@ from wsts_jax.data import (
 from wsts_jax.io import write_json_atomic
 from wsts_jax.model.checkpoint import TrainedModel
 from wsts_jax.model.gpt import GPT, init_params
+from wsts_jax.sharding import batch_mesh, replicate
 from wsts_jax.training import calibration
 from wsts_jax.training.core import (
     TrainState,
@@ -111,13 +113,14 @@ def holdout_windows(holdout_eps, discretizer: Discretizer, seq_transitions: int,
 def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = DataConfig(),
           model_cfg: ModelConfig | None = None, train_cfg: TrainConfig = TrainConfig(), progress: bool = True,
           calibration_windows: int = 512, log=print, stop_after: int | None = None,
-          time_budget_s: float | None = None) -> TrainedModel | None:
+          time_budget_s: float | None = None, n_devices: int | None = 1) -> TrainedModel | None:
     """Train TT's GPT on an offline dataset, resumably. Returns the calibrated :class:`TrainedModel`.
 
     ``stop_after``: checkpoint and return ``None`` once this many steps are done (a time-boxed or interrupted
     run; calling ``train`` again with the same arguments resumes and continues the same schedule).
     ``time_budget_s``: end training early once this much wall time has passed in this call, then calibrate and
     export the model as usual; ``metadata["stopped_early"]`` records the step reached of the planned total.
+    ``n_devices``: data parallelism over this many devices (None: all visible); the batch must divide evenly.
     """
     from tqdm.auto import tqdm
 
@@ -157,8 +160,17 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
         log(f"[train] resumed from step {int(state.step)}")
         _trim_metrics(metrics_path, int(state.step))
 
+    batch_sharding = None
+    mesh = batch_mesh(n_devices)
+    if mesh.devices.size > 1:
+        if train_cfg.batch_size % mesh.devices.size:
+            raise ValueError(f"batch size {train_cfg.batch_size} does not split over {mesh.devices.size} devices")
+        batch_sharding = NamedSharding(mesh, PartitionSpec("batch"))
+        state, store = replicate(state, mesh), replicate(store, mesh)
+        log(f"[train] data parallel over {mesh.devices.size} devices")
     step_fn = jax.jit(functools.partial(train_steps, model=model, tx=tx, weights=weights,
-                                        batch_size=train_cfg.batch_size, n_steps=chunk), donate_argnums=(0,))
+                                        batch_size=train_cfg.batch_size, n_steps=chunk,
+                                        batch_sharding=batch_sharding), donate_argnums=(0,))
     lr = learning_rate_schedule(train_cfg, store.n_windows)
     tokens_per_step = train_cfg.batch_size * (model_cfg.block_size)
     bar = tqdm(total=total, initial=int(state.step), disable=not progress, desc="train", unit="step")
