@@ -12,7 +12,6 @@ Files for ``--out results/hopper-medium.wsts.json``:
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import os
@@ -207,6 +206,3 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
             os.remove(path)
     return final
 
-
-def planner_with_overrides(config: PlannerConfig, **overrides: Any) -> PlannerConfig:
-    return dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})

@@ -103,8 +103,7 @@ def mpc_step(params: Any, carry: RolloutCarry, env: FunctionalEnv, layout: Token
     obs_tokens = discretizer.encode(obs)  # the first obs_dim columns
     tokens, length = make_window(layout, context_transitions, carry.context.past, carry.context.n_past,
                                  obs_tokens)
-    action, info = make_plan(carry.delta)(params, tokens, length, key_plan)
-    action = jnp.clip(action, -1e3, 1e3)
+    action, info = make_plan(carry.delta)(params, tokens, length, key_plan)  # bin centres, always finite
     env_state = env.step(carry.env, action)
     live = ~carry.env.done
     context = context_push(carry.context, transition_tokens(layout, discretizer, obs, action, env_state.reward))

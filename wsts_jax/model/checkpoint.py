@@ -13,6 +13,7 @@ command that needs a model reads it with :func:`load_model`. Nothing is pickled.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import shutil
@@ -94,15 +95,15 @@ class TrainedModel:
         return directory
 
 
-_FORWARD_CACHE: dict = {}
+@functools.lru_cache(maxsize=8)
+def _jitted_forward(config: ModelConfig):
+    """One compiled full forward per (hashable, frozen) model config."""
+    model = GPT(config)
+    return jax.jit(lambda p, t: model.apply({"params": p}, t))
 
 
 def _forward(config: ModelConfig, params, tokens):
-    fn = _FORWARD_CACHE.get(config)
-    if fn is None:
-        model = GPT(config)
-        fn = _FORWARD_CACHE[config] = jax.jit(lambda p, t: model.apply({"params": p}, t))
-    return fn(params, tokens)
+    return _jitted_forward(config)(params, tokens)
 
 
 def load_model(directory: str) -> TrainedModel:
