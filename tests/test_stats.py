@@ -164,6 +164,12 @@ def test_results_table_exact():
     assert report.results_table(SYNTHETIC) == expected
     table = report.results_table(SYNTHETIC, deltas={"hopper-medium": 2.0})
     assert "| medium | hopper | 70.0 ± 5.8 | 20.0 ± 5.8 | 2.0 |" in table
+    # no paper delta for an unknown dataset: the best delta is used, and flagged as chosen post hoc
+    renamed = [dict(r, dataset="x-medium") if r["dataset"] == "hopper-medium" else r for r in SYNTHETIC]
+    flagged = report.results_table(renamed)
+    assert "| 67.0 ± 0.6 | 0.5 * |" in flagged and "chosen after seeing the scores" in flagged
+    partial = report.results_table([dict(SYNTHETIC[0], complete=False)])
+    assert "70.0 ± 5.8 †" in partial and "incomplete evaluation" in partial
     only_embs = report.results_table(SYNTHETIC[:1])
     assert "| medium | hopper | 70.0 ± 5.8 | - |  |" in only_embs
     assert only_embs.endswith("| average | | 70.0 | - | |\n")

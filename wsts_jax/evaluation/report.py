@@ -17,6 +17,7 @@ from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from wsts_jax.configs import WSTS_DELTA
 from wsts_jax.evaluation import plots, stats
 from wsts_jax.io import write_json_atomic, write_text_atomic
 
@@ -87,8 +88,9 @@ def select_results(results: Sequence[Mapping], deltas: Mapping[str, float] | Non
     """Group results to {(dataset, planner): result} with one delta per cell.
 
     Results with equal (dataset, planner, delta) are merged (their seeds concatenated). If a dataset has
-    WSTS results at several deltas, ``deltas[dataset]`` picks one; otherwise the delta with the highest mean
-    score is used (as the paper's Table 1 reports the chosen delta; note this selection is optimistic).
+    WSTS results at several deltas, ``deltas[dataset]`` picks one; else the paper's delta for that dataset
+    (``configs.WSTS_DELTA``) if it was evaluated; else the delta with the highest mean score, which is chosen
+    after seeing the scores: such a result is marked ``"post_hoc_delta": True`` (the table flags it).
     """
     merged: dict = {}
     for r in results:
@@ -107,8 +109,13 @@ def select_results(results: Sequence[Mapping], deltas: Mapping[str, float] | Non
             if want not in by_delta:
                 raise ValueError(f"{dataset}: no wsts result at delta {want}, have {sorted(by_delta)}")
             chosen[(dataset, planner)] = by_delta[want]
+        elif len(by_delta) == 1:
+            chosen[(dataset, planner)] = next(iter(by_delta.values()))
+        elif WSTS_DELTA.get(dataset.removeprefix("gen-")) in by_delta:
+            chosen[(dataset, planner)] = by_delta[WSTS_DELTA[dataset.removeprefix("gen-")]]
         else:
-            chosen[(dataset, planner)] = max(by_delta.values(), key=lambda r: _scores(r).mean())
+            best = max(by_delta.values(), key=lambda r: _scores(r).mean())
+            chosen[(dataset, planner)] = {**best, "post_hoc_delta": True}
     return chosen
 
 
@@ -130,6 +137,7 @@ def results_table(results: Sequence[Mapping], deltas: Mapping[str, float] | None
     order = sorted(datasets, key=lambda d: _row_key(d, *datasets[d]))
     lines = ["| dataset | env | EM-BS | WSTS | delta |", "|---|---|---|---|---|"]
     means = {p: [] for p in PLANNERS}
+    notes = {"partial": False, "post_hoc": False}
     for dataset in order:
         kind, env = datasets[dataset]
         cells = []
@@ -140,12 +148,21 @@ def results_table(results: Sequence[Mapping], deltas: Mapping[str, float] | None
                 continue
             mean, se = stats.mean_and_stderr(_scores(r))
             means[planner].append(mean)
-            cells.append(f"{mean:.1f} ± {se:.1f}")
+            partial = r.get("complete") is False
+            notes["partial"] |= partial
+            cells.append(f"{mean:.1f} ± {se:.1f}" + (" †" if partial else ""))
         wsts = chosen.get((dataset, "wsts"))
         delta = _fmt_delta(wsts["delta"]) if wsts is not None else ""
+        if wsts is not None and wsts.get("post_hoc_delta"):
+            delta += " *"
+            notes["post_hoc"] = True
         lines.append(f"| {kind} | {env} | {cells[0]} | {cells[1]} | {delta} |")
     avg = [f"{np.mean(means[p]):.1f}" if means[p] else "-" for p in PLANNERS]
     lines.append(f"| average | | {avg[0]} | {avg[1]} | |")
+    if notes["partial"]:
+        lines.append("\n† incomplete evaluation: episodes were cut before their end (partial returns).")
+    if notes["post_hoc"]:
+        lines.append("\n* delta chosen after seeing the scores (highest mean of those evaluated): optimistic.")
     return "\n".join(lines) + "\n"
 
 
