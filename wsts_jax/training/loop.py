@@ -214,7 +214,10 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
     if holdout_eps.n_episodes > 0:
         inputs, targets = holdout_windows(holdout_eps, discretizer, data_cfg.seq_transitions, calibration_windows)
         logits = jax.jit(lambda p, x: model.apply({"params": p}, x))(state.params, inputs)
-        report = calibration.calibration_report(logits.reshape(-1, logits.shape[-1]), targets.reshape(-1))
+        # calibrate on real tokens only: the stop padding after an episode's end is trivially predictable
+        flat_logits, flat_targets = logits.reshape(-1, logits.shape[-1]), targets.reshape(-1)
+        real = np.asarray(flat_targets != model_cfg.n_bins)
+        report = calibration.calibration_report(flat_logits[real], flat_targets[real])
         report["holdout/loss"] = float(eval_loss(state.params, model, inputs, targets, weights))
         write_json_atomic(os.path.join(out_dir, "calibration.json"), report)
         log(f"[train] calibration: temperature {report['temperature']:.3f}, NLL {report['nll_before']:.4f} -> "
