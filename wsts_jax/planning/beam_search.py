@@ -222,8 +222,8 @@ class BeamSearch:
         idx, weights, rank = self.select(key_select, mu, var, cfg.beam_width)
         # The kept beams' caches are rebuilt by the next window re-encode, so they are not gathered (a copy of
         # M caches per step); the slice only keeps the carry's shape.
-        kept = cand.replace(cache=jax.tree_util.tree_map(lambda x: x[: cfg.beam_width], cand.cache))
-        kept = kept.replace(cache=None).map_beams(lambda x: x[idx]).replace(cache=kept.cache)
+        shape_only = jax.tree_util.tree_map(lambda x: x[: cfg.beam_width], cand.cache)
+        kept = cand.replace(cache=None).map_beams(lambda x: x[idx]).replace(cache=shape_only)
         n_distinct = portfolio.count_distinct(idx, mu.shape[0])
         return kept, (cand, mu, var, weights, rank, n_distinct)
 
