@@ -275,7 +275,10 @@ def test_wsts_weights_are_a_distribution_and_beams_shrink(params):
     w = np.asarray(info.weights)
     assert (w >= 0).all() and abs(w.sum() - 1) < 1e-5
     assert (np.asarray(info.n_distinct) <= 8).all() and (np.asarray(info.n_distinct) >= 1).all()
-    assert int(np.argmax(w)) == int(np.argmax(np.asarray(info.weights)))
+    # the executed trajectory is the final candidate with the largest weight
+    best = int(np.argmax(w))
+    np.testing.assert_allclose(float(info.predicted_return), float(info.mu[best]), rtol=1e-6)
+    np.testing.assert_allclose(float(info.predicted_std), float(np.sqrt(info.var[best])), rtol=1e-5)
 
 
 def test_bad_planner_config_is_an_error():
