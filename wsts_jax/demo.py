@@ -1,7 +1,7 @@
 """``wsts-jax demo``: the whole pipeline on an embedded default that runs on a laptop CPU in minutes.
 
 1. an offline dataset from the toy point-mass task (pure JAX), collected by a family of noisy PD controllers
-   of mixed quality (a "medium-replay"-like mix), written in the D4RL hdf5 layout;
+   of mixed, mostly poor quality (a "medium-replay"-like mix), written in the D4RL hdf5 layout;
 2. a small Trajectory Transformer trained briefly on it (same code path as ``wsts-jax train``);
 3. EM-BS and WSTS evaluated by MPC on a few seeds (same code path as ``wsts-jax evaluate``), with scores
    normalized by the random and best-controller returns measured in the same environment;
@@ -38,6 +38,7 @@ class DemoConfig:
                                            delta=0.5)
     seeds: int = 5
     chunk_steps: int = 25
+    max_quality: float = 0.3  # behaviour controllers' quality is drawn from [0, max_quality] (mostly poor)
 
 
 DEMO_PRESETS = {
@@ -55,16 +56,18 @@ def pd_policy(gains: jax.Array, noise: jax.Array, obs: jax.Array) -> jax.Array:
     return jnp.clip(-(gains[0] * obs[0] + gains[1] * obs[1]) + noise, -1.0, 1.0)
 
 
-def collect(env, key: jax.Array, n_episodes: int, steps: int, quality: jax.Array | None = None):
+def collect(env, key: jax.Array, n_episodes: int, steps: int, quality: jax.Array | None = None,
+            max_quality: float = 1.0):
     """Roll out ``n_episodes`` episodes of noisy PD controllers in one compiled scan (vmapped over episodes).
 
-    ``quality`` ``[n_episodes]`` in [0, 1] scales the gains and shrinks the noise (0: random actions).
+    ``quality`` ``[n_episodes]`` in [0, 1] scales the gains and shrinks the noise (0: random actions); by default
+    it is drawn uniformly from ``[0, max_quality]``.
     Returns numpy arrays ``obs [E, S, 2]``, ``act [E, S, 1]``, ``rew [E, S]``, ``done [E, S]``,
     ``terminated [E, S]`` where ``S = steps``.
     """
     k_q, k_reset, k_noise = jax.random.split(key, 3)
     if quality is None:
-        quality = jax.random.uniform(k_q, (n_episodes,))
+        quality = jax.random.uniform(k_q, (n_episodes,), maxval=max_quality)
     gains = quality[:, None] * jnp.array([2.0, 3.0])
     noise_scale = 1.5 * (1.0 - quality) + 0.1
 
@@ -84,9 +87,9 @@ def collect(env, key: jax.Array, n_episodes: int, steps: int, quality: jax.Array
     return jax.device_get((obs, act, rew, done, term, was_done))
 
 
-def make_dataset(env, key: jax.Array, n_episodes: int, steps: int) -> OfflineDataset:
+def make_dataset(env, key: jax.Array, n_episodes: int, steps: int, max_quality: float = 1.0) -> OfflineDataset:
     """The demo dataset: episodes cut at termination or the step limit, D4RL's terminal/timeout flags."""
-    obs, act, rew, done, term, was_done = collect(env, key, n_episodes, steps)
+    obs, act, rew, done, term, was_done = collect(env, key, n_episodes, steps, max_quality=max_quality)
     keep = ~np.asarray(was_done)  # [E, S] steps taken before the episode ended
     terminals = np.asarray(term) & keep
     timeouts = np.asarray(done) & ~np.asarray(term) & keep
@@ -118,7 +121,7 @@ def run_demo(out_dir: str = "wsts-demo", preset: str = "small", log=print) -> di
     data_path = os.path.join(out_dir, "toy-mixed.hdf5")
     ref = reference_returns(env, jax.random.PRNGKey(1), cfg.episode_steps)
     if not os.path.exists(data_path):
-        dataset = make_dataset(env, jax.random.PRNGKey(0), cfg.episodes, cfg.episode_steps)
+        dataset = make_dataset(env, jax.random.PRNGKey(0), cfg.episodes, cfg.episode_steps, cfg.max_quality)
         save_d4rl_hdf5(data_path, dataset, attrs={"random_return": ref[0], "expert_return": ref[1]})
     log(f"[demo] 1/4 dataset {data_path}: reference returns random {ref[0]:.1f}, best controller {ref[1]:.1f}")
 
