@@ -1,0 +1,28 @@
+"""`wsts-jax demo` end to end at a tiny size: data -> model -> both planners -> table and plots."""
+
+import dataclasses
+import json
+import os
+
+from wsts_jax import demo
+from wsts_jax.configs import PlannerConfig, TrainConfig
+
+
+def test_demo_pipeline_end_to_end(tmp_path, monkeypatch):
+    tiny = dataclasses.replace(
+        demo.DEMO_PRESETS["small"], episodes=30, episode_steps=20, seeds=2, chunk_steps=10,
+        train=TrainConfig(batch_size=16, n_epochs=1, warmup_epochs=0.2, final_epochs=1, steps_per_call=20,
+                          max_steps=40),
+        planner=PlannerConfig(horizon=2, beam_width=2, n_expand=2, context_transitions=3, delta=0.5))
+    monkeypatch.setitem(demo.DEMO_PRESETS, "tiny", tiny)
+    out = str(tmp_path / "demo")
+    summary = demo.run_demo(out, "tiny", log=lambda *_: None)
+    assert "| dataset | env | EM-BS | WSTS | delta |" in summary["table"]
+    for path in summary["results"]:
+        result = json.load(open(path))
+        assert result["complete"] and len(result["seeds"]) == 2
+    assert os.path.exists(os.path.join(out, "report", "box.png"))
+    assert json.load(open(os.path.join(out, "demo.json")))["model"] == os.path.join(out, "model")
+    # rerunning reuses the dataset and the trained model (each stage reads the previous stage's artifact)
+    again = demo.run_demo(out, "tiny", log=lambda *_: None)
+    assert again["table"] == summary["table"]
