@@ -65,9 +65,11 @@ def main():
             keys = jax.random.split(jax.random.PRNGKey(batch), batch)
             carry = jax.vmap(lambda k, plan_cfg=plan_cfg: init_carry(env, layout, plan_cfg.context_transitions, k,
                                                                      plan_cfg.delta))(keys)
+            print(f"compiling {method} batch {batch} ...", flush=True)
             t0 = time.perf_counter()
             compiled = run.lower(params, carry).compile()
             compile_s = time.perf_counter() - t0
+            print(f"  compiled in {compile_s:.1f} s", flush=True)
             case = {"preset": args.preset, "physics": args.physics, "method": method, "batch": batch,
                     "compile_s": compile_s, "horizon": plan_cfg.horizon, "beam_width": plan_cfg.beam_width,
                     "chunk_s": []}
@@ -82,6 +84,10 @@ def main():
                 case.update(steps=steps, run_s=run_s, env_steps_per_s=batch * steps / run_s,
                             ms_per_mpc_step=1e3 * run_s / steps, mean_return=float(jnp.mean(out.episode_return)))
                 write_json_atomic(args.out, results)
+                print(f"  chunk {len(case['chunk_s'])}: {steps} steps in {run_s:.1f} s", flush=True)
+                if time.time() - start > args.deadline_s:
+                    print("deadline reached inside the episode; stopping", flush=True)
+                    return
             print(f"MPC {args.preset} {method:5s} batch {batch:3d} x {args.steps} steps: run {run_s:.1f} s "
                   f"({case['env_steps_per_s']:.1f} env-steps/s, {case['ms_per_mpc_step']:.1f} ms/step), "
                   f"compile {compile_s:.1f} s", flush=True)
