@@ -46,6 +46,7 @@ def main():
     layout = TokenLayout(model_cfg.obs_dim, model_cfg.act_dim, model_cfg.n_bins)
     params = init_params(model_cfg, jax.random.PRNGKey(0))
     rows = np.random.default_rng(0).normal(size=(20_000, layout.transition_dim)).astype(np.float32)
+    rows[:, layout.act_slice] = np.clip(rows[:, layout.act_slice], -1.0, 1.0)  # inside the env's action bounds
     discretizer = fit(rows, model_cfg.n_bins)
     centers = jnp.asarray(discretizer.centers)
     env = make_env(env_name, args.physics, max_steps=args.steps)

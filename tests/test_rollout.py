@@ -33,6 +33,7 @@ TINY_PLAN = PlannerConfig(method="wsts", horizon=2, beam_width=2, n_expand=2, de
 
 def toy_model(seed=0) -> TrainedModel:
     rows = np.random.default_rng(seed).normal(size=(500, TOY.transition_dim)).astype(np.float32)
+    rows[:, TOY.act_slice] = np.clip(rows[:, TOY.act_slice], -1.0, 1.0)  # the toy env's action bounds
     return TrainedModel(config=TOY_MODEL, params=init_params(TOY_MODEL, jax.random.PRNGKey(seed)),
                         discretizer=fit(rows, 10), temperature=1.0, metadata={"env_name": "toy"})
 
@@ -156,6 +157,7 @@ def test_brax_halfcheetah_mpc_end_to_end(tmp_path):
     """A few MPC steps of a tiny random model in Brax's halfcheetah (MJX) with WSTS (EM-BS shares the code)."""
     cfg_model = ModelConfig(obs_dim=17, act_dim=6, n_bins=8, seq_transitions=6, n_layer=1, n_head=1, n_embd=8)
     rows = np.random.default_rng(0).normal(size=(300, cfg_model.transition_dim)).astype(np.float32)
+    rows[:, 17:23] = np.clip(rows[:, 17:23], -1.0, 1.0)  # halfcheetah's action bounds
     model = TrainedModel(config=cfg_model, params=init_params(cfg_model, jax.random.PRNGKey(0)),
                          discretizer=fit(rows, 8), metadata={"env_name": "halfcheetah-toy"})
     cfg = EvalConfig(env="halfcheetah", physics="brax", n_seeds=2, max_steps=3, chunk_steps=3)
@@ -165,3 +167,14 @@ def test_brax_halfcheetah_mpc_end_to_end(tmp_path):
                           log=lambda *_: None)[0]
         assert result["complete"] and [s["length"] for s in result["seeds"]] == [3, 3]
         assert all(np.isfinite(s["return"]) for s in result["seeds"])
+
+
+def test_actions_outside_env_bounds_are_an_error(tmp_path):
+    """A model whose training actions exceed the env's action bounds (here ±1) was trained for another env."""
+    rows = np.random.default_rng(0).normal(size=(500, TOY.transition_dim)).astype(np.float32)
+    rows[:, TOY.obs_dim] *= 5.0  # actions up to about ±15
+    model = TrainedModel(config=TOY_MODEL, params=init_params(TOY_MODEL, jax.random.PRNGKey(0)),
+                         discretizer=fit(rows, 10))
+    with pytest.raises(ValueError, match="action"):
+        evaluate(model, TINY_PLAN, EvalConfig(env="toy", physics=None, n_seeds=1, max_steps=2),
+                 str(tmp_path / "x.json"), ref_returns=(0.0, 1.0), progress=False)

@@ -97,7 +97,9 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     from wsts_jax.envs.registry import D4RL_REF
 
     env = make_env(eval_cfg.env, eval_cfg.physics, max_steps=eval_cfg.max_steps)
-    check_dataset_matches_env(model.config.obs_dim, model.config.act_dim, None, env)
+    edges = np.asarray(model.discretizer.edges)[model.layout.act_slice]  # [act_dim, N + 1]
+    action_bounds = (edges[:, 0], edges[:, -1])  # the training data's action range
+    check_dataset_matches_env(model.config.obs_dim, model.config.act_dim, action_bounds, env)
     if ref_returns is None:
         if eval_cfg.env not in D4RL_REF:
             raise ValueError(f"no reference returns for env {eval_cfg.env!r}: pass ref_returns=(random, expert)")
