@@ -216,10 +216,14 @@ def _reward_follows_action(tokens, position):
                      jnp.where(column_next == LAYOUT.reward_col, reward_logits, other))
 
 
-@pytest.mark.parametrize("method", ["embs", "wsts"])
-def test_fake_model_exact_plan(method):
-    """Reward bin = a_0 + a_1, so the best plan takes action bin 2 twice at every step."""
-    config = PlannerConfig(method=method, horizon=3, beam_width=8, n_expand=4, cdf_act=None, delta=0.0)
+@pytest.mark.parametrize(("method", "covariance", "delta"),
+                         [("embs", "diagonal", 0.0), ("wsts", "diagonal", 0.0), ("wsts", "qp", 0.0),
+                          ("wsts", "qp", 0.5)])
+def test_fake_model_exact_plan(method, covariance, delta):
+    """Reward bin = a_0 + a_1, so the best plan takes action bin 2 twice at every step (also with WSTS's
+    jaxopt QP option; a deterministic model has zero variance, so any delta keeps only the best)."""
+    config = PlannerConfig(method=method, horizon=3, beam_width=8, n_expand=4, cdf_act=None, delta=delta,
+                           covariance=covariance)
     plan = jax.jit(make_planner(config, LAYOUT, CENTERS, _fake_decoder(_reward_follows_action)))
     tokens, length = _window(2)
     action, info = plan(None, tokens, length, jax.random.PRNGKey(0))
