@@ -45,6 +45,7 @@ from wsts_jax.behavior import (
 )
 from wsts_jax.behavior.train import save_snapshot
 from wsts_jax.envs import make_env
+from wsts_jax.io import atomic_path
 
 
 def _plot(path: str, env_name: str, evals: dict, steps, curve) -> None:
@@ -70,10 +71,8 @@ def _plot(path: str, env_name: str, evals: dict, steps, curve) -> None:
 
 
 def _tar(path: str, root: str, name: str) -> None:
-    tmp = path + ".tmp"
-    with tarfile.open(tmp, "w:gz") as tar:
+    with atomic_path(path, suffix=".tar.gz") as tmp, tarfile.open(tmp, "w:gz") as tar:
         tar.add(os.path.join(root, name), arcname=name)
-    os.replace(tmp, path)
 
 
 def run_env(env_name: str, args, results: dict, save) -> None:

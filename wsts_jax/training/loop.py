@@ -35,7 +35,7 @@ from wsts_jax.data import (
     make_token_store,
     split_holdout,
 )
-from wsts_jax.io import write_json_atomic
+from wsts_jax.io import write_json_atomic, write_text_atomic
 from wsts_jax.model.checkpoint import TrainedModel
 from wsts_jax.model.gpt import GPT, init_params
 from wsts_jax.sharding import batch_mesh, replicate
@@ -88,11 +88,7 @@ def _trim_metrics(path: str, step: int) -> None:
         return
     with open(path) as f:
         lines = [line for line in f if line.strip() and json.loads(line).get("step", 0) <= step]
-    write_lines = "".join(lines)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(write_lines)
-    os.replace(tmp, path)
+    write_text_atomic(path, "".join(lines))
 
 
 def prepare(dataset: OfflineDataset, data_cfg: DataConfig):
