@@ -71,7 +71,7 @@ def test_decode_jit_and_batched_forward(params):
     np.testing.assert_allclose(batched, single, atol=1e-5)
     assert batched.shape == (3, 10, CFG.n_bins + 1)
     dh = CFG.n_embd // CFG.n_head
-    cache = DecodeCache(k=jnp.full((2, 10, 2, dh), 7.0), v=jnp.full((2, 10, 2, dh), -7.0))  # poisoned slots
+    cache = DecodeCache(k=jnp.full((2, 2, 10, dh), 7.0), v=jnp.full((2, 2, 10, dh), -7.0))  # poisoned slots
     decode = jax.jit(lambda p, t, i, c: model.apply({"params": p}, t, i, c, method=GPT.decode))
     out, _ = decode(params, tokens[0, 0], jnp.int32(0), cache)
     assert out.shape == (CFG.n_bins + 1,) and out.dtype == jnp.float32

@@ -39,13 +39,63 @@ def attention_mask(layout: TokenLayout, n_queries: int, n_keys: int, query_offse
 class DecodeCache:
     """Keys and values of every layer for one stream's window.
 
+    Head-major, so that a single query attends with plain batched matmuls over (head) with no transposed copy
+    of the cache, and a token's write is one in-place dynamic update of the stacked buffer.
+
     Attributes:
-      k: ``[n_layer, C, H, Dh]`` keys, slot ``j`` holds window position ``j``.
-      v: ``[n_layer, C, H, Dh]`` values.
+      k: ``[n_layer, H, C, Dh]`` keys, slot ``j`` holds window position ``j``.
+      v: ``[n_layer, H, C, Dh]`` values.
     """
 
     k: jax.Array
     v: jax.Array
+
+
+@struct.dataclass
+class BranchCache:
+    """The few tokens a candidate adds on top of its beam's (shared, read-only) :class:`DecodeCache`.
+
+    During expansion ``E`` candidates share one beam's window; each keeps only its own new keys/values.
+
+    Attributes:
+      k: ``[n_layer, H, S, Dh]`` keys; slot ``j`` holds window position ``start + j``.
+      v: ``[n_layer, H, S, Dh]`` values.
+      start: ``[]`` int, the window position of slot 0 (the beam's length when the branch was made).
+    """
+
+    k: jax.Array
+    v: jax.Array
+    start: jax.Array
+
+
+def _attend_one(q: jax.Array, segments, attention: str) -> jax.Array:
+    """Attention of one query over key/value segments that share one softmax.
+
+    q ``[H, Dh]``; segments: ``(k [H, S_i, Dh], v [H, S_i, Dh], mask [S_i])`` tuples. ``attention="dot"`` uses
+    batched matmuls (float32 accumulation), ``"reduce"`` multiply-reduce passes in float32. Returns float32
+    ``[H * Dh]``.
+    """
+    if attention not in ("dot", "reduce"):
+        raise ValueError(f"unknown decode attention {attention!r}: expected 'dot' or 'reduce'")
+    f32 = jnp.float32
+    q = q.astype(f32) / jnp.sqrt(jnp.asarray(q.shape[-1], f32))
+    scores = []
+    for k, _, mask in segments:
+        if attention == "dot":
+            s = jnp.einsum("hd,hsd->hs", q.astype(k.dtype), k, preferred_element_type=f32)
+        else:
+            s = jnp.sum(q[:, None, :] * k.astype(f32), axis=-1)
+        scores.append(jnp.where(mask[None, :], s, jnp.finfo(f32).min))
+    probs = jax.nn.softmax(jnp.concatenate(scores, axis=-1), axis=-1)  # [H, sum S_i]
+    out, offset = 0.0, 0
+    for _, v, _ in segments:
+        p = probs[:, offset: offset + v.shape[-2]]
+        offset += v.shape[-2]
+        if attention == "dot":
+            out = out + jnp.einsum("hs,hsd->hd", p.astype(v.dtype), v, preferred_element_type=f32)
+        else:
+            out = out + jnp.sum(p[..., None] * v.astype(f32), axis=-2)
+    return out.reshape(-1)
 
 
 class Block(nn.Module):
@@ -91,20 +141,44 @@ class Block(nn.Module):
         x = x + self.resid_drop(attn, deterministic=deterministic)
         return self._mlp(x, deterministic), k, v
 
-    def decode(self, x: jax.Array, position: jax.Array, k_cache: jax.Array, v_cache: jax.Array,
-               key_mask: jax.Array):
-        """One token. x ``[D]`` at window ``position``; caches ``[C, H, Dh]``; key_mask ``[C]``.
-
-        Writes this token's key/value into slot ``position`` and attends over the visible slots.
-        Returns (x ``[D]``, k_cache, v_cache).
-        """
+    def _qkv(self, x: jax.Array):
         h = self.ln1(x)
-        q, k, v = (self._heads(f(h)) for f in (self.query, self.key, self.value))  # [H, Dh] each
-        k_cache = jax.lax.dynamic_update_slice(k_cache, k[None].astype(k_cache.dtype), (position, 0, 0))
-        v_cache = jax.lax.dynamic_update_slice(v_cache, v[None].astype(v_cache.dtype), (position, 0, 0))
-        attn = self._attend(q[None], k_cache, v_cache, key_mask[None], deterministic=True)[0]
-        x = x + self.proj(attn)
-        return self._mlp(x, deterministic=True), k_cache, v_cache
+        return tuple(self._heads(f(h)) for f in (self.query, self.key, self.value))  # [H, Dh] each
+
+    def _finish(self, x: jax.Array, attn: jax.Array) -> jax.Array:
+        x = x + self.proj(attn.astype(x.dtype))
+        return self._mlp(x, deterministic=True)
+
+    @staticmethod
+    def _write(buf: jax.Array, new: jax.Array, layer: int, slot: jax.Array) -> jax.Array:
+        """Write ``new [H, Dh]`` into slot ``slot`` of ``layer`` of ``buf [n_layer, H, S, Dh]``."""
+        return jax.lax.dynamic_update_slice(buf, new[None, :, None].astype(buf.dtype), (layer, 0, slot, 0))
+
+    def decode(self, x: jax.Array, position: jax.Array, cache: DecodeCache, layer: int, key_mask: jax.Array,
+               attention: str = "dot"):
+        """One token. x ``[D]`` at window ``position``; ``cache`` holds every layer, ``[n_layer, H, C, Dh]``.
+
+        Writes this token's key/value into slot ``position`` of ``layer`` and attends over the visible slots
+        (key_mask ``[C]``) with :func:`_attend_one`. Returns (x ``[D]``, cache).
+        """
+        q, k, v = self._qkv(x)
+        cache = DecodeCache(k=self._write(cache.k, k, layer, position), v=self._write(cache.v, v, layer, position))
+        attn = _attend_one(q, [(cache.k[layer], cache.v[layer], key_mask)], attention)
+        return self._finish(x, attn), cache
+
+    def decode_branch(self, x: jax.Array, position: jax.Array, base: DecodeCache, branch: BranchCache,
+                      layer: int, base_mask: jax.Array, branch_mask: jax.Array, attention: str = "dot"):
+        """One token of a candidate over its beam's read-only ``base`` cache plus its own ``branch``.
+
+        The token's key/value go to branch slot ``position - branch.start``; attention spans the base slots in
+        ``base_mask [C]`` and the branch slots in ``branch_mask [S]`` under one softmax. Returns (x, branch).
+        """
+        q, k, v = self._qkv(x)
+        slot = position - branch.start
+        branch = branch.replace(k=self._write(branch.k, k, layer, slot), v=self._write(branch.v, v, layer, slot))
+        attn = _attend_one(q, [(base.k[layer], base.v[layer], base_mask),
+                               (branch.k[layer], branch.v[layer], branch_mask)], attention)
+        return self._finish(x, attn), branch
 
 
 class GPT(nn.Module):
@@ -152,31 +226,53 @@ class GPT(nn.Module):
             x, k, v = block(x, mask, deterministic)
             ks.append(k)
             vs.append(v)
-        # [..., L, H, Dh] per layer -> [..., n_layer, L, H, Dh]
-        cache = DecodeCache(k=jnp.stack(ks, axis=-4), v=jnp.stack(vs, axis=-4))
+        # [..., L, H, Dh] per layer -> [..., n_layer, H, L, Dh]
+        head_major = lambda xs: jnp.swapaxes(jnp.stack(xs, axis=-4), -3, -2)  # noqa: E731
+        cache = DecodeCache(k=head_major(ks), v=head_major(vs))
         return self._logits(x, positions), cache
 
     def __call__(self, tokens: jax.Array, deterministic: bool = True) -> jax.Array:
         """tokens ``[..., L]`` raw ids -> logits ``[..., L, K]`` (training and reference path)."""
         return self.forward(tokens, deterministic)[0]
 
-    def decode(self, token: jax.Array, position: jax.Array, cache: DecodeCache):
+    def decode(self, token: jax.Array, position: jax.Array, cache: DecodeCache, attention: str = "dot"):
         """Append one raw token at window ``position`` of a single stream.
 
-        token ``[]`` int, position ``[]`` int (< cache capacity C), cache ``[n_layer, C, H, Dh]``.
+        token ``[]`` int, position ``[]`` int (< cache capacity C), cache ``[n_layer, H, C, Dh]``;
+        ``attention`` picks the decode attention kernel (see :func:`_attend_one`).
         Returns (logits ``[K]`` predicting the token at ``position + 1``, updated cache).
         """
-        capacity = cache.k.shape[-3]
-        slots = jnp.arange(capacity)
+        slots = jnp.arange(cache.k.shape[-2])
         key_mask = (slots <= position) & ~self.layout.is_value_position(slots)
         x = self._embed(token[None], position[None])[0]
-        ks, vs = [], []
         for i, block in enumerate(self.blocks):
-            x, k, v = block.decode(x, position, cache.k[i], cache.v[i], key_mask)
-            ks.append(k)
-            vs.append(v)
-        logits = self._logits(x[None], position[None])[0]
-        return logits, DecodeCache(k=jnp.stack(ks), v=jnp.stack(vs))
+            x, cache = block.decode(x, position, cache, i, key_mask, attention)
+        return self._logits(x[None], position[None])[0], cache
+
+    def decode_branch(self, token: jax.Array, position: jax.Array, base: DecodeCache, branch: BranchCache,
+                      attention: str = "dot"):
+        """Append one raw token at window ``position`` of a candidate that branched off ``base``.
+
+        The base cache holds the beam's window up to ``branch.start`` and is only read; the branch holds the
+        candidate's tokens from ``branch.start`` on. Same result as :meth:`decode` on the merged cache.
+        Returns (logits ``[K]``, updated branch).
+        """
+        base_slots = jnp.arange(base.k.shape[-2])
+        base_mask = (base_slots < branch.start) & ~self.layout.is_value_position(base_slots)
+        branch_pos = branch.start + jnp.arange(branch.k.shape[-2])
+        branch_mask = (branch_pos <= position) & ~self.layout.is_value_position(branch_pos)
+        x = self._embed(token[None], position[None])[0]
+        for i, block in enumerate(self.blocks):
+            x, branch = block.decode_branch(x, position, base, branch, i, base_mask, branch_mask, attention)
+        return self._logits(x[None], position[None])[0], branch
+
+
+def new_branch(cache: DecodeCache, start: jax.Array, n_slots: int) -> BranchCache:
+    """An empty :class:`BranchCache` of ``n_slots`` slots over ``cache`` (single stream), starting at window
+    position ``start``."""
+    shape = cache.k.shape[:-2] + (n_slots, cache.k.shape[-1])
+    zeros = jnp.zeros(shape, cache.k.dtype)
+    return BranchCache(k=zeros, v=zeros, start=jnp.asarray(start, jnp.int32))
 
 
 def init_params(config: ModelConfig, key: jax.Array):

@@ -39,10 +39,12 @@ class BeamState:
       tokens: ``[B, C + 1]`` window tokens of every beam (shared length ``length``).
       length: ``[]`` valid tokens in every beam's window.
       logits: ``[B, K]`` logits predicting each beam's next token.
-      cache: decoder state of every beam (``[B, ...]`` pytree).
+      cache: decoder state of every beam (``[B, ...]`` pytree; during expansion the B beams' states, shared
+        read-only by their candidates).
       plan: ``[B, H, T]`` raw tokens of the planned transitions.
       reward_mean: ``[B, H + 1]`` TT's ``rewards`` array: ``E[r_0..r_k]`` then ``E[V_k]`` at ``k + 1``.
       reward_var: ``[B, H + 1]`` the matching variances.
+      branch: during expansion, every candidate's own decoder branch state (``[M, ...]``), else ``None``.
     """
 
     tokens: jax.Array
@@ -52,11 +54,12 @@ class BeamState:
     plan: jax.Array
     reward_mean: jax.Array
     reward_var: jax.Array
+    branch: Any = None
 
     def map_beams(self, fn: Callable[[jax.Array], jax.Array]) -> BeamState:
         """Apply ``fn`` to every per-beam leaf (leading axis B); the shared ``length`` is left alone."""
         per_beam = {f: jax.tree_util.tree_map(fn, getattr(self, f))
-                    for f in ("tokens", "logits", "cache", "plan", "reward_mean", "reward_var")}
+                    for f in ("tokens", "logits", "cache", "plan", "reward_mean", "reward_var", "branch")}
         return self.replace(**per_beam)
 
 
@@ -122,6 +125,7 @@ class BeamSearch:
     decoder: Decoder
     centers: jax.Array  # [T, N] bin centres of every column (the discretizer's decode table)
     select: SelectFn
+    unroll: int | bool = 1  # lax.scan unroll of the per-token loops (True: fully unrolled)
 
     # ---- helpers over one candidate ------------------------------------------------------------------------
     def _moments(self, logits: jax.Array, column: int) -> tuple[jax.Array, jax.Array]:
@@ -134,10 +138,24 @@ class BeamSearch:
         return mean, var
 
     def _append(self, params, state_one, token, position):
-        """Decode one token for one candidate: (tokens [C+1], cache) -> (tokens, logits, cache)."""
+        """Decode one token for one beam: (tokens [C+1], cache) -> (tokens, logits, cache)."""
         tokens, cache = state_one
         logits, cache = self.decoder.decode(params, token, position, cache)
         return tokens.at[position].set(token), logits, cache
+
+    def _append_branch(self, params, tokens, base, branch, token, position):
+        """Decode one token for every candidate over its beam's shared state.
+
+        tokens ``[M, C+1]``, base ``[B, ...]``, branch ``[M, ...]`` (candidate ``e * B + b`` of beam ``b``),
+        token ``[M]`` -> (tokens, logits ``[M, K]``, branch).
+        """
+        n_cand, n_beams = tokens.shape[0], jax.tree_util.tree_leaves(base)[0].shape[0]
+        split = lambda x: x.reshape((n_cand // n_beams, n_beams) + x.shape[1:])  # noqa: E731  [M] -> [E, B]
+        merge = lambda x: x.reshape((n_cand,) + x.shape[2:])  # noqa: E731
+        step = lambda tok, st, br: self.decoder.step_branch(params, tok, position, st, br)  # noqa: E731
+        logits, branch = jax.vmap(jax.vmap(step), in_axes=(0, None, 0))(
+            split(token), base, jax.tree_util.tree_map(split, branch))
+        return tokens.at[:, position].set(token), merge(logits), jax.tree_util.tree_map(merge, branch)
 
     # ---- the step's phases, over all candidates --------------------------------------------------------------
     def _sample_actions(self, params, state: BeamState, key: jax.Array, step: jax.Array) -> BeamState:
@@ -145,20 +163,20 @@ class BeamSearch:
         n_cand = state.tokens.shape[0]
 
         def one_token(carry, inputs):
-            tokens, logits, cache, length, plan = carry
+            tokens, logits, branch, length, plan = carry
             key_i, i = inputs
             keys = jax.random.split(key_i, n_cand)
             token = jax.vmap(lambda k, lg: sample_token(k, lg, cfg.cdf_act, cfg.k_act, cfg.temperature))(
                 keys, logits)
-            tokens, logits, cache = jax.vmap(self._append, in_axes=(None, 0, 0, None))(
-                params, (tokens, cache), token, length)
+            tokens, logits, branch = self._append_branch(params, tokens, state.cache, branch, token, length)
             plan = plan.at[:, step, lay.obs_dim + i].set(token)
-            return (tokens, logits, cache, length + 1, plan), None
+            return (tokens, logits, branch, length + 1, plan), None
 
         keys = jax.random.split(key, lay.act_dim)
-        carry = (state.tokens, state.logits, state.cache, state.length, state.plan)
-        (tokens, logits, cache, length, plan), _ = jax.lax.scan(one_token, carry, (keys, jnp.arange(lay.act_dim)))
-        return state.replace(tokens=tokens, logits=logits, cache=cache, length=length, plan=plan)
+        carry = (state.tokens, state.logits, state.branch, state.length, state.plan)
+        (tokens, logits, branch, length, plan), _ = jax.lax.scan(
+            one_token, carry, (keys, jnp.arange(lay.act_dim)), unroll=self.unroll)
+        return state.replace(tokens=tokens, logits=logits, branch=branch, length=length, plan=plan)
 
     def _reward_and_value(self, params, state: BeamState, step: jax.Array) -> BeamState:
         """Greedy reward then value token; record their moments. The value token is only written: as a key it
@@ -166,15 +184,15 @@ class BeamSearch:
         lay = self.layout
         r_mean, r_var = jax.vmap(self._moments, in_axes=(0, None))(state.logits, lay.reward_col)
         r_token = jnp.argmax(state.logits, axis=-1).astype(jnp.int32)
-        tokens, logits, cache = jax.vmap(self._append, in_axes=(None, 0, 0, None))(
-            params, (state.tokens, state.cache), r_token, state.length)
+        tokens, logits, branch = self._append_branch(params, state.tokens, state.cache, state.branch, r_token,
+                                                     state.length)
         v_mean, v_var = jax.vmap(self._moments, in_axes=(0, None))(logits, lay.value_col)
         v_token = jnp.argmax(logits, axis=-1).astype(jnp.int32)
         tokens = tokens.at[:, state.length + 1].set(v_token)
         plan = state.plan.at[:, step, lay.reward_col].set(r_token).at[:, step, lay.value_col].set(v_token)
         reward_mean = state.reward_mean.at[:, step].set(r_mean).at[:, step + 1].set(v_mean)
         reward_var = state.reward_var.at[:, step].set(r_var).at[:, step + 1].set(v_var)
-        return state.replace(tokens=tokens, logits=logits, cache=cache, length=state.length + 2, plan=plan,
+        return state.replace(tokens=tokens, logits=logits, branch=branch, length=state.length + 2, plan=plan,
                              reward_mean=reward_mean, reward_var=reward_var)
 
     def candidate_moments(self, state: BeamState, step: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -208,22 +226,26 @@ class BeamSearch:
             return (tokens, logits, cache, length + 1, plan), None
 
         carry = (tokens, logits, cache, length, state.plan)
-        (tokens, logits, cache, length, plan), _ = jax.lax.scan(one_token, carry, jnp.arange(lay.obs_dim))
+        (tokens, logits, cache, length, plan), _ = jax.lax.scan(one_token, carry, jnp.arange(lay.obs_dim),
+                                                                unroll=self.unroll)
         return state.replace(tokens=tokens, logits=logits, cache=cache, length=length, plan=plan)
 
     def _expand_and_select(self, params, state: BeamState, key: jax.Array, step: jax.Array):
         cfg = self.config
         key_action, key_select = jax.random.split(key)
-        # [B, ...] -> [B * E, ...]: the whole block of beams repeated E times, as torch's x.repeat(E, 1)
-        cand = state.map_beams(lambda x: jnp.tile(x, (cfg.n_expand,) + (1,) * (x.ndim - 1)))
+        # [B, ...] -> [B * E, ...]: the whole block of beams repeated E times, as torch's x.repeat(E, 1). The
+        # beams' decoder states are not tiled: candidates share them and keep only their own branch states.
+        tile = lambda x: jnp.tile(x, (cfg.n_expand,) + (1,) * (x.ndim - 1))  # noqa: E731
+        branch = jax.vmap(self.decoder.make_branch, in_axes=(0, None))(state.cache, state.length)
+        cand = state.replace(cache=None).map_beams(tile).replace(
+            cache=state.cache, branch=jax.tree_util.tree_map(tile, branch))
         cand = self._sample_actions(params, cand, key_action, step)
         cand = self._reward_and_value(params, cand, step)
         mu, var = self.candidate_moments(cand, step)
         idx, weights, rank = self.select(key_select, mu, var, cfg.beam_width)
-        # The kept beams' caches are rebuilt by the next window re-encode, so they are not gathered (a copy of
-        # M caches per step); the slice only keeps the carry's shape.
-        shape_only = jax.tree_util.tree_map(lambda x: x[: cfg.beam_width], cand.cache)
-        kept = cand.replace(cache=None).map_beams(lambda x: x[idx]).replace(cache=shape_only)
+        # The kept beams' caches are rebuilt by the next window re-encode, so neither the caches nor the branches
+        # are gathered; the old beams' states only keep the carry's shape.
+        kept = cand.replace(cache=None, branch=None).map_beams(lambda x: x[idx]).replace(cache=state.cache)
         n_distinct = portfolio.count_distinct(idx, mu.shape[0])
         return kept, (cand, mu, var, weights, rank, n_distinct)
 

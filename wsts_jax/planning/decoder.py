@@ -8,7 +8,13 @@ The planner never calls the GPT directly. It sees a :class:`Decoder`:
 * ``decode(params, token, position, state) -> (logits [K], state)``: append ``token`` at window ``position``
   and return the logits predicting ``position + 1``.
 
-Both are single-stream; the planner vmaps them over candidates. Logits are divided by the model's calibrated
+* ``branch(state, start) -> branch_state`` and
+  ``decode_branch(params, token, position, state, branch_state) -> (logits [K], branch_state)``: decoding
+  for a candidate that branched off a beam at window position ``start``. The beam's ``state`` is only read,
+  so the ``E`` candidates of one beam share it; each keeps its own small branch state. The default (no
+  branch callbacks) copies the whole state into each branch.
+
+All are single-stream; the planner vmaps them over candidates. Logits are divided by the model's calibrated
 temperature inside the decoder, so every consumer (sampling, expectations, variances) sees calibrated ones.
 
 TT's window rule (``search/sampling.py``): the model is fed at most ``context_transitions * T - 1`` tokens; a
@@ -26,7 +32,7 @@ import jax
 import jax.numpy as jnp
 
 from wsts_jax.configs import ModelConfig
-from wsts_jax.model.gpt import GPT
+from wsts_jax.model.gpt import GPT, new_branch
 from wsts_jax.types import TokenLayout
 
 
@@ -35,21 +41,59 @@ class Decoder(NamedTuple):
 
     encode: Callable[[Any, jax.Array, jax.Array], tuple[jax.Array, Any]]
     decode: Callable[[Any, jax.Array, jax.Array, Any], tuple[jax.Array, Any]]
+    branch: Callable[[Any, jax.Array], Any] | None = None
+    decode_branch: Callable[[Any, jax.Array, jax.Array, Any, Any], tuple[jax.Array, Any]] | None = None
+
+    def make_branch(self, state: Any, start: jax.Array) -> Any:
+        """A candidate's branch state off ``state`` at window position ``start`` (default: the state itself)."""
+        return state if self.branch is None else self.branch(state, start)
+
+    def step_branch(self, params, token, position, state, branch_state):
+        """Decode one token of a branch (default: an ordinary decode of the copied state)."""
+        if self.decode_branch is None:
+            return self.decode(params, token, position, branch_state)
+        return self.decode_branch(params, token, position, state, branch_state)
 
 
-def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0) -> Decoder:
-    """KV-cached decoding with the GPT: ``encode`` is one full forward of the window, ``decode`` one token."""
+def default_attention() -> str:
+    """The decode attention kernel for the default backend: ``"reduce"`` on GPU, ``"dot"`` elsewhere
+    (measured in ``benchmarks/RESULTS.md``)."""
+    return "reduce" if jax.default_backend() == "gpu" else "dot"
+
+
+def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branch_slots: int = 0,
+                attention: str | None = None) -> Decoder:
+    """KV-cached decoding with the GPT: ``encode`` is one full forward of the window, ``decode`` one token.
+
+    Args:
+      branch_slots: with ``> 0``, candidates branch off their beam's cache with a
+        :class:`~wsts_jax.model.gpt.BranchCache` of this many slots (the tokens a candidate adds before
+        selection) instead of a full copy of it.
+      attention: ``"dot"`` or ``"reduce"`` decode attention; ``None`` picks :func:`default_attention`.
+    """
     model = GPT(config)
+    attention = default_attention() if attention is None else attention
 
     def encode(params, tokens, length):
         logits, cache = model.apply({"params": params}, tokens, method=GPT.forward)
         return logits[length - 1] / temperature, cache
 
     def decode(params, token, position, cache):
-        logits, cache = model.apply({"params": params}, token, position, cache, method=GPT.decode)
+        logits, cache = model.apply({"params": params}, token, position, cache, attention, method=GPT.decode)
         return logits / temperature, cache
 
-    return Decoder(encode=encode, decode=decode)
+    if branch_slots <= 0:
+        return Decoder(encode=encode, decode=decode)
+
+    def branch(cache, start):
+        return new_branch(cache, start, branch_slots)
+
+    def decode_branch(params, token, position, cache, branch_cache):
+        logits, branch_cache = model.apply({"params": params}, token, position, cache, branch_cache, attention,
+                                           method=GPT.decode_branch)
+        return logits / temperature, branch_cache
+
+    return Decoder(encode=encode, decode=decode, branch=branch, decode_branch=decode_branch)
 
 
 def naive_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0) -> Decoder:

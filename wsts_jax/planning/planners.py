@@ -30,7 +30,7 @@ def decode_tokens(centers: jax.Array, tokens: jax.Array, columns: slice | jax.Ar
 
 
 def make_planner(config: PlannerConfig, layout: TokenLayout, centers: jax.Array, decoder: Decoder,
-                 delta: float | jax.Array | None = None) -> PlanFn:
+                 delta: float | jax.Array | None = None, unroll: int | bool = 1) -> PlanFn:
     """Build ``plan(params, tokens [C+1], length [], key) -> (action [act_dim] float32, PlanInfo)``.
 
     Args:
@@ -39,6 +39,7 @@ def make_planner(config: PlannerConfig, layout: TokenLayout, centers: jax.Array,
       centers: ``[T, N]`` bin centres of every column (``Discretizer.centers``).
       decoder: the model callbacks (:func:`gpt_decoder` or :func:`naive_decoder`).
       delta: WSTS risk aversion, overriding ``config.delta``; may be traced (vmap over deltas).
+      unroll: ``lax.scan`` unroll of the per-token loops (fewer, larger kernels against a longer compile).
     """
     if config.horizon < 1 or config.beam_width < 1 or config.n_expand < 1:
         raise ValueError(f"horizon, beam_width and n_expand must be >= 1, got {config}")
@@ -49,7 +50,7 @@ def make_planner(config: PlannerConfig, layout: TokenLayout, centers: jax.Array,
     else:
         raise ValueError(f"unknown planner method {config.method!r}: expected 'embs' or 'wsts'")
     search = BeamSearch(layout=layout, config=config, decoder=decoder, centers=jnp.asarray(centers),
-                        select=select)
+                        select=select, unroll=unroll)
 
     def plan(params, tokens, length, key):
         action_tokens, info = search(params, tokens, length, key)
@@ -60,12 +61,24 @@ def make_planner(config: PlannerConfig, layout: TokenLayout, centers: jax.Array,
 
 def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: jax.Array,
                      temperature: float | jax.Array = 1.0, naive: bool = False,
-                     delta: float | jax.Array | None = None) -> PlanFn:
-    """A planner over the GPT, KV-cached (default) or with a full forward per token (``naive=True``)."""
+                     delta: float | jax.Array | None = None, share_prefix: bool = True,
+                     attention: str | None = None, unroll: int | bool = 1) -> PlanFn:
+    """A planner over the GPT, KV-cached (default) or with a full forward per token (``naive=True``).
+
+    Args:
+      share_prefix: the ``E`` candidates of a beam read its KV cache and keep only their own ``act_dim + 1``
+        new keys/values (:class:`~wsts_jax.model.gpt.BranchCache`) instead of a full copy each; same plans.
+      attention: decode attention kernel, ``"dot"`` / ``"reduce"`` (``None``: the backend's default).
+      unroll: see :func:`make_planner`.
+    """
     layout = TokenLayout(model_config.obs_dim, model_config.act_dim, model_config.n_bins)
     if layout.max_window(config.context_transitions) + 1 > model_config.block_size:
         raise ValueError(
             f"a {config.context_transitions}-transition window ({layout.max_window(config.context_transitions)} "
             f"tokens + 1 spare) exceeds the model's block size {model_config.block_size}")
-    make = naive_decoder if naive else gpt_decoder
-    return make_planner(config, layout, centers, make(model_config, temperature), delta=delta)
+    if naive:
+        decoder = naive_decoder(model_config, temperature)
+    else:
+        decoder = gpt_decoder(model_config, temperature, branch_slots=layout.act_dim + 1 if share_prefix else 0,
+                              attention=attention)
+    return make_planner(config, layout, centers, decoder, delta=delta, unroll=unroll)
