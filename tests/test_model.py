@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from wsts_jax.configs import ModelConfig
-from wsts_jax.model.gpt import GPT, DecodeCache, attention_mask, init_params, layout_of
+from wsts_jax.model.gpt import GPT, DecodeCache, attention_mask, init_params, layout_of, new_branch
 
 # Tiny layout: obs 2, act 1 -> T = 5; window of 4 transitions.
 CFG = ModelConfig(obs_dim=2, act_dim=1, n_bins=7, seq_transitions=4, n_layer=2, n_head=2, n_embd=16, dropout=0.1)
@@ -60,6 +60,41 @@ def test_cached_decode_matches_full_forward(params):
 
     _, decoded = jax.lax.scan(step, cache, jnp.arange(prefix, length))
     np.testing.assert_allclose(decoded, full[prefix:], atol=2e-5)
+
+
+@pytest.mark.parametrize("attention", ["dot", "reduce"])
+def test_branch_decode_matches_full_forward(params, attention):
+    """A candidate branching off a shared cache (read-only) and keeping its own few keys/values gets the full
+    forward's logits, and the base cache is left as it was; both attention kernels agree."""
+    model = GPT(CFG)
+    length, prefix, capacity = 13, 8, 19
+    tokens = _random_tokens(jax.random.PRNGKey(5), (length,))
+    full = model.apply({"params": params}, tokens)
+    padded = jnp.zeros((capacity,), jnp.int32).at[:prefix].set(tokens[:prefix])
+    _, base = model.apply({"params": params}, padded, method=GPT.forward)
+    branch = new_branch(base, jnp.int32(prefix), length - prefix)
+
+    def step(branch, pos):
+        out, branch = model.apply({"params": params}, tokens[pos], pos, base, branch, attention,
+                                  method=GPT.decode_branch)
+        return branch, out
+
+    _, decoded = jax.jit(lambda b: jax.lax.scan(step, b, jnp.arange(prefix, length)))(branch)
+    np.testing.assert_allclose(decoded, full[prefix:], atol=2e-5)
+
+    def plain(cache, pos):
+        out, cache = model.apply({"params": params}, tokens[pos], pos, cache, attention, method=GPT.decode)
+        return cache, out
+
+    _, plain_out = jax.lax.scan(plain, base, jnp.arange(prefix, length))
+    np.testing.assert_allclose(plain_out, full[prefix:], atol=2e-5)
+
+
+def test_unknown_decode_attention_is_an_error(params):
+    model = GPT(CFG)
+    _, cache = model.apply({"params": params}, jnp.zeros((10,), jnp.int32), method=GPT.forward)
+    with pytest.raises(ValueError, match="decode attention 'flash'"):
+        model.apply({"params": params}, jnp.int32(1), jnp.int32(3), cache, "flash", method=GPT.decode)
 
 
 def test_decode_jit_and_batched_forward(params):

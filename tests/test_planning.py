@@ -116,6 +116,23 @@ def test_cached_planner_equals_naive_planner(params, method, n_past):
     np.testing.assert_allclose(a_fast, a_slow)
 
 
+@pytest.mark.parametrize(("share_prefix", "attention", "unroll"),
+                         [(False, "dot", 1), (True, "reduce", 1), (True, "dot", True)])
+def test_planner_variants_give_the_same_plan(params, share_prefix, attention, unroll):
+    """The speed options (shared beam cache vs a copy per candidate, dot vs reduce attention, unrolled token
+    loops) change no plan: same key, same tokens, same moments as the default planner."""
+    config = PlannerConfig(method="wsts", horizon=4, beam_width=4, n_expand=3, delta=0.5)
+    tokens, length = _window(5)
+    default = jax.jit(make_gpt_planner(config, MODEL, CENTERS))
+    variant = jax.jit(make_gpt_planner(config, MODEL, CENTERS, share_prefix=share_prefix, attention=attention,
+                                       unroll=unroll))
+    a_ref, info_ref = default(params, tokens, length, jax.random.PRNGKey(3))
+    a_var, info_var = variant(params, tokens, length, jax.random.PRNGKey(3))
+    np.testing.assert_array_equal(info_var.plan, info_ref.plan)
+    np.testing.assert_allclose(info_var.mu, info_ref.mu, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(a_var, a_ref)
+
+
 def _tt_reference_greedy_plan(params, past_rows, obs, horizon, discount):
     """TT's beam_plan with one beam and greedy tokens, written as TT does: a growing Python list, the
     crop rule applied before every forward, a full forward per token."""
