@@ -11,6 +11,7 @@ Compile (ahead of time) and run are timed apart.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import jax
@@ -36,13 +37,14 @@ def main():
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--chunk-steps", type=int, default=100, help="steps per compiled call (partial results)")
     parser.add_argument("--deadline-s", type=float, default=400.0)
+    parser.add_argument("--dtype", default="float32", help="model compute dtype (float32 / bfloat16)")
     parser.add_argument("--out", default="benchmarks/results/mpc.json")
     args = parser.parse_args()
     start = time.time()
     results = {"device": device_info(), "cases": []}
     print(results["device"], flush=True)
     env_name = args.preset.split("-")[0]
-    model_cfg = model_preset(args.preset)
+    model_cfg = dataclasses.replace(model_preset(args.preset), dtype=args.dtype)
     layout = TokenLayout(model_cfg.obs_dim, model_cfg.act_dim, model_cfg.n_bins)
     params = init_params(model_cfg, jax.random.PRNGKey(0))
     rows = np.random.default_rng(0).normal(size=(20_000, layout.transition_dim)).astype(np.float32)
@@ -72,6 +74,7 @@ def main():
             compile_s = time.perf_counter() - t0
             print(f"  compiled in {compile_s:.1f} s", flush=True)
             case = {"preset": args.preset, "physics": args.physics, "method": method, "batch": batch,
+                    "dtype": args.dtype,
                     "compile_s": compile_s, "horizon": plan_cfg.horizon, "beam_width": plan_cfg.beam_width,
                     "chunk_s": []}
             results["cases"].append(case)
