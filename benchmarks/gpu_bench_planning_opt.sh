@@ -2,12 +2,16 @@
 # One device call: what each planner choice buys, hopper config (TT's: B 128, E 2, H 15, 5-transition context),
 # random weights at TT's size. The baseline is the previous commit's planner (afe9600), exported to
 # .bench_base/ and carried (git archive afe9600 wsts_jax benchmarks | tar -x -C .bench_base); every case on the
-# same card in the same call, most important first. Results: $OUT/planning_opt_*.json.
+# same card in the same call, most important first. Results: $OUT/planning_opt.json, one entry per case, merged after each.
 set -u
 source benchmarks/gpu_env.sh
 B="python3 -m benchmarks.bench_planning --naive-batches= --repeats 5"
 t0=$(date +%s)
-run() { local name=$1; shift; echo "== $name ($(( $(date +%s) - t0 )) s)"; timeout ${CASE_S:-120} "$@" --out $OUT/planning_opt_$name.json; }
+mkdir -p /tmp/po
+merge() { python3 -c "import glob, json, os; from wsts_jax.io import write_json_atomic
+runs = {os.path.basename(f)[:-5]: json.load(open(f)) for f in sorted(glob.glob('/tmp/po/*.json'))}
+write_json_atomic('$OUT/planning_opt.json', runs)"; }
+run() { local name=$1; shift; echo "== $name ($(( $(date +%s) - t0 )) s)"; timeout ${CASE_S:-120} "$@" --out /tmp/po/$name.json; merge; }
 (cd .bench_base && PYTHONPATH=/tmp/site:$PWD run base $B --configs hopper --methods embs --batches 1,15)
 run new $B --configs hopper --methods embs --batches 1,15
 run bf16 $B --configs hopper --methods embs --batches 1,15 --dtype bfloat16
