@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from benchmarks.common import device_info, time_compiled, write_json_atomic
 from wsts_jax.configs import model_preset, planner_preset
 from wsts_jax.model.gpt import init_params
-from wsts_jax.planning.decoder import default_attention, make_window
+from wsts_jax.planning.decoder import default_attention, default_share_prefix, make_window
 from wsts_jax.planning.planners import make_gpt_planner
 from wsts_jax.types import TokenLayout
 
@@ -41,7 +41,8 @@ def main():
     parser.add_argument("--methods", default="embs,wsts")
     parser.add_argument("--naive-batches", default="1", help="batches for the full-recompute planner")
     parser.add_argument("--dtype", default="float32")
-    parser.add_argument("--share-prefix", type=int, default=1, help="1: candidates share their beam's KV cache")
+    parser.add_argument("--share-prefix", type=int, default=None, help="1: candidates share their beam's KV "
+                        "cache, 0: a copy each (default: the backend's)")
     parser.add_argument("--attention", default=None, choices=("dot", "reduce"), help="decode attention (default: "
                         "the backend's)")
     parser.add_argument("--unroll", type=int, default=1, help="lax.scan unroll of the per-token loops (0: full)")
@@ -73,8 +74,9 @@ def main():
                         write_json_atomic(args.out, results)
                         return
                     unroll = True if args.unroll == 0 else args.unroll
+                    share = default_share_prefix() if args.share_prefix is None else bool(args.share_prefix)
                     plan = make_gpt_planner(plan_cfg, model_cfg, centers, naive=naive,
-                                            share_prefix=bool(args.share_prefix), attention=args.attention,
+                                            share_prefix=share, attention=args.attention,
                                             unroll=unroll)
                     tokens, lengths = contexts(layout, batch, jax.random.PRNGKey(batch))
                     keys = jax.random.split(jax.random.PRNGKey(1), batch)
@@ -83,13 +85,13 @@ def main():
                     case = {"config": name, "method": method, "naive": naive, "batch": batch,
                             "horizon": plan_cfg.horizon, "beam_width": plan_cfg.beam_width,
                             "n_expand": plan_cfg.n_expand, "dtype": args.dtype,
-                            "share_prefix": bool(args.share_prefix), "attention": args.attention or
+                            "share_prefix": share, "attention": args.attention or
                             default_attention(), "unroll": args.unroll, "tag": args.tag, **timing,
                             "per_context_s": timing["median_s"] / batch}
                     results["cases"].append(case)
                     write_json_atomic(args.out, results)
                     print(f"{name:20s} {method:5s} {'naive' if naive else 'cached':6s} {args.dtype} share "
-                          f"{args.share_prefix} {case['attention']} unroll {args.unroll} {args.tag} batch {batch:3d}: "
+                          f"{int(share)} {case['attention']} unroll {args.unroll} {args.tag} batch {batch:3d}: "
                           f"{timing['median_s'] * 1e3:9.1f} ms/plan-call  compile {timing['compile_s']:.1f} s",
                           flush=True)
 

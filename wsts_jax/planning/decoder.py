@@ -61,6 +61,13 @@ def default_attention() -> str:
     return "reduce" if jax.default_backend() == "gpu" else "dot"
 
 
+def default_share_prefix() -> bool:
+    """Whether candidates share their beam's KV cache by default: not on GPU, where a full copy per candidate
+    measured slightly faster (H100, hopper, 15 contexts: 249 vs 261 ms), yes elsewhere (2-core CPU, one
+    context: 6.3 vs 8.6 s). Either way the plans are the same (``benchmarks/RESULTS.md``)."""
+    return jax.default_backend() != "gpu"
+
+
 def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branch_slots: int = 0,
                 attention: str | None = None) -> Decoder:
     """KV-cached decoding with the GPT: ``encode`` is one full forward of the window, ``decode`` one token.

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from wsts_jax.configs import ModelConfig, PlannerConfig
 from wsts_jax.planning.beam_search import BeamSearch, PlanInfo, make_select_wsts, select_top_b
-from wsts_jax.planning.decoder import Decoder, gpt_decoder, naive_decoder
+from wsts_jax.planning.decoder import Decoder, default_share_prefix, gpt_decoder, naive_decoder
 from wsts_jax.types import TokenLayout
 
 PlanFn = Callable[..., tuple[jax.Array, PlanInfo]]
@@ -61,13 +61,14 @@ def make_planner(config: PlannerConfig, layout: TokenLayout, centers: jax.Array,
 
 def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: jax.Array,
                      temperature: float | jax.Array = 1.0, naive: bool = False,
-                     delta: float | jax.Array | None = None, share_prefix: bool = True,
+                     delta: float | jax.Array | None = None, share_prefix: bool | None = None,
                      attention: str | None = None, unroll: int | bool = 1) -> PlanFn:
     """A planner over the GPT, KV-cached (default) or with a full forward per token (``naive=True``).
 
     Args:
       share_prefix: the ``E`` candidates of a beam read its KV cache and keep only their own ``act_dim + 1``
         new keys/values (:class:`~wsts_jax.model.gpt.BranchCache`) instead of a full copy each; same plans.
+        ``None``: the backend's default (:func:`~wsts_jax.planning.decoder.default_share_prefix`).
       attention: decode attention kernel, ``"dot"`` / ``"reduce"`` (``None``: the backend's default).
       unroll: see :func:`make_planner`.
     """
@@ -76,6 +77,7 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
         raise ValueError(
             f"a {config.context_transitions}-transition window ({layout.max_window(config.context_transitions)} "
             f"tokens + 1 spare) exceeds the model's block size {model_config.block_size}")
+    share_prefix = default_share_prefix() if share_prefix is None else share_prefix
     if naive:
         decoder = naive_decoder(model_config, temperature)
     else:
