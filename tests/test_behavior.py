@@ -213,3 +213,24 @@ def test_tiny_ppo_run_and_policy_round_trip(toy, tmp_path):
     # and a saved policy makes a dataset
     ds = generate_dataset("toy", "expert", policy_from_dir(str(directory)), 50, seed=0, n_streams=2, env=toy)
     assert ds.metadata["attrs"]["policies"] == [f"ppo@step={snap.step}"]
+
+
+def test_tiny_sac_run_keeps_a_snapshot_per_evaluation(toy, tmp_path):
+    """SAC (D4RL's algorithm) through the same entry point: Brax's per-evaluation checkpoints become snapshots
+    that act and make a dataset."""
+    result = train_behavior_policy(
+        "toy", None, "sac", dict(num_timesteps=600, num_envs=4, batch_size=16, min_replay_size=64,
+                                 max_replay_size=2048, grad_updates_per_step=1, num_eval_envs=4),
+        out_dir=str(tmp_path), num_evals=3, env=toy, log=lambda *_: None)
+    steps = [s.step for s in result.snapshots]
+    assert result.algo == "sac" and len(steps) >= 2 and steps == sorted(steps)
+    assert np.all(np.isfinite(result.returns))
+    snap = result.snapshots[-1]
+    config, tree, meta = load_policy(str(tmp_path / "snapshots" / f"step_{snap.step}"))
+    assert config.algo == "sac" and meta["step"] == snap.step
+    act = pol.make_brax_act(config)
+    action, _ = act(tree, jnp.array([0.05, -0.02]), jax.random.key(2))
+    assert action.shape == (toy.act_dim,) and bool(jnp.all(jnp.abs(action) <= 1.0))
+    ds = generate_dataset("toy", "expert", policy_from_dir(str(tmp_path / "snapshots" / f"step_{snap.step}")), 40,
+                          seed=0, n_streams=2, env=toy)
+    assert ds.n_transitions == 40
