@@ -4,7 +4,8 @@ Per environment (each in its own try/except; results are written after every sta
 
 1. random level: uniform random actions, ``--eval-episodes`` episodes -> the random reference return;
 2. train a behaviour policy with Brax (``--algo ppo`` by default, or ``sac``), time-boxed by ``--budget-s``,
-   a snapshot at every Brax evaluation;
+   a snapshot at every Brax evaluation, in ``--train-physics`` (default ``gym-fast``: Gymnasium's model with
+   MJX's solver iterations capped; the levels are then evaluated and the data generated in ``--physics``);
 3. levels as D4RL: expert = best snapshot, medium = the earlier snapshot closest to one third of the way from
    random to expert, medium-replay = snapshots from the first to the medium one;
 4. evaluate medium and expert over ``--eval-episodes`` episodes (stochastic actions, as the data are made);
@@ -93,8 +94,10 @@ def run_env(env_name: str, args, results: dict, save) -> None:
     if args.num_envs:
         train_kwargs["num_envs"] = args.num_envs
     train_kwargs.update(json.loads(args.train_kwargs))
-    result = train_behavior_policy(env_name, physics, args.algo, train_kwargs, budget_s=args.budget_s,
-                                   num_evals=args.num_evals, seed=args.seed, env=env)
+    train_physics = None if env_name == "toy" else args.train_physics
+    train_env = env if train_physics == physics else make_env(env_name, train_physics)
+    result = train_behavior_policy(env_name, train_physics, args.algo, train_kwargs, budget_s=args.budget_s,
+                                   num_evals=args.num_evals, seed=args.seed, env=train_env)
     stages["train"] = time.perf_counter() - t0
     rec["training"] = result.summary()
     save()
@@ -179,7 +182,10 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True, help="output directory (the lead passes $OUT)")
     parser.add_argument("--envs", default="hopper,walker2d,halfcheetah")
-    parser.add_argument("--physics", default="gym", choices=("gym", "brax"))
+    parser.add_argument("--physics", default="gym", choices=("gym", "gym-fast", "brax"),
+                        help="physics of the levels' evaluations and of the datasets")
+    parser.add_argument("--train-physics", default="gym-fast", choices=("gym", "gym-fast", "brax"),
+                        help="physics the behaviour policy trains in (gym-fast: gym with MJX's solver capped)")
     parser.add_argument("--algo", default="ppo", choices=("ppo", "sac"))
     parser.add_argument("--budget-s", type=float, default=100.0, help="training wall-time box per env (compile incl.)")
     parser.add_argument("--max-timesteps", type=int, default=20_000_000, help="Brax num_timesteps (upper bound)")

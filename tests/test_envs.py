@@ -50,6 +50,8 @@ SCENARIOS = {
     "walker2d-pd-40": ("walker2d", 1.0, 0.3, 40, 2e-2, 2e-4),  # 40 steps (falls at 151): 2.2e-3 / 1.8e-5
     "halfcheetah-noise-300": ("halfcheetah", 0.0, 0.3, 300, 6e-4, 6e-5),  # 300 steps: 5.9e-5 / 5.0e-6
     "halfcheetah-random-20": ("halfcheetah", 0.0, 1.0, 20, 2e-3, 2e-4),  # 20 steps: 2.0e-4 / 1.9e-5
+    # physics="gym-fast" (MJX's solver capped at 8 + 8 iterations), the behaviour-training variant
+    "hopper-pd-300-fast": ("hopper", 3.0, 0.3, 300, 5e-4, 3e-4, "gym-fast"),  # 300 steps: 3.6e-5 / 2.7e-5
 }
 
 
@@ -101,9 +103,9 @@ class _Task:
 
 
 @functools.cache
-def _task(name: str) -> _Task:
+def _task(name: str, physics: str = "gym") -> _Task:
     """Module-wide cache: each MJX task is built and compiled once per test session."""
-    return _Task(name)
+    return _Task(name, physics)
 
 
 def _gym_env(name: str):
@@ -160,8 +162,8 @@ def _assert_frozen_from(traj, end: int):
 # ---- Gym physics vs Gymnasium ---------------------------------------------------------------------------------
 @pytest.mark.parametrize("scenario", list(SCENARIOS))
 def test_gym_physics_matches_gymnasium(scenario):
-    name, kp, noise, compared, obs_atol, reward_atol = SCENARIOS[scenario]
-    task = _task(name)
+    name, kp, noise, compared, obs_atol, reward_atol, *physics = SCENARIOS[scenario]
+    task = _task(name, *physics)
     key = jax.random.key(3)
     qpos0, qvel0 = _reset_qpos_qvel(task.env, key)
     gym_obs, gym_rewards, gym_terms, actions = _gym_rollout(name, qpos0, qvel0, kp, noise, HORIZON, seed=0)

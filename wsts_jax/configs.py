@@ -95,7 +95,7 @@ class EvalConfig:
     """MPC evaluation of a planner in an MJX environment."""
 
     env: str = "hopper"
-    physics: Literal["gym", "brax"] = "gym"
+    physics: Literal["gym", "gym-fast", "brax"] = "gym"
     n_seeds: int = 15
     max_steps: int = 1000
     chunk_steps: int = 50  # scan chunk between host-side progress updates and partial results

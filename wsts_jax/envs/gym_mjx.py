@@ -7,6 +7,11 @@ solver options, so MuJoCo's defaults apply (Newton, 100 iterations, 50 line-sear
 1e-8). MJX 3.x implements Euler, RK4 and implicitfast and reads ``opt.iterations`` / ``opt.ls_iterations``, so
 the model runs as written (in float32).
 
+In float32 MJX's Newton solver seldom meets MuJoCo's 1e-8 tolerance, so it runs all of its iterations: the
+``gym-fast`` variant (:data:`FAST_SOLVER`) caps them at 8 solver and 8 line-search iterations, about 3x faster
+on a CPU, for behaviour-policy training; datasets and evaluations use ``gym`` (agreement with Gymnasium for both
+is measured in ``tests/test_envs.py``).
+
 Observation, reward, termination and reset noise follow Gym's v2/v3 environments, which generated D4RL:
 
 - observation: ``qpos[1:]`` then ``qvel`` (clipped to ±10 for hopper and walker2d, unclipped for halfcheetah);
@@ -131,9 +136,21 @@ def gym_xml_text(xml_file: str) -> str:
     return (root / "envs" / "mujoco" / "assets" / xml_file).read_text()
 
 
-def load_gym_model(xml_file: str) -> mujoco.MjModel:
-    """Gymnasium's MuJoCo model, compiled by MuJoCo with no changes (no body fusing, options as written)."""
-    return mujoco.MjModel.from_xml_string(gym_xml_text(xml_file))
+#: Solver caps of the ``gym-fast`` physics variant (``opt.iterations``, ``opt.ls_iterations``).
+FAST_SOLVER: dict[str, int] = {"iterations": 8, "ls_iterations": 8}
+
+
+def load_gym_model(xml_file: str, solver: dict[str, int] | None = None) -> mujoco.MjModel:
+    """Gymnasium's MuJoCo model, compiled by MuJoCo with no changes (no body fusing, options as written).
+
+    ``solver`` overrides ``mjOption`` fields (e.g. :data:`FAST_SOLVER`); ``None`` keeps the XML's options.
+    """
+    model = mujoco.MjModel.from_xml_string(gym_xml_text(xml_file))
+    for field, value in (solver or {}).items():
+        if not hasattr(model.opt, field):
+            raise ValueError(f"unknown MuJoCo option {field!r} in solver overrides {solver}")
+        setattr(model.opt, field, value)
+    return model
 
 
 # ---- pure task functions --------------------------------------------------------------------------------------

@@ -6,14 +6,14 @@ import jax
 import numpy as np
 
 from wsts_jax.envs.functional import FunctionalEnv
-from wsts_jax.envs.gym_mjx import SPECS, GymMJXEnv
+from wsts_jax.envs.gym_mjx import FAST_SOLVER, SPECS, GymMJXEnv, load_gym_model
 from wsts_jax.envs.toy import PointMass
 
 #: Task names ``make_env`` knows. ``"toy"`` is the pure-JAX point mass for fast tests.
 ENV_NAMES: tuple[str, ...] = ("hopper", "walker2d", "halfcheetah", "toy")
 
 #: Physics variants of the MJX tasks: Gymnasium's XML models, or Brax's own ports.
-PHYSICS: tuple[str, ...] = ("gym", "brax")
+PHYSICS: tuple[str, ...] = ("gym", "gym-fast", "brax")
 
 #: D4RL reference returns ``(random, expert)`` for normalized scores (D4RL's ``infos.py``).
 D4RL_REF: dict[str, tuple[float, float]] = {
@@ -39,8 +39,9 @@ def make_env(name: str, physics: str | None = None, max_steps: int = MAX_STEPS) 
 
     Args:
       name: one of ``ENV_NAMES``.
-      physics: ``"gym"`` (default for the MJX tasks: Gymnasium's XML in MJX, Gym v3 / D4RL task rules) or
-        ``"brax"`` (``brax.envs.get_environment(name, backend="mjx")``). The toy takes ``None`` or ``"jax"``.
+      physics: ``"gym"`` (default for the MJX tasks: Gymnasium's XML in MJX, Gym v3 / D4RL task rules),
+        ``"gym-fast"`` (the same with MJX's solver capped at ``FAST_SOLVER`` iterations, for behaviour training)
+        or ``"brax"`` (``brax.envs.get_environment(name, backend="mjx")``). The toy takes ``None`` or ``"jax"``.
       max_steps: step limit that sets ``done``.
 
     Raises:
@@ -62,8 +63,9 @@ def make_env(name: str, physics: str | None = None, max_steps: int = MAX_STEPS) 
             max_steps=max_steps,
         )
     physics = "gym" if physics is None else physics
-    if physics == "gym":
-        brax_env = GymMJXEnv(SPECS[name])
+    if physics in ("gym", "gym-fast"):
+        solver = FAST_SOLVER if physics == "gym-fast" else None
+        brax_env = GymMJXEnv(SPECS[name], load_gym_model(SPECS[name].xml_file, solver))
         obs_dim = brax_env.observation_size
         low, high = _bounds(brax_env.action_range)
     elif physics == "brax":
