@@ -169,17 +169,18 @@ def behaviour_policies(root: str, env: str, kind: str):
         raise SystemExit(f"generate: no behaviour policies for {env!r} under {root} (expected {base}/medium, "
                          f"{base}/expert, {base}/replay/step_*); train them with benchmarks/gen_datasets.py")
     refs_path = os.path.join(base, "reference_returns.json")
-    refs = json.load(open(refs_path))["reference_returns"] if os.path.exists(refs_path) else None
+    record = json.load(open(refs_path)) if os.path.exists(refs_path) else {}
+    refs, physics = record.get("reference_returns"), record.get("physics")
     if kind == "random":
-        return None, refs
+        return None, refs, physics
     if kind in ("medium", "expert"):
-        return os.path.join(base, kind), refs
+        return os.path.join(base, kind), refs, physics
     if kind == "medium-expert":
-        return (os.path.join(base, "medium"), os.path.join(base, "expert")), refs
+        return (os.path.join(base, "medium"), os.path.join(base, "expert")), refs, physics
     steps = sorted(glob.glob(os.path.join(base, "replay", "step_*")), key=lambda p: int(p.rsplit("_", 1)[1]))
     if not steps:
         raise SystemExit(f"generate: no training snapshots under {base}/replay for medium-replay")
-    return steps, refs
+    return steps, refs, physics
 
 
 def cmd_generate(args) -> int:
@@ -192,9 +193,15 @@ def cmd_generate(args) -> int:
     if os.path.exists(args.out) and not args.force:
         print(f"{args.out} exists (generated once; --force to regenerate)")
         return 0
-    policy, refs = behaviour_policies(args.policies or default_policy_root(), args.env, args.dataset)
+    policy, refs, recorded_physics = behaviour_policies(args.policies or default_policy_root(), args.env,
+                                                        args.dataset)
+    # The reference returns were measured in the policies' own physics: use it unless told otherwise.
+    physics = args.physics or recorded_physics or "gym"
+    if recorded_physics and physics != recorded_physics:
+        print(f"generate: note: the reference returns were measured in physics {recorded_physics!r}, "
+              f"the data is made in {physics!r}")
     n = args.n or D4RL_SIZES[args.dataset]
-    dataset = generate_dataset(args.env, args.dataset, policy, n, args.seed, args.physics, reference_returns=refs)
+    dataset = generate_dataset(args.env, args.dataset, policy, n, args.seed, physics, reference_returns=refs)
     write_dataset(args.out, dataset)
     print(dataset.summary())
     return 0
@@ -237,7 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--planner", choices=["embs", "wsts"], default="wsts")
     p.add_argument("--preset", help="D4RL dataset name: sets env, TT's planning config and the paper's delta")
     p.add_argument("--env", help="environment when no preset is given (hopper, walker2d, halfcheetah, toy)")
-    p.add_argument("--physics", default="gym", help="gym (Gymnasium XML in MJX, default) or brax")
+    p.add_argument("--physics", default="gym",
+                   help="gym (Gymnasium XML in MJX, default), gym-fast (the same, solver capped) or brax")
     p.add_argument("--seeds", type=int, default=15)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=1000)
@@ -263,7 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="hdf5 path")
     p.add_argument("--n", type=int, default=None, help="transitions (default: D4RL's size)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--physics", default="gym")
+    p.add_argument("--physics", default=None,
+                   help="gym, gym-fast or brax (default: the physics the policies' reference returns were measured in)")
     p.add_argument("--policies", help="behaviour-policy tree (default: the policies shipped in the package)")
     p.add_argument("--force", action="store_true", help="regenerate even if --out exists")
     p.set_defaults(fn=cmd_generate)
