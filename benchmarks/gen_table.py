@@ -1,0 +1,66 @@
+"""Markdown tables of behaviour-policy runs (the ``results.json`` files of ``benchmarks/gen_datasets.py``).
+
+    python -m benchmarks.gen_table benchmarks/results/gen_*_cpu.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+LEVELS = ("random", "medium", "expert")
+
+
+def _device(blob: dict) -> str:
+    dev = blob.get("device", {})
+    return dev.get("gpu") or dev.get("device_kind", "?")
+
+
+def level_rows(blobs: dict[str, dict]) -> list[str]:
+    """One row per env: each level's mean ± std return over its episodes, and the training snapshot steps."""
+    rows = ["| env | device | physics | random | medium | expert | episodes per level | medium / expert snapshot "
+            "(env steps) |", "|---|---|---|---|---|---|---|---|"]
+    for blob in blobs.values():
+        for env_name, rec in blob.get("envs", {}).items():
+            if not all(lvl in rec for lvl in LEVELS):
+                continue
+            cells = [f"{rec[lvl]['mean']:.1f} ± {rec[lvl]['std']:.1f}" for lvl in LEVELS]
+            choice = rec.get("choice", {})
+            rows.append(f"| {env_name} | {_device(blob)} | {blob['args']['physics']} | " + " | ".join(cells)
+                        + f" | {rec['random']['n_episodes']} | {choice.get('medium_step')} / "
+                          f"{choice.get('expert_step')} |")
+    return rows
+
+
+def dataset_rows(blobs: dict[str, dict]) -> list[str]:
+    rows = ["| dataset | transitions | episodes | of which cut by the stream end | mean episode return | "
+            "generate s | MB |", "|---|---|---|---|---|---|---|"]
+    for blob in blobs.values():
+        for env_name, rec in blob.get("envs", {}).items():
+            for kind, ds in rec.get("datasets", {}).items():
+                rows.append(f"| {env_name}-{kind} | {ds['n_transitions']:,} | {ds['n_episodes']:,} | "
+                            f"{ds['n_forced_timeouts']} | {ds['episode_return_mean']:.1f} | {ds['generate_s']:.0f} | "
+                            f"{ds['mb']:.1f} |")
+    return rows
+
+
+def stage_rows(blobs: dict[str, dict]) -> list[str]:
+    rows = ["| env | device | stage | seconds |", "|---|---|---|---|"]
+    for blob in blobs.values():
+        for env_name, rec in blob.get("envs", {}).items():
+            for stage, seconds in rec.get("stages_s", {}).items():
+                rows.append(f"| {env_name} | {_device(blob)} | {stage} | {seconds:.0f} |")
+    return rows
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("results", nargs="+")
+    args = parser.parse_args()
+    blobs = {path: json.load(open(path)) for path in args.results}
+    for rows in (level_rows(blobs), dataset_rows(blobs), stage_rows(blobs)):
+        print("\n".join(rows) + "\n")
+
+
+if __name__ == "__main__":
+    main()
