@@ -20,6 +20,7 @@ from wsts_jax.data import (
     DatasetError,
     Discretizer,
     OfflineDataset,
+    episode_returns,
     episodes_from_config,
     fit_quantile,
     fit_uniform,
@@ -546,3 +547,20 @@ def test_token_store_int32_for_many_bins():
     ep = split_episodes(toy_dataset(), discount=0.5)
     store = make_token_store(ep, fit_uniform(ep.rows, 300), 2)
     assert store.tokens.dtype == jnp.int32 and int(np.asarray(store.tokens).max()) == 300
+
+
+def test_episode_returns_matches_a_python_loop():
+    rng = np.random.default_rng(3)
+    rewards = rng.normal(size=200).astype(np.float32)
+    ends = rng.random(200) < 0.07
+    ends[150:] = False  # a trailing incomplete segment belongs to no episode
+    expected, total = [], 0.0
+    for r, end in zip(rewards, ends, strict=True):
+        total += float(r)
+        if end:
+            expected.append(total)
+            total = 0.0
+    got = episode_returns(rewards, ends)
+    assert got.shape == (int(ends.sum()),)
+    np.testing.assert_allclose(got, expected, rtol=1e-10, atol=1e-9)
+    assert episode_returns(rewards, np.zeros(200, bool)).shape == (0,)

@@ -30,6 +30,7 @@ import numpy as np
 from wsts_jax.behavior import policies as pol
 from wsts_jax.behavior.rollout import collect
 from wsts_jax.data.dataset import OfflineDataset, save_d4rl_hdf5
+from wsts_jax.data.episodes import episode_returns
 from wsts_jax.envs import make_env
 from wsts_jax.envs.functional import FunctionalEnv
 from wsts_jax.io import atomic_path
@@ -177,7 +178,7 @@ def generate_dataset(env_name: str, kind: str, policy=None, n_transitions: int =
     items = _policies_for(kind, policy, env)
     rows = _shares(n_transitions, len(items))
     arrays = rollout_policies(env, items, rows, jax.random.key(seed), n_streams)
-    episode_returns = _episode_returns(arrays["rewards"], arrays["terminals"] | arrays["timeouts"])
+    returns = episode_returns(arrays["rewards"], arrays["terminals"] | arrays["timeouts"])
     attrs = {
         "env": env_name,
         "physics": env.physics,
@@ -193,8 +194,8 @@ def generate_dataset(env_name: str, kind: str, policy=None, n_transitions: int =
         "n_terminals": int(np.count_nonzero(arrays["terminals"])),
         "n_timeouts": int(np.count_nonzero(arrays["timeouts"])),
         "n_forced_timeouts": int(np.count_nonzero(arrays["forced_timeouts"])),
-        "episode_return_mean": float(np.mean(episode_returns)) if episode_returns.size else float("nan"),
-        "episode_return_std": float(np.std(episode_returns)) if episode_returns.size else float("nan"),
+        "episode_return_mean": float(np.mean(returns)) if returns.size else float("nan"),
+        "episode_return_std": float(np.std(returns)) if returns.size else float("nan"),
         "flags": "timeouts: step limit reached (checked first) or stream cut (n_forced_timeouts); "
                  "terminals: true termination otherwise",
     }
@@ -206,15 +207,6 @@ def generate_dataset(env_name: str, kind: str, policy=None, n_transitions: int =
         arrays["next_observations"], source="generated", env_name=f"{env_name}-{kind}",
         metadata={"attrs": attrs, "infos": infos},
     )
-
-
-def _episode_returns(rewards: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    """Returns of the flagged episodes of a flat array (``rewards [N]``, ``ends [N] bool``)."""
-    idx = np.flatnonzero(ends)
-    if idx.size == 0:
-        return np.zeros(0, np.float64)
-    sums = np.add.reduceat(rewards.astype(np.float64), np.concatenate([[0], idx[:-1] + 1]))
-    return sums
 
 
 def write_dataset(path: str | os.PathLike, dataset: OfflineDataset, extra_attrs: dict | None = None) -> str:

@@ -5,6 +5,7 @@ from wsts_jax.data.discretizer import Discretizer, fit, fit_quantile, fit_unifor
 from wsts_jax.data.episodes import (
     Episodes,
     discounted_values,
+    episode_returns,
     episodes_from_config,
     split_episodes,
     split_holdout,
@@ -18,6 +19,7 @@ __all__ = [
     "OfflineDataset",
     "TokenStore",
     "discounted_values",
+    "episode_returns",
     "episodes_from_config",
     "fit",
     "fit_quantile",

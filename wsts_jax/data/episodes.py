@@ -90,6 +90,21 @@ def episode_bounds(dataset: OfflineDataset, *, warn: bool = True) -> tuple[np.nd
     return starts, lengths
 
 
+def episode_returns(rewards: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """``[n_ep] float64`` undiscounted returns of the complete episodes of a flat array.
+
+    Args:
+      rewards: ``[N]`` per-row rewards.
+      ends: ``[N] bool``, True on an episode's last row (``terminals | timeouts``). Rows after the last flagged
+        row (a trailing incomplete segment) belong to no episode, as in :func:`episode_bounds`.
+    """
+    stops = np.flatnonzero(ends) + 1
+    if stops.size == 0:
+        return np.zeros((0,), np.float64)
+    csum = np.concatenate([[0.0], np.cumsum(np.asarray(rewards[: stops[-1]], np.float64))])
+    return csum[stops] - csum[np.concatenate([[0], stops[:-1]])]
+
+
 def penalised_rewards(
     rewards: np.ndarray, terminals: np.ndarray, termination_penalty: float | None
 ) -> np.ndarray:
