@@ -34,9 +34,9 @@ def main():
     for ax, path in zip(axes[0], args.datasets, strict=True):
         ds = load_dataset(path)
         returns = episode_returns(ds.rewards, ds.terminals | ds.timeouts)
-        kind = ds.metadata.get("attrs", {}).get("kind") or os.path.basename(path)
+        name = ds.env_name or os.path.basename(path)
         ax.hist(returns, bins=args.bins)
-        ax.set_title(f"{ds.env_name or ''} {kind}\n{ds.n_transitions:,} rows, {returns.size:,} episodes", fontsize=9)
+        ax.set_title(f"{name}\n{ds.n_transitions:,} rows, {returns.size:,} episodes", fontsize=9)
         ax.set_xlabel("episode return")
         print(f"{path}: {returns.size} episodes, return mean {returns.mean():.1f} median {np.median(returns):.1f} "
               f"min {returns.min():.1f} max {returns.max():.1f}")

@@ -45,12 +45,20 @@ def dataset_rows(blobs: dict[str, dict]) -> list[str]:
 
 
 def stage_rows(blobs: dict[str, dict]) -> list[str]:
-    rows = ["| env | device | stage | seconds |", "|---|---|---|---|"]
-    for blob in blobs.values():
-        for env_name, rec in blob.get("envs", {}).items():
-            for stage, seconds in rec.get("stages_s", {}).items():
-                rows.append(f"| {env_name} | {_device(blob)} | {stage} | {seconds:.0f} |")
+    """One row per env, one column per stage (seconds, compile included); '–' where a stage did not run."""
+    recs = [(env_name, _device(blob), rec) for blob in blobs.values() for env_name, rec in blob.get("envs", {}).items()]
+    stages = sorted({k for _, _, rec in recs for k in rec.get("stages_s", {})}, key=_stage_order)
+    rows = ["| env | device | " + " | ".join(stages) + " |", "|---|---|" + "---|" * len(stages)]
+    for env_name, device, rec in recs:
+        cells = [f"{rec['stages_s'][k]:.0f}" if k in rec.get("stages_s", {}) else "–" for k in stages]
+        rows.append(f"| {env_name} | {device} | " + " | ".join(cells) + " |")
     return rows
+
+
+def _stage_order(stage: str) -> tuple[int, str]:
+    order = ("eval_random", "train", "eval_levels", "dataset_random", "dataset_medium", "dataset_medium-replay",
+             "dataset_medium-expert", "dataset_expert")
+    return (order.index(stage), stage) if stage in order else (len(order), stage)
 
 
 def main():
