@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One device call, the whole study on one generated dataset (default halfcheetah medium-replay, gym physics):
-# behaviour policy (Brax PPO) -> D4RL-style dataset -> TT training (time-boxed) -> EM-BS and WSTS, 15 seeds x
-# 1000 MPC steps each. Every stage is time-boxed (seconds below, overridable); at most 7 files go to $OUT
+# behaviour policy (the one shipped for $ENV if any, else Brax PPO trained here) -> D4RL-style dataset ->
+# TT training (time-boxed) -> EM-BS and WSTS, 15 seeds x 1000 MPC steps each. Every stage is time-boxed (seconds below, overridable); at most 7 files go to $OUT
 # (the device returns 8): gen_results.json, policies tarball, returns plot, model.tar.gz (with metrics and
 # calibration), the two result JSONs, plus the caller's log.
 #   ENV=halfcheetah PRESET=halfcheetah-medium-replay PPO_S=90 TRAIN_S=100 EVAL_S=120 bash benchmarks/gpu_pipeline.sh
@@ -11,10 +11,16 @@ ENV=${ENV:-halfcheetah}; KIND=${KIND:-medium-replay}; PRESET=${PRESET:-halfcheet
 PPO_S=${PPO_S:-90}; TRAIN_S=${TRAIN_S:-100}; EVAL_S=${EVAL_S:-120}; N_REPLAY=${N_REPLAY:-200000}
 W=/tmp/pipeline; rm -rf $W; mkdir -p $W
 t0=$(date +%s)
-timeout $((PPO_S + 85)) python3 -m benchmarks.gen_datasets --out $W/gen --envs $ENV --budget-s $PPO_S \
-    --write-datasets --kinds $KIND --n-replay $N_REPLAY --n-medium $N_REPLAY --eval-episodes 100 --deadline-s 60
-cp $W/gen/results.json $OUT/gen_results.json 2>/dev/null; cp $W/gen/*_policies.tar.gz $W/gen/*.png $OUT/ 2>/dev/null
-D=$(ls $W/gen/datasets/*.hdf5 2>/dev/null | head -1)
+if [ -d "wsts_jax/assets/policies/$ENV" ]; then  # the shipped behaviour policies: no training needed
+  D=$W/data/$ENV-$KIND.hdf5
+  timeout $((PPO_S + 85)) python3 -m wsts_jax.cli generate --env $ENV --dataset $KIND --n $N_REPLAY --out $D
+  [ -f "$D" ] || D=
+else
+  timeout $((PPO_S + 85)) python3 -m benchmarks.gen_datasets --out $W/gen --envs $ENV --budget-s $PPO_S \
+      --write-datasets --kinds $KIND --n-replay $N_REPLAY --n-medium $N_REPLAY --eval-episodes 100 --deadline-s 60
+  cp $W/gen/results.json $OUT/gen_results.json 2>/dev/null; cp $W/gen/*_policies.tar.gz $W/gen/*.png $OUT/ 2>/dev/null
+  D=$(ls $W/gen/datasets/*.hdf5 2>/dev/null | head -1)
+fi
 echo "dataset: $D ($(( $(date +%s) - t0 )) s)"
 [ -n "$D" ] || exit 1
 timeout $((TRAIN_S + 50)) python3 -m wsts_jax.cli train --dataset "$D" --out $W/model --preset $PRESET \
