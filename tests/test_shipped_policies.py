@@ -17,7 +17,7 @@ from wsts_jax.envs import make_env
 
 ROOT = cli.default_policy_root()
 #: The envs whose policies the package ships (benchmarks/RESULTS.md, "Behaviour policies").
-SHIPPED = ("hopper",)
+SHIPPED = ("hopper", "halfcheetah")
 
 
 def _record(env_name: str) -> dict:
