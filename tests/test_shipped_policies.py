@@ -17,7 +17,7 @@ from wsts_jax.envs import make_env
 
 ROOT = cli.default_policy_root()
 #: The envs whose policies the package ships (benchmarks/RESULTS.md, "Behaviour policies").
-SHIPPED = ("hopper", "halfcheetah")
+SHIPPED = ("hopper", "halfcheetah", "walker2d")
 
 
 def _record(env_name: str) -> dict:
