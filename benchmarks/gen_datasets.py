@@ -12,6 +12,9 @@ Per environment (each in its own try/except; results are written after every sta
 5. with ``--write-datasets``: generate random / medium / expert / medium-expert / medium-replay and write them
    as D4RL hdf5 files.
 
+With ``--policies [DIR]`` steps 1-4 are skipped: the datasets are made from a policy tree (default: the policies
+shipped in ``wsts_jax/assets/policies``) in the physics its ``reference_returns.json`` records.
+
 Output under ``--out`` (small by default: at most 8 files come back from the GPU machine)::
 
     results.json                  device, per-env returns, choices, timings, dataset sizes
@@ -45,6 +48,7 @@ from wsts_jax.behavior import (
     write_dataset,
 )
 from wsts_jax.behavior.train import save_snapshot
+from wsts_jax.cli import behaviour_policies, default_policy_root
 from wsts_jax.envs import make_env
 from wsts_jax.io import atomic_path
 
@@ -141,18 +145,33 @@ def run_env(env_name: str, args, results: dict, save) -> None:
         return
     replay = [brax_policy(result.config, result.snapshots[i].tree, f"{args.algo}@step={result.snapshots[i].step}",
                           {"step": result.snapshots[i].step}) for i in choice.replay]
-    plan = {"random": (None, args.n_random), "medium": (level_policy["medium"], args.n_medium),
-            "expert": (level_policy["expert"], args.n_expert),
-            "medium-expert": ((level_policy["medium"], level_policy["expert"]), args.n_medium + args.n_expert),
-            "medium-replay": (replay, args.n_replay)}
+    plan = {"random": None, "medium": level_policy["medium"], "expert": level_policy["expert"],
+            "medium-expert": (level_policy["medium"], level_policy["expert"]), "medium-replay": replay}
+    write_datasets(env_name, env, plan, refs, args, rec, save)
+
+
+def run_shipped(env_name: str, args, results: dict, save) -> None:
+    """Datasets only, from a policy tree (``--policies``; the shipped one by default), in its recorded physics."""
+    rec = results["envs"].setdefault(env_name, {"stages_s": {}})
+    plan, refs, physics = {}, None, None
+    for kind in args.kinds.split(","):
+        plan[kind], refs, physics = behaviour_policies(args.policies, env_name, kind)
+    rec["reference_returns"], rec["policies"] = refs, os.path.join(args.policies, env_name)
+    write_datasets(env_name, make_env(env_name, physics or args.physics), plan, refs, args, rec, save)
+
+
+def write_datasets(env_name: str, env, plan: dict, refs: dict, args, rec: dict, save) -> None:
+    """Generate and write each of ``--kinds`` (``plan``: kind -> policy argument of ``generate_dataset``)."""
+    sizes = {"random": args.n_random, "medium": args.n_medium, "expert": args.n_expert,
+             "medium-expert": args.n_medium + args.n_expert, "medium-replay": args.n_replay}
     rec["datasets"] = {}
     for kind in args.kinds.split(","):
-        policy, n = plan[kind]
+        n = sizes[kind]
         t0 = time.perf_counter()
-        ds = generate_dataset(env_name, kind, policy, n, args.seed, physics, n_streams=args.n_streams,
+        ds = generate_dataset(env_name, kind, plan[kind], n, args.seed, env.physics, n_streams=args.n_streams,
                               reference_returns=refs, env=env)
         gen_s = time.perf_counter() - t0
-        path = write_dataset(dataset_path(os.path.join(args.out, "datasets"), env_name, kind, physics, n,
+        path = write_dataset(dataset_path(os.path.join(args.out, "datasets"), env_name, kind, env.physics, n,
                                           args.seed), ds)
         attrs = ds.metadata["attrs"]
         rec["datasets"][kind] = {"path": os.path.relpath(path, args.out), "n_transitions": ds.n_transitions,
@@ -160,7 +179,7 @@ def run_env(env_name: str, args, results: dict, save) -> None:
                                  "episode_return_mean": attrs["episode_return_mean"], "generate_s": gen_s,
                                  "write_s": time.perf_counter() - t0 - gen_s,
                                  "mb": os.path.getsize(path) / 2**20}
-        stages[f"dataset_{kind}"] = time.perf_counter() - t0
+        rec["stages_s"][f"dataset_{kind}"] = time.perf_counter() - t0
         save()
 
 
@@ -201,6 +220,8 @@ def main():
     parser.add_argument("--n-expert", type=int, default=1_000_000)
     parser.add_argument("--n-random", type=int, default=1_000_000)
     parser.add_argument("--n-replay", type=int, default=300_000)
+    parser.add_argument("--policies", nargs="?", const=default_policy_root(), default=None,
+                        help="skip training: datasets from this policy tree (no value: the shipped policies)")
     parser.add_argument("--n-streams", type=int, default=1000, help="parallel envs in the dataset rollout")
     parser.add_argument("--deadline-s", type=float, default=450.0, help="start no new env after this many seconds")
     args = parser.parse_args()
@@ -222,7 +243,7 @@ def main():
             results["envs"].setdefault(env_name, {"stages_s": {}})["error"] = "skipped: deadline reached"
             continue
         try:
-            run_env(env_name, args, results, save)
+            (run_shipped if args.policies else run_env)(env_name, args, results, save)
         except Exception as err:  # one env's failure must not lose the others
             traceback.print_exc()
             results["envs"].setdefault(env_name, {"stages_s": {}})["error"] = f"{type(err).__name__}: {err}"
