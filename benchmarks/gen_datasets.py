@@ -156,8 +156,9 @@ def run_shipped(env_name: str, args, results: dict, save) -> None:
     plan, refs, physics = {}, None, None
     for kind in args.kinds.split(","):
         plan[kind], refs, physics = behaviour_policies(args.policies, env_name, kind)
-    rec["reference_returns"], rec["policies"] = refs, os.path.join(args.policies, env_name)
-    write_datasets(env_name, make_env(env_name, physics or args.physics), plan, refs, args, rec, save)
+    env = make_env(env_name, physics or args.physics)
+    rec.update(reference_returns=refs, policies=os.path.join(args.policies, env_name), physics=env.physics)
+    write_datasets(env_name, env, plan, refs, args, rec, save)
 
 
 def write_datasets(env_name: str, env, plan: dict, refs: dict, args, rec: dict, save) -> None:

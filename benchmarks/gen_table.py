@@ -45,12 +45,16 @@ def dataset_rows(blobs: dict[str, dict]) -> list[str]:
 
 
 def stage_rows(blobs: dict[str, dict]) -> list[str]:
-    """One row per env, one column per stage (seconds, compile included); '–' where a stage did not run."""
-    recs = [(env_name, _device(blob), rec) for blob in blobs.values() for env_name, rec in blob.get("envs", {}).items()]
-    stages = sorted({k for _, _, rec in recs for k in rec.get("stages_s", {})}, key=_stage_order)
+    """One row per env and device, one column per stage (seconds, compile included; the stages of several files
+    of the same env, e.g. training and a later ``--policies`` dataset run, share a row); '–' where none ran."""
+    merged: dict[tuple[str, str], dict] = {}
+    for blob in blobs.values():
+        for env_name, rec in blob.get("envs", {}).items():
+            merged.setdefault((env_name, _device(blob)), {}).update(rec.get("stages_s", {}))
+    stages = sorted({k for times in merged.values() for k in times}, key=_stage_order)
     rows = ["| env | device | " + " | ".join(stages) + " |", "|---|---|" + "---|" * len(stages)]
-    for env_name, device, rec in recs:
-        cells = [f"{rec['stages_s'][k]:.0f}" if k in rec.get("stages_s", {}) else "–" for k in stages]
+    for (env_name, device), times in merged.items():
+        cells = [f"{times[k]:.0f}" if k in times else "–" for k in stages]
         rows.append(f"| {env_name} | {device} | " + " | ".join(cells) + " |")
     return rows
 
