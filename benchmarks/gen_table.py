@@ -9,6 +9,9 @@ import argparse
 import json
 
 LEVELS = ("random", "medium", "expert")
+#: Column order of the stage table (the order gen_datasets.py runs them); unknown stages go last.
+STAGES = ("eval_random", "train", "eval_levels", "dataset_random", "dataset_medium", "dataset_medium-replay",
+          "dataset_medium-expert", "dataset_expert")
 
 
 def _device(blob: dict) -> str:
@@ -60,9 +63,7 @@ def stage_rows(blobs: dict[str, dict]) -> list[str]:
 
 
 def _stage_order(stage: str) -> tuple[int, str]:
-    order = ("eval_random", "train", "eval_levels", "dataset_random", "dataset_medium", "dataset_medium-replay",
-             "dataset_medium-expert", "dataset_expert")
-    return (order.index(stage), stage) if stage in order else (len(order), stage)
+    return (STAGES.index(stage), stage) if stage in STAGES else (len(STAGES), stage)
 
 
 def main():

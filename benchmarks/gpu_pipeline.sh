@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# One device call, the whole study on one generated dataset (default halfcheetah medium-replay, gym physics):
+# One device call, the whole study on one generated dataset (default halfcheetah medium-replay):
 # behaviour policy (the one shipped for $ENV if any, else Brax PPO trained here) -> D4RL-style dataset ->
-# TT training (time-boxed) -> EM-BS and WSTS, 15 seeds x 1000 MPC steps each. Every stage is time-boxed (seconds below, overridable); at most 7 files go to $OUT
-# (the device returns 8): gen_results.json, policies tarball, returns plot, model.tar.gz (with metrics and
-# calibration), the two result JSONs, plus the caller's log.
+# TT training (time-boxed) -> EM-BS and WSTS, 15 seeds x 1000 MPC steps each. Every stage is time-boxed
+# (seconds below, overridable); at most 7 files go to $OUT (the device returns 8): gen_results.json, policies
+# tarball, returns plot, model.tar.gz (with metrics and calibration), the two result JSONs, plus the caller's log.
 #   ENV=halfcheetah PRESET=halfcheetah-medium-replay PPO_S=90 TRAIN_S=100 EVAL_S=120 bash benchmarks/gpu_pipeline.sh
 set -u
 source benchmarks/gpu_env.sh

@@ -7,6 +7,7 @@ import glob
 import json
 import os
 
+import jax
 import numpy as np
 import pytest
 
@@ -38,14 +39,8 @@ def test_shipped_policy_tree_fits_its_env(env_name):
     for directory in [os.path.join(ROOT, env_name, "medium"), os.path.join(ROOT, env_name, "expert"), *replay]:
         config, tree, meta = load_policy(directory)
         assert (config.obs_dim, config.act_dim) == (env.obs_dim, env.act_dim), directory
-        assert all(np.all(np.isfinite(x)) for x in _leaves(tree)), directory
+        assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(tree)), directory
         assert "step" in meta
-
-
-def _leaves(tree):
-    import jax
-
-    return [np.asarray(x) for x in jax.tree.leaves(tree)]
 
 
 @pytest.mark.parametrize("env_name", SHIPPED)
