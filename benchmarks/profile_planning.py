@@ -1,0 +1,140 @@
+"""Where a planning call's GPU time goes: a kernel-level breakdown from ``jax.profiler``.
+
+Traces ``--calls`` planner calls after warm-up and sums the device plane's kernel events: kernels per call, the
+summed kernel time against the wall time (their ratio says how launch-bound the call is) and the kernels that
+take the most time, grouped by the HLO op that launched them.
+
+    python -m benchmarks.profile_planning --configs hopper --batches 1,15 --out profile.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import glob
+import os
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks.bench_planning import CONFIGS, contexts
+from benchmarks.common import block, device_info, write_json_atomic
+from wsts_jax.configs import model_preset, planner_preset
+from wsts_jax.model.gpt import init_params
+from wsts_jax.planning.planners import make_gpt_planner
+from wsts_jax.types import TokenLayout
+
+
+def kernel_events(trace_dir: str) -> tuple[list[dict], list[str]]:
+    """Every event on the stream lines of the trace's device planes (GPU kernels and copies) as
+    ``{name, op, ns, start}``, and the names of all device lines seen."""
+    from jax.profiler import ProfileData
+
+    paths = glob.glob(os.path.join(trace_dir, "**", "*.xplane.pb"), recursive=True)
+    if not paths:
+        raise FileNotFoundError(f"no *.xplane.pb under {trace_dir}")
+    events, lines = [], []
+    for path in paths:
+        data = ProfileData.from_file(path)
+        for plane in data.planes:
+            if not plane.name.startswith("/device:"):
+                continue
+            for line in plane.lines:
+                lines.append(f"{plane.name} {line.name}")
+                if "stream" not in line.name.lower():
+                    continue
+                for ev in line.events:
+                    stats = dict(ev.stats)
+                    op = stats.get("hlo_op") or stats.get("tf_op") or ev.name
+                    events.append({"name": ev.name, "op": str(op), "ns": float(ev.duration_ns),
+                                   "start": float(ev.start_ns)})
+    return events, lines
+
+
+def busy_ns(events: list[dict]) -> float:
+    """Length of the union of the events' intervals (time the device had at least one kernel running)."""
+    total, end = 0.0, -1.0
+    for ev in sorted(events, key=lambda e: e["start"]):
+        s, e = ev["start"], ev["start"] + ev["ns"]
+        if e <= end:
+            continue
+        total += e - max(s, end)
+        end = e
+    return total
+
+
+def summarise(events: list[dict], n_calls: int, top: int) -> dict:
+    by_op = collections.defaultdict(lambda: [0, 0.0])
+    for ev in events:
+        by_op[ev["op"]][0] += 1
+        by_op[ev["op"]][1] += ev["ns"]
+    ranked = sorted(by_op.items(), key=lambda kv: -kv[1][1])[:top]
+    return {
+        "kernels_per_call": len(events) / n_calls,
+        "kernel_ms_per_call": sum(e["ns"] for e in events) / n_calls / 1e6,
+        "busy_ms_per_call": busy_ns(events) / n_calls / 1e6,
+        "top_ops": [{"op": op, "count_per_call": c / n_calls, "ms_per_call": ns / n_calls / 1e6}
+                    for op, (c, ns) in ranked],
+    }
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--configs", default="hopper")
+    parser.add_argument("--batches", default="1,15")
+    parser.add_argument("--method", default="embs")
+    parser.add_argument("--dtype", default="float32")
+    parser.add_argument("--share-prefix", type=int, default=None)
+    parser.add_argument("--calls", type=int, default=2)
+    parser.add_argument("--top", type=int, default=30)
+    parser.add_argument("--tag", default="")
+    parser.add_argument("--out", default="benchmarks/results/profile_planning.json")
+    args = parser.parse_args()
+
+    results = {"device": device_info(), "cases": []}
+    print(results["device"], flush=True)
+    for name in args.configs.split(","):
+        preset = CONFIGS[name]
+        model_cfg = dataclasses.replace(model_preset(preset), dtype=args.dtype)
+        layout = TokenLayout(model_cfg.obs_dim, model_cfg.act_dim, model_cfg.n_bins)
+        params = init_params(model_cfg, jax.random.PRNGKey(0))
+        centers = jnp.tile(jnp.linspace(-1.0, 1.0, layout.n_bins), (layout.transition_dim, 1))
+        plan_cfg = planner_preset(preset, args.method)
+        share = None if args.share_prefix is None else bool(args.share_prefix)
+        plan = make_gpt_planner(plan_cfg, model_cfg, centers, share_prefix=share)
+        for batch in [int(b) for b in args.batches.split(",") if b]:
+            tokens, lengths = contexts(layout, batch, jax.random.PRNGKey(batch))
+            keys = jax.random.split(jax.random.PRNGKey(1), batch)
+            t0 = time.perf_counter()
+            fn = jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0))).lower(params, tokens, lengths, keys).compile()
+            compile_s = time.perf_counter() - t0
+            for _ in range(3):
+                block(fn(params, tokens, lengths, keys))
+            walls = []
+            for _ in range(5):
+                t0 = time.perf_counter()
+                block(fn(params, tokens, lengths, keys))
+                walls.append(time.perf_counter() - t0)
+            with tempfile.TemporaryDirectory() as trace_dir:
+                with jax.profiler.trace(trace_dir):
+                    for _ in range(args.calls):
+                        block(fn(params, tokens, lengths, keys))
+                events, lines = kernel_events(trace_dir)
+            case = {"config": name, "batch": batch, "method": args.method, "dtype": args.dtype,
+                    "share_prefix": share, "tag": args.tag, "compile_s": compile_s,
+                    "wall_ms": sorted(walls)[len(walls) // 2] * 1e3, "device_lines": sorted(set(lines)),
+                    **summarise(events, args.calls, args.top)}
+            results["cases"].append(case)
+            write_json_atomic(args.out, results)
+            print(f"{name} batch {batch} {args.dtype} {args.tag}: wall {case['wall_ms']:.1f} ms, "
+                  f"{case['kernels_per_call']:.0f} kernels/call, kernel time {case['kernel_ms_per_call']:.1f} ms, "
+                  f"busy {case['busy_ms_per_call']:.1f} ms", flush=True)
+            for row in case["top_ops"][:15]:
+                print(f"    {row['ms_per_call']:8.2f} ms  {row['count_per_call']:7.0f}x  {row['op'][:100]}")
+
+
+if __name__ == "__main__":
+    main()
