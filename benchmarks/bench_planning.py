@@ -43,8 +43,8 @@ def main():
     parser.add_argument("--dtype", default="float32")
     parser.add_argument("--share-prefix", type=int, default=None, help="1: candidates share their beam's KV "
                         "cache, 0: a copy each (default: the backend's)")
-    parser.add_argument("--attention", default=None, choices=("dot", "reduce"), help="decode attention (default: "
-                        "the backend's)")
+    parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused"),
+                        help="decode attention (default: the backend's)")
     parser.add_argument("--unroll", type=int, default=1, help="lax.scan unroll of the per-token loops (0: full)")
     parser.add_argument("--tag", default="", help="a label stored with every case (e.g. an XLA flag set)")
     parser.add_argument("--repeats", type=int, default=10)
@@ -75,6 +75,7 @@ def main():
                         return
                     unroll = True if args.unroll == 0 else args.unroll
                     share = default_share_prefix() if args.share_prefix is None else bool(args.share_prefix)
+                    share = share and args.attention != "fused"
                     plan = make_gpt_planner(plan_cfg, model_cfg, centers, naive=naive,
                                             share_prefix=share, attention=args.attention,
                                             unroll=unroll)

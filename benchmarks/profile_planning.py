@@ -88,6 +88,7 @@ def main():
     parser.add_argument("--method", default="embs")
     parser.add_argument("--dtype", default="float32")
     parser.add_argument("--share-prefix", type=int, default=None)
+    parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused"))
     parser.add_argument("--calls", type=int, default=2)
     parser.add_argument("--top", type=int, default=30)
     parser.add_argument("--tag", default="")
@@ -104,7 +105,7 @@ def main():
         centers = jnp.tile(jnp.linspace(-1.0, 1.0, layout.n_bins), (layout.transition_dim, 1))
         plan_cfg = planner_preset(preset, args.method)
         share = None if args.share_prefix is None else bool(args.share_prefix)
-        plan = make_gpt_planner(plan_cfg, model_cfg, centers, share_prefix=share)
+        plan = make_gpt_planner(plan_cfg, model_cfg, centers, share_prefix=share, attention=args.attention)
         for batch in [int(b) for b in args.batches.split(",") if b]:
             tokens, lengths = contexts(layout, batch, jax.random.PRNGKey(batch))
             keys = jax.random.split(jax.random.PRNGKey(1), batch)
@@ -124,7 +125,7 @@ def main():
                         block(fn(params, tokens, lengths, keys))
                 events, lines = kernel_events(trace_dir)
             case = {"config": name, "batch": batch, "method": args.method, "dtype": args.dtype,
-                    "share_prefix": share, "tag": args.tag, "compile_s": compile_s,
+                    "share_prefix": share, "attention": args.attention, "tag": args.tag, "compile_s": compile_s,
                     "wall_ms": sorted(walls)[len(walls) // 2] * 1e3, "device_lines": sorted(set(lines)),
                     **summarise(events, args.calls, args.top)}
             results["cases"].append(case)

@@ -249,6 +249,25 @@ class GPT(nn.Module):
             x, cache = block.decode(x, position, cache, i, key_mask, attention)
         return self._logits(x[None], position[None])[0], cache
 
+    def decode_fused(self, token: jax.Array, position: jax.Array, cache: DecodeCache):
+        """:meth:`decode` with every block in one Pallas kernel (:mod:`wsts_jax.model.fused_decode`).
+
+        Same arguments and results as :meth:`decode`; the token's keys and values of all layers are written into
+        slot ``position`` with one in-place update.
+        """
+        from wsts_jax.model import fused_decode
+
+        cfg = self.config
+        weights = fused_decode.stack_weights(self.variables["params"], cfg.n_layer, jnp.dtype(cfg.dtype))
+        x = self._embed(token[None], position[None])[0]
+        x, k, v = fused_decode.fused_blocks(x, position, cache.k, cache.v, weights,
+                                            transition_dim=self.layout.transition_dim,
+                                            value_col=self.layout.value_col)
+        write = lambda buf, new: jax.lax.dynamic_update_slice(  # noqa: E731
+            buf, new[:, :, None].astype(buf.dtype), (0, 0, position, 0))
+        cache = DecodeCache(k=write(cache.k, k), v=write(cache.v, v))
+        return self._logits(x[None], position[None])[0], cache
+
     def decode_branch(self, token: jax.Array, position: jax.Array, base: DecodeCache, branch: BranchCache,
                       attention: str = "dot"):
         """Append one raw token at window ``position`` of a candidate that branched off ``base``.

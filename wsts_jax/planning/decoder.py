@@ -76,10 +76,20 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
       branch_slots: with ``> 0``, candidates branch off their beam's cache with a
         :class:`~wsts_jax.model.gpt.BranchCache` of this many slots (the tokens a candidate adds before
         selection) instead of a full copy of it.
-      attention: ``"dot"`` or ``"reduce"`` decode attention; ``None`` picks :func:`default_attention`.
+      attention: ``"dot"`` or ``"reduce"`` decode attention in XLA, or ``"fused"``: every block of a decoded
+        token in one Pallas kernel (:mod:`wsts_jax.model.fused_decode`; candidates then copy their beam's
+        cache, ``branch_slots`` must be 0). ``None`` picks :func:`default_attention`.
     """
     model = GPT(config)
     attention = default_attention() if attention is None else attention
+    if attention == "fused":
+        if branch_slots > 0:
+            raise ValueError("attention='fused' decodes over a full cache per candidate: use branch_slots=0 "
+                             "(share_prefix=False)")
+
+        def decode_fused(params, token, position, cache):
+            logits, cache = model.apply({"params": params}, token, position, cache, method=GPT.decode_fused)
+            return logits / temperature, cache
 
     def encode(params, tokens, length):
         logits, cache = model.apply({"params": params}, tokens, method=GPT.forward)
@@ -89,6 +99,8 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
         logits, cache = model.apply({"params": params}, token, position, cache, attention, method=GPT.decode)
         return logits / temperature, cache
 
+    if attention == "fused":
+        return Decoder(encode=encode, decode=decode_fused)
     if branch_slots <= 0:
         return Decoder(encode=encode, decode=decode)
 

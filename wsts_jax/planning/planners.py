@@ -69,7 +69,8 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
       share_prefix: the ``E`` candidates of a beam read its KV cache and keep only their own ``act_dim + 1``
         new keys/values (:class:`~wsts_jax.model.gpt.BranchCache`) instead of a full copy each; same plans.
         ``None``: the backend's default (:func:`~wsts_jax.planning.decoder.default_share_prefix`).
-      attention: decode attention kernel, ``"dot"`` / ``"reduce"`` (``None``: the backend's default).
+      attention: decode attention kernel, ``"dot"`` / ``"reduce"`` / ``"fused"`` (one Pallas kernel for all
+        blocks; implies ``share_prefix=False``); ``None``: the backend's default.
       unroll: see :func:`make_planner`.
     """
     layout = TokenLayout(model_config.obs_dim, model_config.act_dim, model_config.n_bins)
@@ -78,6 +79,8 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
             f"a {config.context_transitions}-transition window ({layout.max_window(config.context_transitions)} "
             f"tokens + 1 spare) exceeds the model's block size {model_config.block_size}")
     share_prefix = default_share_prefix() if share_prefix is None else share_prefix
+    if attention == "fused":
+        share_prefix = False  # the fused kernel decodes over a full cache per candidate
     if naive:
         decoder = naive_decoder(model_config, temperature)
     else:

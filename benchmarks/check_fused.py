@@ -1,0 +1,81 @@
+"""On the device: does the fused Pallas decode (``attention="fused"``) agree with the XLA decode?
+
+TT-size random weights. Reports the largest logit and cache differences of one decoded token for 256 streams,
+and how often EM-BS plans with the two decoders pick the same first action (same key, same contexts).
+
+    python -m benchmarks.check_fused --out check_fused.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks.bench_planning import CONFIGS, contexts
+from benchmarks.common import device_info, write_json_atomic
+from wsts_jax.configs import model_preset, planner_preset
+from wsts_jax.model.gpt import GPT, init_params
+from wsts_jax.planning.planners import make_gpt_planner
+from wsts_jax.types import TokenLayout
+
+
+def check_case(name: str, dtype: str, batch: int) -> dict:
+    """Agreement of the two decoders for one config and compute dtype."""
+    cfg = dataclasses.replace(model_preset(CONFIGS[name]), dtype=dtype)
+    layout = TokenLayout(cfg.obs_dim, cfg.act_dim, cfg.n_bins)
+    model = GPT(cfg)
+    params = init_params(cfg, jax.random.PRNGKey(0))
+    T, n = layout.transition_dim, 256
+    window = 5 * T
+    tokens = jax.random.randint(jax.random.PRNGKey(1), (n, window), 0, cfg.n_bins)
+    _, cache = jax.jit(jax.vmap(lambda t: model.apply({"params": params}, t, method=GPT.forward)))(tokens)
+    pos = jax.random.randint(jax.random.PRNGKey(2), (n,), T, window)
+    tok = tokens[jnp.arange(n), pos]
+
+    def step(method, *extra):
+        one = lambda t, p, c: model.apply({"params": params}, t, p, c, *extra, method=method)  # noqa: E731
+        return jax.jit(jax.vmap(one))(tok, pos, cache)
+
+    ref_logits, ref_cache = step(GPT.decode, "reduce")
+    fus_logits, fus_cache = step(GPT.decode_fused)
+    f32 = lambda a: a.astype(jnp.float32)  # noqa: E731
+    case = {"config": name, "dtype": dtype,
+            "max_logit_err": float(jnp.max(jnp.abs(ref_logits - fus_logits))),
+            "max_logit": float(jnp.max(jnp.abs(ref_logits))),
+            "max_k_err": float(jnp.max(jnp.abs(f32(ref_cache.k) - f32(fus_cache.k)))),
+            "same_argmax": float(jnp.mean(jnp.argmax(ref_logits, -1) == jnp.argmax(fus_logits, -1)))}
+    centers = jnp.tile(jnp.linspace(-1.0, 1.0, layout.n_bins), (T, 1))
+    plan_cfg = planner_preset(CONFIGS[name], "embs")
+    ctx, lengths = contexts(layout, batch, jax.random.PRNGKey(3))
+    keys = jax.random.split(jax.random.PRNGKey(4), batch)
+    acts = {}
+    for attention in ("reduce", "fused"):
+        plan = make_gpt_planner(plan_cfg, cfg, centers, share_prefix=False, attention=attention)
+        action, info = jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0)))(params, ctx, lengths, keys)
+        acts[attention] = (action, info.predicted_return)
+    case["same_first_action"] = float(jnp.mean(jnp.all(acts["reduce"][0] == acts["fused"][0], axis=-1)))
+    case["max_predicted_return_err"] = float(jnp.max(jnp.abs(acts["reduce"][1] - acts["fused"][1])))
+    return case
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--configs", default="hopper,walker2d-medium")
+    parser.add_argument("--dtypes", default="float32,bfloat16")
+    parser.add_argument("--batch", type=int, default=15)
+    parser.add_argument("--out", default="benchmarks/results/check_fused.json")
+    args = parser.parse_args()
+    results = {"device": device_info(), "cases": []}
+    print(results["device"], flush=True)
+    for name in args.configs.split(","):
+        for dtype in args.dtypes.split(","):
+            case = check_case(name, dtype, args.batch)
+            results["cases"].append(case)
+            write_json_atomic(args.out, results)
+            print(case, flush=True)
+
+if __name__ == "__main__":
+    main()

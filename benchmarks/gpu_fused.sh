@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# One device call: the fused Pallas decode (attention="fused") against the XLA decode on one card, hopper config.
+# 1. agreement (logits, caches, plans) on the GPU; 2. planning latency, XLA vs fused, fp32 and bf16, 1 and 15
+# contexts; 3. a kernel-level profile of the fused planner. Results under $OUT.
+set -u
+source benchmarks/gpu_env.sh
+B="python3 -m benchmarks.bench_planning --configs hopper --methods embs --naive-batches= --repeats 5"
+timeout 100 python3 -m benchmarks.check_fused --configs hopper --dtypes float32 --out $OUT/check_fused.json
+timeout 130 $B --batches 1,15 --attention reduce --out $OUT/planning_reduce.json
+timeout 130 $B --batches 1,15 --attention fused --out $OUT/planning_fused.json
+timeout 90 $B --batches 1,15 --attention fused --dtype bfloat16 --out $OUT/planning_fused_bf16.json
+timeout 80 python3 -m benchmarks.profile_planning --configs hopper --batches 1,15 --attention fused \
+    --out $OUT/profile_fused.json 2>&1 | tee $OUT/profile_fused.log

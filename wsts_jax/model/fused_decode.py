@@ -1,0 +1,264 @@
+"""One fused kernel for a KV-cached decode step through every transformer block (Pallas, Triton backend).
+
+The XLA decode launches a dozen small kernels per block and token (layer norms, the q/k/v/proj/MLP matmuls,
+attention, residuals). At planning batch sizes those kernels are tiny, so a planning call is bound by launches
+rather than by flops or bytes. :func:`fused_blocks` runs all ``n_layer`` blocks of one token in a single
+kernel: each program takes ``ROWS`` streams, keeps their residual stream in registers from the first block to
+the last, and attends over its rows' caches with an online softmax over chunks of ``SLOT_CHUNK`` slots (masked
+loads skip the slots past each row's position).
+
+The new token's keys and values are returned rather than written: the caller writes them into its cache
+(:meth:`wsts_jax.model.gpt.GPT.decode_fused` does one in-place update for all layers), and the kernel takes
+the token's own key/value term from registers.
+
+Single-stream API, vmapped by the caller: :func:`fused_blocks` works on one stream and carries a
+``custom_vmap`` rule, so any stack of vmaps (candidates, contexts, seeds) becomes one kernel launch over the
+flattened rows. Off GPU the kernel runs in Pallas' interpreter (slow; for tests).
+
+Shapes: ``D`` width, ``L`` layers, ``H`` heads, ``Dh = D / H``, ``C`` cache slots, ``N`` rows (streams).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax.custom_batching import custom_vmap
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plgpu
+
+ROWS = 16  # streams per program (Triton's dot needs at least 16 rows)
+SLOT_CHUNK = 16  # cache slots per online-softmax step
+_NEG = -1e30
+_EPS = 1e-5  # TT's (torch's) LayerNorm epsilon
+
+
+@struct.dataclass
+class BlockWeights:
+    """Every block's parameters stacked on a leading layer axis (``[L, ...]``), matmul weights in the compute
+    dtype, vectors in float32."""
+
+    ln1_scale: jax.Array  # [L, D]
+    ln1_bias: jax.Array
+    wq: jax.Array  # [L, D, D]
+    bq: jax.Array  # [L, D]
+    wk: jax.Array
+    bk: jax.Array
+    wv: jax.Array
+    bv: jax.Array
+    wo: jax.Array
+    bo: jax.Array
+    ln2_scale: jax.Array
+    ln2_bias: jax.Array
+    w1: jax.Array  # [L, D, 4D]
+    b1: jax.Array  # [L, 4D]
+    w2: jax.Array  # [L, 4D, D]
+    b2: jax.Array  # [L, D]
+
+
+def stack_weights(params: dict, n_layer: int, dtype) -> BlockWeights:
+    """The GPT's ``block_i`` parameters as :class:`BlockWeights` (matmul weights cast to ``dtype``)."""
+    blocks = [params[f"block_{i}"] for i in range(n_layer)]
+    f32 = jnp.float32
+
+    def stack(module, leaf, cast):
+        return jnp.stack([b[module][leaf] for b in blocks]).astype(cast)
+
+    return BlockWeights(
+        ln1_scale=stack("ln1", "scale", f32), ln1_bias=stack("ln1", "bias", f32),
+        wq=stack("query", "kernel", dtype), bq=stack("query", "bias", f32),
+        wk=stack("key", "kernel", dtype), bk=stack("key", "bias", f32),
+        wv=stack("value", "kernel", dtype), bv=stack("value", "bias", f32),
+        wo=stack("proj", "kernel", dtype), bo=stack("proj", "bias", f32),
+        ln2_scale=stack("ln2", "scale", f32), ln2_bias=stack("ln2", "bias", f32),
+        w1=stack("fc", "kernel", dtype), b1=stack("fc", "bias", f32),
+        w2=stack("fc_out", "kernel", dtype), b2=stack("fc_out", "bias", f32),
+    )
+
+
+def check_supported(n_embd: int, n_head: int, n_slots: int) -> None:
+    """Raise ``ValueError`` unless the GPU kernel can be built for these sizes (powers of two for Triton)."""
+    head = n_embd // n_head
+    pow2 = lambda n: n > 0 and (n & (n - 1)) == 0  # noqa: E731
+    if not (pow2(n_embd) and pow2(head) and head >= 16 and n_slots >= SLOT_CHUNK):
+        raise ValueError(
+            f"the fused decode kernel needs a power-of-two width and head size >= 16 and at least {SLOT_CHUNK} "
+            f"cache slots; got n_embd={n_embd}, n_head={n_head} (head size {head}), {n_slots} slots")
+
+
+def _layer_norm(x, scale, bias):
+    mean = jnp.mean(x, axis=-1, keepdims=True)
+    centred = x - mean
+    var = jnp.mean(centred * centred, axis=-1, keepdims=True)
+    return centred * jax.lax.rsqrt(var + _EPS) * scale + bias
+
+
+def _erf(x):
+    """erf to ~1.5e-7 absolute (Abramowitz & Stegun 7.1.26); Pallas' Triton lowering has no erf."""
+    a = jnp.abs(x)
+    t = 1.0 / (1.0 + 0.3275911 * a)
+    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
+    y = 1.0 - poly * jnp.exp(-a * a)
+    return jnp.where(x < 0, -y, y)
+
+
+def _gelu(x):
+    return 0.5 * x * (1.0 + _erf(x * (1.0 / math.sqrt(2.0))))
+
+
+def _dot(a, b):
+    return jnp.dot(a.astype(b.dtype), b, preferred_element_type=jnp.float32)
+
+
+def _kernel(x_ref, pos_ref, ck_ref, cv_ref, ln1s, ln1b, wq, bq, wk, bk, wv, bv, wo, bo, ln2s, ln2b, w1, b1, w2,
+            b2, out_x_ref, out_k_ref, out_v_ref, *, n_layer, n_head, transition_dim, value_col):
+    n_slots = ck_ref.shape[3]
+    head = ck_ref.shape[4]
+    scale = 1.0 / math.sqrt(head)
+    x = x_ref[...].astype(jnp.float32)  # [R, D]
+    pos = pos_ref[...]  # [R]
+    self_visible = (pos % transition_dim) != value_col  # [R]
+    # Chunk starts cover [0, C): full chunks, then one shifted back to end at C whose overlap is masked.
+    starts = list(range(0, n_slots - SLOT_CHUNK + 1, SLOT_CHUNK))
+    if starts[-1] + SLOT_CHUNK < n_slots:
+        starts.append(n_slots - SLOT_CHUNK)
+    for layer in range(n_layer):
+        h = _layer_norm(x, ln1s[layer, :], ln1b[layer, :])
+        attn = jnp.zeros_like(x)
+        for hd in range(n_head):
+            cols = pl.ds(hd * head, head)
+            q = (_dot(h, wq[layer, :, cols]) + bq[layer, cols]) * scale  # [R, Dh]
+            k = _dot(h, wk[layer, :, cols]) + bk[layer, cols]
+            v = _dot(h, wv[layer, :, cols]) + bv[layer, cols]
+            out_k_ref[:, layer, hd, :] = k.astype(out_k_ref.dtype)
+            out_v_ref[:, layer, hd, :] = v.astype(out_v_ref.dtype)
+            # The token's own key (it is not in the cache yet); value columns are hidden from every query.
+            m_i = jnp.where(self_visible, jnp.sum(q * k, axis=-1), _NEG)  # [R]
+            l_i = jnp.where(self_visible, 1.0, 0.0)
+            acc = jnp.where(self_visible[:, None], v, 0.0)  # [R, Dh]
+            covered = 0
+            for start in starts:
+                slots = start + jax.lax.broadcasted_iota(jnp.int32, (1, SLOT_CHUNK), 1)  # [1, S]
+                visible = ((slots < pos[:, None]) & (slots % transition_dim != value_col)
+                           & (slots >= covered))  # [R, S]
+                covered = start + SLOT_CHUNK
+                idx = (slice(None), jnp.int32(layer), jnp.int32(hd), pl.ds(start, SLOT_CHUNK), slice(None))
+                kc = plgpu.load(ck_ref.at[idx], mask=visible[:, :, None], other=0.0).astype(jnp.float32)
+                s = jnp.where(visible, jnp.sum(q[:, None, :] * kc, axis=-1), _NEG)  # [R, S]
+                m_new = jnp.maximum(m_i, jnp.max(s, axis=-1))
+                alpha = jnp.exp(m_i - m_new)
+                p = jnp.where(visible, jnp.exp(s - m_new[:, None]), 0.0)
+                vc = plgpu.load(cv_ref.at[idx], mask=visible[:, :, None], other=0.0).astype(jnp.float32)
+                l_i = l_i * alpha + jnp.sum(p, axis=-1)
+                acc = acc * alpha[:, None] + jnp.sum(p[:, :, None] * vc, axis=1)
+                m_i = m_new
+            out = acc / jnp.maximum(l_i, 1e-30)[:, None]
+            attn = attn + _dot(out, wo[layer, cols, :])
+        x = x + attn + bo[layer, :]
+        h = _layer_norm(x, ln2s[layer, :], ln2b[layer, :])
+        f = _gelu(_dot(h, w1[layer, :, :]) + b1[layer, :])
+        x = x + _dot(f, w2[layer, :, :]) + b2[layer, :]
+    out_x_ref[...] = x.astype(out_x_ref.dtype)
+
+
+def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transition_dim: int, value_col: int,
+               interpret: bool | None = None):
+    """All blocks for ``N`` streams in one kernel.
+
+    Args:
+      x: ``[N, D]`` the token's embedding per stream.
+      position: ``[N]`` int window position of the token (its keys/values go to that slot).
+      cache_k, cache_v: ``[N, L, H, C, Dh]``; slots ``< position`` are read, the rest ignored.
+      weights: :class:`BlockWeights`.
+      interpret: run in Pallas' interpreter (default: everywhere but on GPU).
+
+    Returns:
+      (x ``[N, D]`` after the last block, k and v ``[N, L, H, Dh]`` of the token).
+    """
+    n, width = x.shape
+    _, n_layer, n_head, n_slots, head = cache_k.shape
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    pad = (-n) % ROWS
+    if pad:
+        grow = lambda a: jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1))  # noqa: E731
+        x, position, cache_k, cache_v = map(grow, (x, position, cache_k, cache_v))
+    rows = n + pad
+    kernel = functools.partial(_kernel, n_layer=n_layer, n_head=n_head, transition_dim=transition_dim,
+                               value_col=value_col)
+    row_block = lambda *shape: pl.BlockSpec((ROWS,) + shape, lambda i: (i,) + (0,) * len(shape))  # noqa: E731
+    whole = lambda a: pl.BlockSpec(a.shape, lambda i: (0,) * a.ndim)  # noqa: E731
+    leaves = jax.tree_util.tree_leaves(weights)
+    kv = jax.ShapeDtypeStruct((rows, n_layer, n_head, head), cache_k.dtype)
+    params = None
+    if not interpret:
+        params = plgpu.CompilerParams(num_warps=4, num_stages=1)
+    out_x, out_k, out_v = pl.pallas_call(
+        kernel,
+        out_shape=(jax.ShapeDtypeStruct((rows, width), x.dtype), kv, kv),
+        grid=(rows // ROWS,),
+        in_specs=[row_block(width), row_block(), row_block(n_layer, n_head, n_slots, head),
+                  row_block(n_layer, n_head, n_slots, head)] + [whole(a) for a in leaves],
+        out_specs=(row_block(width), row_block(n_layer, n_head, head), row_block(n_layer, n_head, head)),
+        interpret=interpret,
+        compiler_params=params,
+        name="wsts_fused_decode",
+    )(x, position.astype(jnp.int32), cache_k, cache_v, *leaves)
+    return out_x[:n], out_k[:n], out_v[:n]
+
+
+def _broadcast_batched(axis_size, in_batched, args):
+    """Give every unbatched array a leading ``axis_size`` axis (the batched ones have it already)."""
+    return [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape) for a, b in zip(args, in_batched, strict=True)]
+
+
+def _check_shared_weights(weights_batched) -> None:
+    if any(jax.tree_util.tree_leaves(weights_batched)):
+        raise NotImplementedError("fused decode: the weights must be shared across the vmapped streams")
+
+
+@functools.cache
+def _single_stream(transition_dim: int, value_col: int, interpret: bool | None):
+    """The single-stream function and its vmap rules, for one set of static arguments."""
+
+    @custom_vmap
+    def rows(x, position, cache_k, cache_v, weights):
+        return fused_rows(x, position, cache_k, cache_v, weights, transition_dim=transition_dim,
+                          value_col=value_col, interpret=interpret)
+
+    @rows.def_vmap
+    def rows_vmap(axis_size, in_batched, x, position, cache_k, cache_v, weights):
+        # An outer vmap over already-batched rows: flatten [V, N, ...] to [V * N, ...].
+        _check_shared_weights(in_batched[4])
+        x, position, cache_k, cache_v = _broadcast_batched(axis_size, in_batched[:4],
+                                                           (x, position, cache_k, cache_v))
+        flat = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731
+        out = rows(flat(x), flat(position), flat(cache_k), flat(cache_v), weights)
+        return tuple(o.reshape((axis_size, -1) + o.shape[1:]) for o in out), (True, True, True)
+
+    @custom_vmap
+    def one(x, position, cache_k, cache_v, weights):
+        out = rows(x[None], position[None], cache_k[None], cache_v[None], weights)
+        return tuple(o[0] for o in out)
+
+    @one.def_vmap
+    def one_vmap(axis_size, in_batched, x, position, cache_k, cache_v, weights):
+        # The innermost vmap: the streams become the kernel's rows.
+        _check_shared_weights(in_batched[4])
+        args = _broadcast_batched(axis_size, in_batched[:4], (x, position, cache_k, cache_v))
+        return rows(*args, weights), (True, True, True)
+
+    return one
+
+
+def fused_blocks(x, position, cache_k, cache_v, weights: BlockWeights, *, transition_dim: int, value_col: int,
+                 interpret: bool | None = None):
+    """One stream: x ``[D]``, position ``[]``, caches ``[L, H, C, Dh]`` -> (x ``[D]``, k, v ``[L, H, Dh]``).
+
+    vmap it freely: every vmap over it becomes rows of one :func:`fused_rows` kernel launch.
+    """
+    one = _single_stream(transition_dim, value_col, interpret)
+    return one(x, jnp.asarray(position, jnp.int32), cache_k, cache_v, weights)
