@@ -38,6 +38,8 @@ def main():
     parser.add_argument("--chunk-steps", type=int, default=100, help="steps per compiled call (partial results)")
     parser.add_argument("--deadline-s", type=float, default=400.0)
     parser.add_argument("--dtype", default="float32", help="model compute dtype (float32 / bfloat16)")
+    parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused"),
+                        help="decode attention (default: the backend's)")
     parser.add_argument("--out", default="benchmarks/results/mpc.json")
     args = parser.parse_args()
     start = time.time()
@@ -56,7 +58,7 @@ def main():
         plan_cfg = planner_preset(args.preset, method)
 
         def make_plan(delta, plan_cfg=plan_cfg):
-            return make_gpt_planner(plan_cfg, model_cfg, centers, delta=delta)
+            return make_gpt_planner(plan_cfg, model_cfg, centers, delta=delta, attention=args.attention)
 
         run = jax.jit(make_rollout(env, layout, discretizer, make_plan, plan_cfg.context_transitions,
                                    args.chunk_steps))
@@ -74,7 +76,7 @@ def main():
             compile_s = time.perf_counter() - t0
             print(f"  compiled in {compile_s:.1f} s", flush=True)
             case = {"preset": args.preset, "physics": args.physics, "method": method, "batch": batch,
-                    "dtype": args.dtype,
+                    "dtype": args.dtype, "attention": args.attention,
                     "compile_s": compile_s, "horizon": plan_cfg.horizon, "beam_width": plan_cfg.beam_width,
                     "chunk_s": []}
             results["cases"].append(case)

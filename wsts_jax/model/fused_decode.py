@@ -32,6 +32,7 @@ from jax.experimental.pallas import triton as plgpu
 
 ROWS = 16  # streams per program (Triton's dot needs at least 16 rows)
 SLOT_CHUNK = 16  # cache slots per online-softmax step
+MLP_CHUNK = 128  # MLP hidden units per step (a [D, 128] float32 tile is 64 KB of shared memory at D = 128)
 _NEG = -1e30
 _EPS = 1e-5  # TT's (torch's) LayerNorm epsilon
 
@@ -114,17 +115,16 @@ def _dot(a, b):
 
 
 def _kernel(x_ref, pos_ref, ck_ref, cv_ref, ln1s, ln1b, wq, bq, wk, bk, wv, bv, wo, bo, ln2s, ln2b, w1, b1, w2,
-            b2, out_x_ref, out_k_ref, out_v_ref, *, n_layer, n_head, transition_dim, value_col):
+            b2, out_x_ref, out_k_ref, out_v_ref, *, n_layer, n_head, transition_dim, value_col,
+            unroll_chunks):
     n_slots = ck_ref.shape[3]
     head = ck_ref.shape[4]
     scale = 1.0 / math.sqrt(head)
     x = x_ref[...].astype(jnp.float32)  # [R, D]
     pos = pos_ref[...]  # [R]
     self_visible = (pos % transition_dim) != value_col  # [R]
-    # Chunk starts cover [0, C): full chunks, then one shifted back to end at C whose overlap is masked.
-    starts = list(range(0, n_slots - SLOT_CHUNK + 1, SLOT_CHUNK))
-    if starts[-1] + SLOT_CHUNK < n_slots:
-        starts.append(n_slots - SLOT_CHUNK)
+    n_chunks = -(-n_slots // SLOT_CHUNK)
+    hidden = w1.shape[-1]
     for layer in range(n_layer):
         h = _layer_norm(x, ln1s[layer, :], ln1b[layer, :])
         attn = jnp.zeros_like(x)
@@ -139,12 +139,14 @@ def _kernel(x_ref, pos_ref, ck_ref, cv_ref, ln1s, ln1b, wq, bq, wk, bk, wv, bv, 
             m_i = jnp.where(self_visible, jnp.sum(q * k, axis=-1), _NEG)  # [R]
             l_i = jnp.where(self_visible, 1.0, 0.0)
             acc = jnp.where(self_visible[:, None], v, 0.0)  # [R, Dh]
-            covered = 0
-            for start in starts:
+            def chunk(c, carry, q=q, layer=layer, hd=hd):
+                m_i, l_i, acc = carry
+                # Chunk c covers slots [c * S, (c + 1) * S); the last one is shifted back to end at C and its
+                # overlap with the previous chunk is masked, so no load leaves the cache.
+                start = jnp.minimum(c * SLOT_CHUNK, n_slots - SLOT_CHUNK)
                 slots = start + jax.lax.broadcasted_iota(jnp.int32, (1, SLOT_CHUNK), 1)  # [1, S]
                 visible = ((slots < pos[:, None]) & (slots % transition_dim != value_col)
-                           & (slots >= covered))  # [R, S]
-                covered = start + SLOT_CHUNK
+                           & (slots >= c * SLOT_CHUNK))  # [R, S]
                 idx = (slice(None), jnp.int32(layer), jnp.int32(hd), pl.ds(start, SLOT_CHUNK), slice(None))
                 kc = plgpu.load(ck_ref.at[idx], mask=visible[:, :, None], other=0.0).astype(jnp.float32)
                 s = jnp.where(visible, jnp.sum(q[:, None, :] * kc, axis=-1), _NEG)  # [R, S]
@@ -152,20 +154,32 @@ def _kernel(x_ref, pos_ref, ck_ref, cv_ref, ln1s, ln1b, wq, bq, wk, bk, wv, bv, 
                 alpha = jnp.exp(m_i - m_new)
                 p = jnp.where(visible, jnp.exp(s - m_new[:, None]), 0.0)
                 vc = plgpu.load(cv_ref.at[idx], mask=visible[:, :, None], other=0.0).astype(jnp.float32)
-                l_i = l_i * alpha + jnp.sum(p, axis=-1)
-                acc = acc * alpha[:, None] + jnp.sum(p[:, :, None] * vc, axis=1)
-                m_i = m_new
+                return m_new, l_i * alpha + jnp.sum(p, axis=-1), acc * alpha[:, None] + jnp.sum(p[:, :, None] * vc,
+                                                                                                   axis=1)
+
+            carry = (m_i, l_i, acc)
+            if unroll_chunks:
+                for c in range(n_chunks):
+                    carry = chunk(jnp.int32(c), carry)
+            else:
+                carry = jax.lax.fori_loop(0, n_chunks, chunk, carry)
+            m_i, l_i, acc = carry
             out = acc / jnp.maximum(l_i, 1e-30)[:, None]
             attn = attn + _dot(out, wo[layer, cols, :])
         x = x + attn + bo[layer, :]
         h = _layer_norm(x, ln2s[layer, :], ln2b[layer, :])
-        f = _gelu(_dot(h, w1[layer, :, :]) + b1[layer, :])
-        x = x + _dot(f, w2[layer, :, :]) + b2[layer, :]
+        mlp = jnp.zeros_like(x)
+        step = min(MLP_CHUNK, hidden)
+        for c in range(0, hidden, step):  # hidden units in chunks: each weight tile fits shared memory
+            cols = pl.ds(c, step)
+            f = _gelu(_dot(h, w1[layer, :, cols]) + b1[layer, cols])
+            mlp = mlp + _dot(f, w2[layer, cols, :])
+        x = x + mlp + b2[layer, :]
     out_x_ref[...] = x.astype(out_x_ref.dtype)
 
 
 def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transition_dim: int, value_col: int,
-               interpret: bool | None = None):
+               interpret: bool | None = None, unroll_chunks: bool = False, num_warps: int = 4):
     """All blocks for ``N`` streams in one kernel.
 
     Args:
@@ -174,6 +188,8 @@ def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transiti
       cache_k, cache_v: ``[N, L, H, C, Dh]``; slots ``< position`` are read, the rest ignored.
       weights: :class:`BlockWeights`.
       interpret: run in Pallas' interpreter (default: everywhere but on GPU).
+      unroll_chunks: unroll the loop over cache chunks (default: a loop in the kernel).
+      num_warps: Triton warps per program.
 
     Returns:
       (x ``[N, D]`` after the last block, k and v ``[N, L, H, Dh]`` of the token).
@@ -188,14 +204,14 @@ def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transiti
         x, position, cache_k, cache_v = map(grow, (x, position, cache_k, cache_v))
     rows = n + pad
     kernel = functools.partial(_kernel, n_layer=n_layer, n_head=n_head, transition_dim=transition_dim,
-                               value_col=value_col)
+                               value_col=value_col, unroll_chunks=unroll_chunks)
     row_block = lambda *shape: pl.BlockSpec((ROWS,) + shape, lambda i: (i,) + (0,) * len(shape))  # noqa: E731
     whole = lambda a: pl.BlockSpec(a.shape, lambda i: (0,) * a.ndim)  # noqa: E731
     leaves = jax.tree_util.tree_leaves(weights)
     kv = jax.ShapeDtypeStruct((rows, n_layer, n_head, head), cache_k.dtype)
     params = None
     if not interpret:
-        params = plgpu.CompilerParams(num_warps=4, num_stages=1)
+        params = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
     out_x, out_k, out_v = pl.pallas_call(
         kernel,
         out_shape=(jax.ShapeDtypeStruct((rows, width), x.dtype), kv, kv),
