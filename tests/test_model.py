@@ -1,5 +1,7 @@
 """GPT: the KV-cached decode equals the full forward; the mask hides value columns."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -125,3 +127,56 @@ def test_window_longer_than_block_is_an_error(params):
     model = GPT(CFG)
     with pytest.raises(ValueError, match="block size"):
         model.apply({"params": params}, jnp.zeros((1, CFG.block_size + 1), jnp.int32))
+
+
+def test_fused_decode_matches_full_forward(params):
+    """The fused Pallas decode (Pallas' interpreter on CPU), token by token over value columns and crops of the
+    visible slots, gives the full forward's logits and the XLA decode's cache."""
+    model = GPT(CFG)
+    length, prefix = 19, 4
+    tokens = _random_tokens(jax.random.PRNGKey(7), (length,))
+    full = model.apply({"params": params}, tokens)
+    padded = jnp.zeros((length,), jnp.int32).at[:prefix].set(tokens[:prefix])
+    _, cache = model.apply({"params": params}, padded, method=GPT.forward)
+
+    def step(method):
+        def body(cache, pos):
+            out, cache = model.apply({"params": params}, tokens[pos], pos, cache, method=method)
+            return cache, out
+        return body
+
+    fused_cache, fused = jax.lax.scan(step(GPT.decode_fused), cache, jnp.arange(prefix, length))
+    xla_cache, _ = jax.lax.scan(step(GPT.decode), cache, jnp.arange(prefix, length))
+    np.testing.assert_allclose(fused, full[prefix:], atol=2e-5)
+    np.testing.assert_allclose(fused_cache.k, xla_cache.k, atol=2e-5)
+    np.testing.assert_allclose(fused_cache.v, xla_cache.v, atol=2e-5)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_fused_decode_under_nested_vmap(params, dtype):
+    """vmap over vmap (contexts x candidates) with a different position per stream: one kernel launch over the
+    flattened rows, equal to the XLA decode (bf16: to bf16 rounding)."""
+    cfg = dataclasses.replace(CFG, dtype=dtype)
+    model = GPT(cfg)
+    tokens = _random_tokens(jax.random.PRNGKey(8), (2, 3, cfg.block_size))
+    _, cache = jax.vmap(jax.vmap(lambda t: model.apply({"params": params}, t, method=GPT.forward)))(tokens)
+    pos = jnp.array([[5, 9, 12], [14, 4, 18]])  # 9 and 14 are value columns (T = 5)
+    tok = jnp.take_along_axis(tokens, pos[..., None], axis=-1)[..., 0]
+
+    def run(method):
+        one = lambda t, p, c: model.apply({"params": params}, t, p, c, method=method)  # noqa: E731
+        return jax.jit(jax.vmap(jax.vmap(one)))(tok, pos, cache)
+
+    (ref, ref_cache), (got, got_cache) = run(GPT.decode), run(GPT.decode_fused)
+    atol = 2e-5 if dtype == "float32" else 5e-2
+    np.testing.assert_allclose(got, ref, atol=atol)
+    np.testing.assert_allclose(np.asarray(got_cache.k, np.float32), np.asarray(ref_cache.k, np.float32), atol=atol)
+
+
+def test_fused_decode_rejects_what_it_cannot_build():
+    from wsts_jax.model import fused_decode
+
+    with pytest.raises(ValueError, match="head size"):
+        fused_decode.check_supported(n_embd=48, n_head=4, n_slots=80)
+    with pytest.raises(ValueError, match="cache slots"):
+        fused_decode.check_supported(n_embd=128, n_head=4, n_slots=8)

@@ -117,10 +117,10 @@ def test_cached_planner_equals_naive_planner(params, method, n_past):
 
 
 @pytest.mark.parametrize(("share_prefix", "attention", "unroll"),
-                         [(False, "dot", 1), (True, "reduce", 1), (True, "dot", True)])
+                         [(False, "dot", 1), (True, "reduce", 1), (True, "dot", True), (False, "fused", 1)])
 def test_planner_variants_give_the_same_plan(params, share_prefix, attention, unroll):
-    """The speed options (shared beam cache vs a copy per candidate, dot vs reduce attention, unrolled token
-    loops) change no plan: same key, same tokens, same moments as the default planner."""
+    """The speed options (shared beam cache vs a copy per candidate, dot vs reduce attention, the fused Pallas
+    decode, unrolled token loops) change no plan: same key, same tokens, same moments as the default planner."""
     config = PlannerConfig(method="wsts", horizon=4, beam_width=4, n_expand=3, delta=0.5)
     tokens, length = _window(5)
     default = jax.jit(make_gpt_planner(config, MODEL, CENTERS))

@@ -115,71 +115,71 @@ def _dot(a, b):
 
 
 def _kernel(x_ref, pos_ref, ck_ref, cv_ref, ln1s, ln1b, wq, bq, wk, bk, wv, bv, wo, bo, ln2s, ln2b, w1, b1, w2,
-            b2, out_x_ref, out_k_ref, out_v_ref, *, n_layer, n_head, transition_dim, value_col,
-            unroll_chunks):
-    n_slots = ck_ref.shape[3]
-    head = ck_ref.shape[4]
+            b2, out_x_ref, out_k_ref, out_v_ref, *, transition_dim, value_col):
+    """One program: ``R`` rows through every block. Layers, heads, cache chunks and MLP chunks are loops in the
+    kernel (not unrolled), which keeps the Triton program small."""
+    _, n_layer, n_head, n_slots, head = ck_ref.shape
+    hidden = w1.shape[-1]
+    mlp_step = min(MLP_CHUNK, hidden)
     scale = 1.0 / math.sqrt(head)
-    x = x_ref[...].astype(jnp.float32)  # [R, D]
     pos = pos_ref[...]  # [R]
     self_visible = (pos % transition_dim) != value_col  # [R]
-    n_chunks = -(-n_slots // SLOT_CHUNK)
-    hidden = w1.shape[-1]
-    for layer in range(n_layer):
+
+    def attend(layer, hd, q, k, v):
+        """Online softmax over the cache slots before ``pos`` plus the token's own key (not in the cache yet);
+        value columns are hidden from every query. q, k, v ``[R, Dh]`` -> ``[R, Dh]``."""
+
+        def chunk(c, carry):
+            m_i, l_i, acc = carry
+            # Chunk c covers slots [c * S, (c + 1) * S); the last one is shifted back to end at C and its overlap
+            # with the previous chunk is masked, so no load leaves the cache.
+            start = jnp.minimum(c * SLOT_CHUNK, n_slots - SLOT_CHUNK)
+            slots = start + jax.lax.broadcasted_iota(jnp.int32, (1, SLOT_CHUNK), 1)  # [1, S]
+            visible = ((slots < pos[:, None]) & (slots % transition_dim != value_col)
+                       & (slots >= c * SLOT_CHUNK))  # [R, S]
+            idx = (slice(None), layer, hd, pl.ds(start, SLOT_CHUNK), slice(None))
+            kc = plgpu.load(ck_ref.at[idx], mask=visible[:, :, None], other=0.0).astype(jnp.float32)
+            s = jnp.where(visible, jnp.sum(q[:, None, :] * kc, axis=-1), _NEG)  # [R, S]
+            m_new = jnp.maximum(m_i, jnp.max(s, axis=-1))
+            alpha = jnp.exp(m_i - m_new)
+            p = jnp.where(visible, jnp.exp(s - m_new[:, None]), 0.0)
+            vc = plgpu.load(cv_ref.at[idx], mask=visible[:, :, None], other=0.0).astype(jnp.float32)
+            acc = acc * alpha[:, None] + jnp.sum(p[:, :, None] * vc, axis=1)
+            return m_new, l_i * alpha + jnp.sum(p, axis=-1), acc
+
+        init = (jnp.where(self_visible, jnp.sum(q * k, axis=-1), _NEG),  # running max [R]
+                jnp.where(self_visible, 1.0, 0.0),  # running normaliser [R]
+                jnp.where(self_visible[:, None], v, 0.0))  # running numerator [R, Dh]
+        _, l_i, acc = jax.lax.fori_loop(0, -(-n_slots // SLOT_CHUNK), chunk, init)
+        return acc / jnp.maximum(l_i, 1e-30)[:, None]
+
+    def block(layer, x):
         h = _layer_norm(x, ln1s[layer, :], ln1b[layer, :])
-        attn = jnp.zeros_like(x)
-        for hd in range(n_head):
+
+        def one_head(hd, attn):
             cols = pl.ds(hd * head, head)
             q = (_dot(h, wq[layer, :, cols]) + bq[layer, cols]) * scale  # [R, Dh]
             k = _dot(h, wk[layer, :, cols]) + bk[layer, cols]
             v = _dot(h, wv[layer, :, cols]) + bv[layer, cols]
             out_k_ref[:, layer, hd, :] = k.astype(out_k_ref.dtype)
             out_v_ref[:, layer, hd, :] = v.astype(out_v_ref.dtype)
-            # The token's own key (it is not in the cache yet); value columns are hidden from every query.
-            m_i = jnp.where(self_visible, jnp.sum(q * k, axis=-1), _NEG)  # [R]
-            l_i = jnp.where(self_visible, 1.0, 0.0)
-            acc = jnp.where(self_visible[:, None], v, 0.0)  # [R, Dh]
-            def chunk(c, carry, q=q, layer=layer, hd=hd):
-                m_i, l_i, acc = carry
-                # Chunk c covers slots [c * S, (c + 1) * S); the last one is shifted back to end at C and its
-                # overlap with the previous chunk is masked, so no load leaves the cache.
-                start = jnp.minimum(c * SLOT_CHUNK, n_slots - SLOT_CHUNK)
-                slots = start + jax.lax.broadcasted_iota(jnp.int32, (1, SLOT_CHUNK), 1)  # [1, S]
-                visible = ((slots < pos[:, None]) & (slots % transition_dim != value_col)
-                           & (slots >= c * SLOT_CHUNK))  # [R, S]
-                idx = (slice(None), jnp.int32(layer), jnp.int32(hd), pl.ds(start, SLOT_CHUNK), slice(None))
-                kc = plgpu.load(ck_ref.at[idx], mask=visible[:, :, None], other=0.0).astype(jnp.float32)
-                s = jnp.where(visible, jnp.sum(q[:, None, :] * kc, axis=-1), _NEG)  # [R, S]
-                m_new = jnp.maximum(m_i, jnp.max(s, axis=-1))
-                alpha = jnp.exp(m_i - m_new)
-                p = jnp.where(visible, jnp.exp(s - m_new[:, None]), 0.0)
-                vc = plgpu.load(cv_ref.at[idx], mask=visible[:, :, None], other=0.0).astype(jnp.float32)
-                return m_new, l_i * alpha + jnp.sum(p, axis=-1), acc * alpha[:, None] + jnp.sum(p[:, :, None] * vc,
-                                                                                                   axis=1)
+            return attn + _dot(attend(layer, hd, q, k, v), wo[layer, cols, :])
 
-            carry = (m_i, l_i, acc)
-            if unroll_chunks:
-                for c in range(n_chunks):
-                    carry = chunk(jnp.int32(c), carry)
-            else:
-                carry = jax.lax.fori_loop(0, n_chunks, chunk, carry)
-            m_i, l_i, acc = carry
-            out = acc / jnp.maximum(l_i, 1e-30)[:, None]
-            attn = attn + _dot(out, wo[layer, cols, :])
-        x = x + attn + bo[layer, :]
+        x = x + jax.lax.fori_loop(0, n_head, one_head, jnp.zeros_like(x)) + bo[layer, :]
         h = _layer_norm(x, ln2s[layer, :], ln2b[layer, :])
-        mlp = jnp.zeros_like(x)
-        step = min(MLP_CHUNK, hidden)
-        for c in range(0, hidden, step):  # hidden units in chunks: each weight tile fits shared memory
-            cols = pl.ds(c, step)
-            f = _gelu(_dot(h, w1[layer, :, cols]) + b1[layer, cols])
-            mlp = mlp + _dot(f, w2[layer, cols, :])
-        x = x + mlp + b2[layer, :]
+
+        def mlp_chunk(c, out):  # hidden units in chunks: each weight tile fits shared memory
+            cols = pl.ds(c * mlp_step, mlp_step)
+            return out + _dot(_gelu(_dot(h, w1[layer, :, cols]) + b1[layer, cols]), w2[layer, cols, :])
+
+        return x + jax.lax.fori_loop(0, hidden // mlp_step, mlp_chunk, jnp.zeros_like(x)) + b2[layer, :]
+
+    x = jax.lax.fori_loop(0, n_layer, block, x_ref[...].astype(jnp.float32))  # [R, D]
     out_x_ref[...] = x.astype(out_x_ref.dtype)
 
 
 def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transition_dim: int, value_col: int,
-               interpret: bool | None = None, unroll_chunks: bool = False, num_warps: int = 4):
+               interpret: bool | None = None, num_warps: int = 4):
     """All blocks for ``N`` streams in one kernel.
 
     Args:
@@ -188,7 +188,6 @@ def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transiti
       cache_k, cache_v: ``[N, L, H, C, Dh]``; slots ``< position`` are read, the rest ignored.
       weights: :class:`BlockWeights`.
       interpret: run in Pallas' interpreter (default: everywhere but on GPU).
-      unroll_chunks: unroll the loop over cache chunks (default: a loop in the kernel).
       num_warps: Triton warps per program.
 
     Returns:
@@ -198,13 +197,17 @@ def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transiti
     _, n_layer, n_head, n_slots, head = cache_k.shape
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
+    if n_slots < SLOT_CHUNK:
+        raise ValueError(f"the fused decode needs at least {SLOT_CHUNK} cache slots, got a cache of shape "
+                         f"{cache_k.shape}")
+    if not interpret:
+        check_supported(width, n_head, n_slots)
     pad = (-n) % ROWS
     if pad:
         grow = lambda a: jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1))  # noqa: E731
         x, position, cache_k, cache_v = map(grow, (x, position, cache_k, cache_v))
     rows = n + pad
-    kernel = functools.partial(_kernel, n_layer=n_layer, n_head=n_head, transition_dim=transition_dim,
-                               value_col=value_col, unroll_chunks=unroll_chunks)
+    kernel = functools.partial(_kernel, transition_dim=transition_dim, value_col=value_col)
     row_block = lambda *shape: pl.BlockSpec((ROWS,) + shape, lambda i: (i,) + (0,) * len(shape))  # noqa: E731
     whole = lambda a: pl.BlockSpec(a.shape, lambda i: (0,) * a.ndim)  # noqa: E731
     leaves = jax.tree_util.tree_leaves(weights)
