@@ -39,7 +39,7 @@ def main():
     parser.add_argument("--preset", default="hopper-medium")
     parser.add_argument("--rows", default="256,3840")
     parser.add_argument("--dtype", default="float32")
-    parser.add_argument("--variants", default="xla,loop4,unroll4,loop8")
+    parser.add_argument("--variants", default="xla,loop4,loop8", help="xla, or loopN: the fused kernel, N warps")
     parser.add_argument("--out", default="benchmarks/results/fused_step.json")
     args = parser.parse_args()
     cfg = dataclasses.replace(model_preset(args.preset), dtype=args.dtype)
@@ -62,11 +62,11 @@ def main():
             else:
                 weights = fused_decode.stack_weights(params, cfg.n_layer, dt)
                 x = jnp.zeros((n, cfg.n_embd), dt)
-                unroll, warps = variant.startswith("unroll"), int(variant.lstrip("unrolp"))
+                warps = int(variant.removeprefix("loop"))
 
-                def fn(x, p, k, v, w, unroll=unroll, warps=warps):
+                def fn(x, p, k, v, w, warps=warps):
                     return fused_decode.fused_rows(x, p, k, v, w, transition_dim=T, value_col=T - 1,
-                                                   unroll_chunks=unroll, num_warps=warps)
+                                                   num_warps=warps)
 
                 case = timed(fn, x, pos, cache.k, cache.v, weights)
             case.update(rows=n, variant=variant)
