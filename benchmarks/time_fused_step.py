@@ -9,29 +9,19 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 
-from benchmarks.common import block, device_info, write_json_atomic
+from benchmarks.common import device_info, time_compiled, write_json_atomic
 from wsts_jax.configs import model_preset
 from wsts_jax.model import fused_decode
 from wsts_jax.model.gpt import GPT, DecodeCache, init_params
 
 
-def timed(fn, *args, repeats=20):
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    block(compiled(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        block(compiled(*args))
-        times.append(time.perf_counter() - t0)
-    return {"compile_s": compile_s, "median_us": statistics.median(times) * 1e6}
+def timed(fn, *args) -> dict[str, float]:
+    timing = time_compiled(fn, *args, warmup=1, repeats=20)
+    return {"compile_s": timing["compile_s"], "median_us": timing["median_s"] * 1e6}
 
 
 def main():
