@@ -6,7 +6,7 @@
 set -u
 source benchmarks/gpu_env.sh
 B="python3 -m benchmarks.bench_planning --configs hopper --methods embs --naive-batches= --repeats 5"
-timeout 200 python3 -m benchmarks.time_fused_step --rows 16,256,3840 --variants loop4,xla,loop8 \
+timeout 200 python3 -m benchmarks.time_fused_step --rows 16,256,3840 --variants loop8,xla,loop4 \
     --out $OUT/fused_step.json
 timeout 150 python3 -m benchmarks.check_fused --configs hopper --dtypes float32 --out $OUT/check_fused.json
 timeout 130 $B --batches 1,15 --attention reduce --out $OUT/planning_reduce.json

@@ -179,7 +179,7 @@ def _kernel(x_ref, pos_ref, ck_ref, cv_ref, ln1s, ln1b, wq, bq, wk, bk, wv, bv, 
 
 
 def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transition_dim: int, value_col: int,
-               interpret: bool | None = None, num_warps: int = 4):
+               interpret: bool | None = None, num_warps: int = 8):
     """All blocks for ``N`` streams in one kernel.
 
     Args:
@@ -188,7 +188,9 @@ def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transiti
       cache_k, cache_v: ``[N, L, H, C, Dh]``; slots ``< position`` are read, the rest ignored.
       weights: :class:`BlockWeights`.
       interpret: run in Pallas' interpreter (default: everywhere but on GPU).
-      num_warps: Triton warps per program.
+      num_warps: Triton warps per program. 8 by default: compiled offline for sm_90 (``benchmarks/triton_offline.py``,
+        Triton 3.9) the kernel takes 255 registers a thread either way, with 8 bytes of stack at 8 warps against
+        144 at 4.
 
     Returns:
       (x ``[N, D]`` after the last block, k and v ``[N, L, H, Dh]`` of the token).
