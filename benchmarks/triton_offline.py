@@ -24,7 +24,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from benchmarks.common import write_json_atomic
+from benchmarks.common import device_info, write_json_atomic
 from wsts_jax.configs import model_preset
 from wsts_jax.model import fused_decode
 from wsts_jax.model.gpt import init_params
@@ -93,10 +93,11 @@ def main():
     parser.add_argument("--out", default="benchmarks/results/triton_offline.json")
     args = parser.parse_args()
     os.environ.setdefault("TRITON_DEFAULT_FP_FUSION", "1")
+    os.environ["TRITON_ALWAYS_COMPILE"] = "1"  # time the compile, not Triton's on-disk cache
     fused_decode.SLOT_CHUNK = args.slot_chunk
     text = kernel_ttir(args.preset, args.dtype)
-    results = {"preset": args.preset, "dtype": args.dtype, "slot_chunk": args.slot_chunk, "ttir_bytes": len(text),
-               "cases": []}
+    results = {"device": {**device_info(), "target": "sm_90, offline Triton compile (no GPU)"}, "preset": args.preset,
+               "dtype": args.dtype, "slot_chunk": args.slot_chunk, "ttir_bytes": len(text), "cases": []}
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "kernel.ttir")
         with open(path, "w") as f:
