@@ -170,11 +170,35 @@ def test_fused_decode_under_nested_vmap(params, dtype):
     (ref, ref_cache), (got, got_cache) = run(GPT.decode), run(GPT.decode_fused)
     atol = 2e-5 if dtype == "float32" else 5e-2
     np.testing.assert_allclose(got, ref, atol=atol)
-    np.testing.assert_allclose(np.asarray(got_cache.k, np.float32), np.asarray(ref_cache.k, np.float32), atol=atol)
+    for got_buf, ref_buf in ((got_cache.k, ref_cache.k), (got_cache.v, ref_cache.v)):
+        np.testing.assert_allclose(np.asarray(got_buf, np.float32), np.asarray(ref_buf, np.float32), atol=atol)
+
+
+def test_fused_decode_with_unbatched_arguments(params):
+    """vmap with a shared (unbatched) position in the inner vmap and a shared cache in the outer one."""
+    model = GPT(CFG)
+    tokens = _random_tokens(jax.random.PRNGKey(9), (3, CFG.block_size))
+    _, cache = jax.vmap(lambda t: model.apply({"params": params}, t, method=GPT.forward))(tokens)
+    tok = tokens[:, 11]
+
+    def run(method):
+        one = lambda t, p, c: model.apply({"params": params}, t, p, c, method=method)  # noqa: E731
+        inner = jax.vmap(one, in_axes=(0, None, 0))  # streams share the position
+        return jax.jit(jax.vmap(inner, in_axes=(None, 0, None)))(tok, jnp.array([11, 12]), cache)
+
+    (ref, ref_cache), (got, got_cache) = run(GPT.decode), run(GPT.decode_fused)
+    np.testing.assert_allclose(got, ref, atol=2e-5)
+    np.testing.assert_allclose(got_cache.v, ref_cache.v, atol=2e-5)
 
 
 def test_fused_decode_rejects_what_it_cannot_build():
     from wsts_jax.model import fused_decode
+
+    cfg = dataclasses.replace(CFG, n_embd=48)  # MLP width 192: not a multiple of the kernel's 128-unit chunks
+    params48 = init_params(cfg, jax.random.PRNGKey(0))
+    _, cache = GPT(cfg).apply({"params": params48}, jnp.zeros((cfg.block_size,), jnp.int32), method=GPT.forward)
+    with pytest.raises(ValueError, match="MLP width 192"):
+        GPT(cfg).apply({"params": params48}, jnp.int32(1), jnp.int32(5), cache, method=GPT.decode_fused)
 
     with pytest.raises(ValueError, match="head size"):
         fused_decode.check_supported(n_embd=48, n_head=4, n_slots=80)

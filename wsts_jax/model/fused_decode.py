@@ -98,7 +98,8 @@ def _layer_norm(x, scale, bias):
 
 
 def _erf(x):
-    """erf to ~1.5e-7 absolute (Abramowitz & Stegun 7.1.26); Pallas' Triton lowering has no erf."""
+    """erf from Abramowitz & Stegun 7.1.26 (bound 1.5e-7; 5.6e-7 from exact in float32): Pallas' Triton
+    lowering has no erf."""
     a = jnp.abs(x)
     t = 1.0 / (1.0 + 0.3275911 * a)
     poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
@@ -116,8 +117,12 @@ def _dot(a, b):
 
 def _kernel(x_ref, pos_ref, ck_ref, cv_ref, ln1s, ln1b, wq, bq, wk, bk, wv, bv, wo, bo, ln2s, ln2b, w1, b1, w2,
             b2, out_x_ref, out_k_ref, out_v_ref, *, transition_dim, value_col):
-    """One program: ``R`` rows through every block. Layers, heads, cache chunks and MLP chunks are loops in the
-    kernel (not unrolled), which keeps the Triton program small."""
+    """One program: ``R = ROWS`` rows through every block.
+
+    Refs: ``x_ref [R, D]``, ``pos_ref [R]``, ``ck_ref``/``cv_ref [R, L, H, C, Dh]``, the :class:`BlockWeights`
+    leaves (whole arrays), ``out_x_ref [R, D]``, ``out_k_ref``/``out_v_ref [R, L, H, Dh]``. Layers, heads, cache
+    chunks and MLP chunks are loops in the kernel (not unrolled), which keeps the Triton program small. Dots use
+    the default precision (TF32 for float32 on a GPU, as XLA's default)."""
     _, n_layer, n_head, n_slots, head = ck_ref.shape
     hidden = w1.shape[-1]
     mlp_step = min(MLP_CHUNK, hidden)
@@ -184,13 +189,15 @@ def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transiti
 
     Args:
       x: ``[N, D]`` the token's embedding per stream.
-      position: ``[N]`` int window position of the token (its keys/values go to that slot).
-      cache_k, cache_v: ``[N, L, H, C, Dh]``; slots ``< position`` are read, the rest ignored.
+      position: ``[N]`` int window position of the token.
+      cache_k, cache_v: ``[N, L, H, C, Dh]`` with ``C >= SLOT_CHUNK``; the slots before ``position`` that are
+        not value columns are read, the rest ignored. Nothing is written: the caller stores the returned k/v.
       weights: :class:`BlockWeights`.
       interpret: run in Pallas' interpreter (default: everywhere but on GPU).
-      num_warps: Triton warps per program. 8 by default: compiled offline for sm_90 (``benchmarks/triton_offline.py``,
-        Triton 3.9) the kernel takes 255 registers a thread either way, with 8 bytes of stack at 8 warps against
-        144 at 4.
+      num_warps: Triton warps per program (8: the fewest spills in an offline compile, ``benchmarks/RESULTS.md``).
+
+    ``N`` that is not a multiple of ``ROWS`` is padded, which copies the caches: keep it a multiple where speed
+    matters (the planner's beams and candidates are).
 
     Returns:
       (x ``[N, D]`` after the last block, k and v ``[N, L, H, Dh]`` of the token).
@@ -199,9 +206,11 @@ def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transiti
     _, n_layer, n_head, n_slots, head = cache_k.shape
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
-    if n_slots < SLOT_CHUNK:
-        raise ValueError(f"the fused decode needs at least {SLOT_CHUNK} cache slots, got a cache of shape "
-                         f"{cache_k.shape}")
+    hidden = weights.w1.shape[-1]
+    if n_slots < SLOT_CHUNK or hidden % min(MLP_CHUNK, hidden):
+        raise ValueError(f"the fused decode needs at least {SLOT_CHUNK} cache slots and an MLP width that is a "
+                         f"multiple of {MLP_CHUNK} (or below it); got a cache of shape {cache_k.shape} and MLP "
+                         f"width {hidden}")
     if not interpret:
         check_supported(width, n_head, n_slots)
     pad = (-n) % ROWS
@@ -213,13 +222,14 @@ def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transiti
     row_block = lambda *shape: pl.BlockSpec((ROWS,) + shape, lambda i: (i,) + (0,) * len(shape))  # noqa: E731
     whole = lambda a: pl.BlockSpec(a.shape, lambda i: (0,) * a.ndim)  # noqa: E731
     leaves = jax.tree_util.tree_leaves(weights)
-    kv = jax.ShapeDtypeStruct((rows, n_layer, n_head, head), cache_k.dtype)
+    new_k = jax.ShapeDtypeStruct((rows, n_layer, n_head, head), cache_k.dtype)
+    new_v = jax.ShapeDtypeStruct((rows, n_layer, n_head, head), cache_v.dtype)
     params = None
     if not interpret:
         params = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
     out_x, out_k, out_v = pl.pallas_call(
         kernel,
-        out_shape=(jax.ShapeDtypeStruct((rows, width), x.dtype), kv, kv),
+        out_shape=(jax.ShapeDtypeStruct((rows, width), x.dtype), new_k, new_v),
         grid=(rows // ROWS,),
         in_specs=[row_block(width), row_block(), row_block(n_layer, n_head, n_slots, head),
                   row_block(n_layer, n_head, n_slots, head)] + [whole(a) for a in leaves],
@@ -279,7 +289,8 @@ def fused_blocks(x, position, cache_k, cache_v, weights: BlockWeights, *, transi
                  interpret: bool | None = None):
     """One stream: x ``[D]``, position ``[]``, caches ``[L, H, C, Dh]`` -> (x ``[D]``, k, v ``[L, H, Dh]``).
 
-    vmap it freely: every vmap over it becomes rows of one :func:`fused_rows` kernel launch.
+    vmap it over any of x, position and the caches, nested as deep as needed: every vmap becomes rows of one
+    :func:`fused_rows` launch. The weights must not be vmapped (``NotImplementedError``). No derivatives.
     """
     one = _single_stream(transition_dim, value_col, interpret)
     return one(x, jnp.asarray(position, jnp.int32), cache_k, cache_v, weights)
