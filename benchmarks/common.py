@@ -37,11 +37,15 @@ def block(tree):
     return jax.tree_util.tree_map(lambda x: x.block_until_ready() if hasattr(x, "block_until_ready") else x, tree)
 
 
-def time_compiled(fn: Callable, *args, warmup: int = 3, repeats: int = 10) -> dict[str, float]:
-    """Compile ``jax.jit(fn)`` ahead of time (timed apart), then time ``repeats`` runs after ``warmup``."""
+def compile_timed(fn: Callable, *args) -> tuple[Callable, float]:
+    """Compile ``jax.jit(fn)`` for ``args`` ahead of time. Returns (the compiled function, seconds it took)."""
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
+    return compiled, time.perf_counter() - t0
+
+
+def time_runs(compiled: Callable, *args, warmup: int = 3, repeats: int = 10) -> dict[str, float]:
+    """Wall time of ``repeats`` runs of an already compiled function after ``warmup`` (seconds)."""
     for _ in range(warmup):
         block(compiled(*args))
     times = []
@@ -49,5 +53,10 @@ def time_compiled(fn: Callable, *args, warmup: int = 3, repeats: int = 10) -> di
         t0 = time.perf_counter()
         block(compiled(*args))
         times.append(time.perf_counter() - t0)
-    return {"compile_s": compile_s, "median_s": statistics.median(times), "min_s": min(times),
-            "max_s": max(times), "repeats": repeats}
+    return {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times), "repeats": repeats}
+
+
+def time_compiled(fn: Callable, *args, warmup: int = 3, repeats: int = 10) -> dict[str, float]:
+    """Compile ``jax.jit(fn)`` ahead of time (timed apart), then time ``repeats`` runs after ``warmup``."""
+    compiled, compile_s = compile_timed(fn, *args)
+    return {"compile_s": compile_s, **time_runs(compiled, *args, warmup=warmup, repeats=repeats)}

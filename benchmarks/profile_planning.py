@@ -15,13 +15,12 @@ import dataclasses
 import glob
 import os
 import tempfile
-import time
 
 import jax
 import jax.numpy as jnp
 
 from benchmarks.bench_planning import CONFIGS, contexts
-from benchmarks.common import block, device_info, write_json_atomic
+from benchmarks.common import block, compile_timed, device_info, time_runs, write_json_atomic
 from wsts_jax.configs import model_preset, planner_preset
 from wsts_jax.model.gpt import init_params
 from wsts_jax.planning.planners import make_gpt_planner
@@ -109,16 +108,9 @@ def main():
         for batch in [int(b) for b in args.batches.split(",") if b]:
             tokens, lengths = contexts(layout, batch, jax.random.PRNGKey(batch))
             keys = jax.random.split(jax.random.PRNGKey(1), batch)
-            t0 = time.perf_counter()
-            fn = jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0))).lower(params, tokens, lengths, keys).compile()
-            compile_s = time.perf_counter() - t0
-            for _ in range(3):
-                block(fn(params, tokens, lengths, keys))
-            walls = []
-            for _ in range(5):
-                t0 = time.perf_counter()
-                block(fn(params, tokens, lengths, keys))
-                walls.append(time.perf_counter() - t0)
+            inputs = (params, tokens, lengths, keys)
+            fn, compile_s = compile_timed(jax.vmap(plan, in_axes=(None, 0, 0, 0)), *inputs)
+            wall_ms = time_runs(fn, *inputs, warmup=3, repeats=5)["median_s"] * 1e3
             with tempfile.TemporaryDirectory() as trace_dir:
                 with jax.profiler.trace(trace_dir):
                     for _ in range(args.calls):
@@ -126,7 +118,7 @@ def main():
                 events, lines = kernel_events(trace_dir)
             case = {"config": name, "batch": batch, "method": args.method, "dtype": args.dtype,
                     "share_prefix": share, "attention": args.attention, "tag": args.tag, "compile_s": compile_s,
-                    "wall_ms": sorted(walls)[len(walls) // 2] * 1e3, "device_lines": sorted(set(lines)),
+                    "wall_ms": wall_ms, "device_lines": sorted(set(lines)),
                     **summarise(events, args.calls, args.top)}
             results["cases"].append(case)
             write_json_atomic(args.out, results)
