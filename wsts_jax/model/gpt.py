@@ -249,16 +249,19 @@ class GPT(nn.Module):
             x, cache = block.decode(x, position, cache, i, key_mask, attention)
         return self._logits(x[None], position[None])[0], cache
 
-    def decode_fused(self, token: jax.Array, position: jax.Array, cache: DecodeCache):
+    def decode_fused(self, token: jax.Array, position: jax.Array, cache: DecodeCache, weights=None):
         """:meth:`decode` with every block in one Pallas kernel (:mod:`wsts_jax.model.fused_decode`).
 
         Same arguments and results as :meth:`decode`; the token's keys and values of all layers are written into
-        slot ``position`` with one in-place update.
+        slot ``position`` with one in-place update. ``weights``: the blocks' parameters as
+        :func:`~wsts_jax.model.fused_decode.stack_weights` gives them (stacked here when ``None``; a caller
+        decoding many tokens stacks them once).
         """
         from wsts_jax.model import fused_decode
 
         cfg = self.config
-        weights = fused_decode.stack_weights(self.variables["params"], cfg.n_layer, jnp.dtype(cfg.dtype))
+        if weights is None:
+            weights = fused_decode.stack_weights(self.variables["params"], cfg.n_layer, jnp.dtype(cfg.dtype))
         x = self._embed(token[None], position[None])[0]
         x, k, v = fused_decode.fused_blocks(x, position, cache.k, cache.v, weights,
                                             transition_dim=self.layout.transition_dim,

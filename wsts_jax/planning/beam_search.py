@@ -254,7 +254,7 @@ class BeamSearch:
         """Plan from one context window.
 
         Args:
-          params: model parameters passed to the decoder.
+          params: model parameters, passed through the decoder's ``prepare`` once, then to its callbacks.
           tokens: ``[C + 1]`` window from :func:`~wsts_jax.planning.decoder.make_window`.
           length: ``[]`` valid tokens (the prefix ends with the current observation).
           key: PRNG key.
@@ -266,6 +266,7 @@ class BeamSearch:
         """
         cfg, lay = self.config, self.layout
         H, B, T = cfg.horizon, cfg.beam_width, lay.transition_dim
+        params = self.decoder.prepared(params)
         logits, cache = self.decoder.encode(params, tokens, length)
         obs_tokens = jax.lax.dynamic_slice(tokens, (length - lay.obs_dim,), (lay.obs_dim,))
         plan = jnp.zeros((H, T), jnp.int32).at[0, lay.obs_slice].set(obs_tokens)

@@ -13,6 +13,8 @@ The planner never calls the GPT directly. It sees a :class:`Decoder`:
   for a candidate that branched off a beam at window position ``start``. The beam's ``state`` is only read,
   so the ``E`` candidates of one beam share it; each keeps its own small branch state. The default (no
   branch callbacks) copies the whole state into each branch.
+* ``prepare(params) -> params``: run once per plan, outside the planner's loops; what it returns is the
+  ``params`` the other callbacks get (default: the parameters unchanged).
 
 All are single-stream; the planner vmaps them over candidates. Logits are divided by the model's calibrated
 temperature inside the decoder, so every consumer (sampling, expectations, variances) sees calibrated ones.
@@ -43,6 +45,11 @@ class Decoder(NamedTuple):
     decode: Callable[[Any, jax.Array, jax.Array, Any], tuple[jax.Array, Any]]
     branch: Callable[[Any, jax.Array], Any] | None = None
     decode_branch: Callable[[Any, jax.Array, jax.Array, Any, Any], tuple[jax.Array, Any]] | None = None
+    prepare: Callable[[Any], Any] | None = None
+
+    def prepared(self, params: Any) -> Any:
+        """``params`` as the other callbacks take them (see ``prepare``)."""
+        return params if self.prepare is None else self.prepare(params)
 
     def make_branch(self, state: Any, start: jax.Array) -> Any:
         """A candidate's branch state off ``state`` at window position ``start`` (default: the state itself)."""
@@ -87,8 +94,18 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
             raise ValueError("attention='fused' decodes over a full cache per candidate: use branch_slots=0 "
                              "(share_prefix=False)")
 
-        def decode_fused(params, token, position, cache):
-            logits, cache = model.apply({"params": params}, token, position, cache, method=GPT.decode_fused)
+        from wsts_jax.model import fused_decode
+
+        def prepare(params):  # the blocks' weights stacked once per plan, not once per token
+            return params, fused_decode.stack_weights(params, config.n_layer, jnp.dtype(config.dtype))
+
+        def encode_fused(prepared, tokens, length):
+            return encode(prepared[0], tokens, length)
+
+        def decode_fused(prepared, token, position, cache):
+            params, weights = prepared
+            logits, cache = model.apply({"params": params}, token, position, cache, weights,
+                                        method=GPT.decode_fused)
             return logits / temperature, cache
 
     def encode(params, tokens, length):
@@ -100,7 +117,7 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
         return logits / temperature, cache
 
     if attention == "fused":
-        return Decoder(encode=encode, decode=decode_fused)
+        return Decoder(encode=encode_fused, decode=decode_fused, prepare=prepare)
     if branch_slots <= 0:
         return Decoder(encode=encode, decode=decode)
 
