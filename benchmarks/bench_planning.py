@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from benchmarks.common import device_info, time_compiled, write_json_atomic
 from wsts_jax.configs import model_preset, planner_preset
 from wsts_jax.model.gpt import init_params
-from wsts_jax.planning.decoder import default_attention, default_share_prefix, make_window
+from wsts_jax.planning.decoder import default_attention, make_window, resolve_share_prefix
 from wsts_jax.planning.planners import make_gpt_planner
 from wsts_jax.types import TokenLayout
 
@@ -74,8 +74,8 @@ def main():
                         write_json_atomic(args.out, results)
                         return
                     unroll = True if args.unroll == 0 else args.unroll
-                    share = default_share_prefix() if args.share_prefix is None else bool(args.share_prefix)
-                    share = share and args.attention != "fused"
+                    share = resolve_share_prefix(None if args.share_prefix is None else bool(args.share_prefix),
+                                                 args.attention)
                     plan = make_gpt_planner(plan_cfg, model_cfg, centers, naive=naive,
                                             share_prefix=share, attention=args.attention,
                                             unroll=unroll)

@@ -23,6 +23,7 @@ from benchmarks.bench_planning import CONFIGS, contexts
 from benchmarks.common import block, compile_timed, device_info, time_runs, write_json_atomic
 from wsts_jax.configs import model_preset, planner_preset
 from wsts_jax.model.gpt import init_params
+from wsts_jax.planning.decoder import resolve_share_prefix
 from wsts_jax.planning.planners import make_gpt_planner
 from wsts_jax.types import TokenLayout
 
@@ -103,7 +104,7 @@ def main():
         params = init_params(model_cfg, jax.random.PRNGKey(0))
         centers = jnp.tile(jnp.linspace(-1.0, 1.0, layout.n_bins), (layout.transition_dim, 1))
         plan_cfg = planner_preset(preset, args.method)
-        share = None if args.share_prefix is None else bool(args.share_prefix)
+        share = resolve_share_prefix(None if args.share_prefix is None else bool(args.share_prefix), args.attention)
         plan = make_gpt_planner(plan_cfg, model_cfg, centers, share_prefix=share, attention=args.attention)
         for batch in [int(b) for b in args.batches.split(",") if b]:
             tokens, lengths = contexts(layout, batch, jax.random.PRNGKey(batch))

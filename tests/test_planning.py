@@ -7,7 +7,13 @@ import pytest
 
 from wsts_jax.configs import ModelConfig, PlannerConfig
 from wsts_jax.model.gpt import GPT, init_params
-from wsts_jax.planning.decoder import Decoder, crop_window, make_window
+from wsts_jax.planning.decoder import (
+    Decoder,
+    crop_window,
+    default_share_prefix,
+    make_window,
+    resolve_share_prefix,
+)
 from wsts_jax.planning.filters import FILTERED_LOGIT, cdf_filter, top_k_filter
 from wsts_jax.planning.planners import make_gpt_planner, make_planner
 from wsts_jax.types import TokenLayout
@@ -307,3 +313,9 @@ def test_bad_planner_config_is_an_error():
         make_planner(PlannerConfig(method="bogus"), LAYOUT, CENTERS, _fake_decoder(_reward_follows_action))
     with pytest.raises(ValueError, match="block size"):
         make_gpt_planner(PlannerConfig(context_transitions=20), MODEL, CENTERS)
+
+
+def test_share_prefix_resolution():
+    assert resolve_share_prefix(None, "dot") == default_share_prefix()
+    assert resolve_share_prefix(True, "reduce") and not resolve_share_prefix(False, None)
+    assert not resolve_share_prefix(True, "fused") and not resolve_share_prefix(None, "fused")

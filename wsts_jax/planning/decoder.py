@@ -75,6 +75,15 @@ def default_share_prefix() -> bool:
     return jax.default_backend() != "gpu"
 
 
+def resolve_share_prefix(share_prefix: bool | None, attention: str | None) -> bool:
+    """Whether candidates will share their beam's cache: ``share_prefix``, or the backend's default
+    (:func:`default_share_prefix`) when ``None``; never with ``attention="fused"``, whose kernel decodes over
+    a full cache per candidate."""
+    if attention == "fused":
+        return False
+    return default_share_prefix() if share_prefix is None else share_prefix
+
+
 def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branch_slots: int = 0,
                 attention: str | None = None) -> Decoder:
     """KV-cached decoding with the GPT: ``encode`` is one full forward of the window, ``decode`` one token.

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from wsts_jax.configs import ModelConfig, PlannerConfig
 from wsts_jax.planning.beam_search import BeamSearch, PlanInfo, make_select_wsts, select_top_b
-from wsts_jax.planning.decoder import Decoder, default_share_prefix, gpt_decoder, naive_decoder
+from wsts_jax.planning.decoder import Decoder, gpt_decoder, naive_decoder, resolve_share_prefix
 from wsts_jax.types import TokenLayout
 
 PlanFn = Callable[..., tuple[jax.Array, PlanInfo]]
@@ -78,9 +78,7 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
         raise ValueError(
             f"a {config.context_transitions}-transition window ({layout.max_window(config.context_transitions)} "
             f"tokens + 1 spare) exceeds the model's block size {model_config.block_size}")
-    share_prefix = default_share_prefix() if share_prefix is None else share_prefix
-    if attention == "fused":
-        share_prefix = False  # the fused kernel decodes over a full cache per candidate
+    share_prefix = resolve_share_prefix(share_prefix, attention)
     if naive:
         decoder = naive_decoder(model_config, temperature)
     else:
