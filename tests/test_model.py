@@ -197,7 +197,7 @@ def test_fused_decode_rejects_what_it_cannot_build():
     cfg = dataclasses.replace(CFG, n_embd=48)  # MLP width 192: not a multiple of the kernel's 128-unit chunks
     params48 = init_params(cfg, jax.random.PRNGKey(0))
     _, cache = GPT(cfg).apply({"params": params48}, jnp.zeros((cfg.block_size,), jnp.int32), method=GPT.forward)
-    with pytest.raises(ValueError, match="MLP width 192"):
+    with pytest.raises(ValueError, match=r"MLP width .*\(got 192\)"):
         GPT(cfg).apply({"params": params48}, jnp.int32(1), jnp.int32(5), cache, method=GPT.decode_fused)
 
     with pytest.raises(ValueError, match="head size"):

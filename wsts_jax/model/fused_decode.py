@@ -80,14 +80,22 @@ def stack_weights(params: dict, n_layer: int, dtype) -> BlockWeights:
     )
 
 
-def check_supported(n_embd: int, n_head: int, n_slots: int) -> None:
-    """Raise ``ValueError`` unless the GPU kernel can be built for these sizes (powers of two for Triton)."""
+def check_supported(n_embd: int, n_head: int, n_slots: int, hidden: int | None = None, gpu: bool = True) -> None:
+    """Raise ``ValueError`` unless the kernel can be built for these sizes: at least ``SLOT_CHUNK`` cache slots,
+    an MLP width (``hidden``, when given) that is a multiple of ``MLP_CHUNK`` or below it, and for the GPU
+    (``gpu``) a power-of-two width and head size of at least 16 (Triton's block shapes)."""
     head = n_embd // n_head
     pow2 = lambda n: n > 0 and (n & (n - 1)) == 0  # noqa: E731
-    if not (pow2(n_embd) and pow2(head) and head >= 16 and n_slots >= SLOT_CHUNK):
-        raise ValueError(
-            f"the fused decode kernel needs a power-of-two width and head size >= 16 and at least {SLOT_CHUNK} "
-            f"cache slots; got n_embd={n_embd}, n_head={n_head} (head size {head}), {n_slots} slots")
+    problems = []
+    if n_slots < SLOT_CHUNK:
+        problems.append(f"at least {SLOT_CHUNK} cache slots (got {n_slots})")
+    if hidden is not None and hidden % min(MLP_CHUNK, hidden):
+        problems.append(f"an MLP width that is a multiple of {MLP_CHUNK} or below it (got {hidden})")
+    if gpu and not (pow2(n_embd) and pow2(head) and head >= 16):
+        problems.append(f"a power-of-two width and head size >= 16 on GPU (got n_embd={n_embd}, n_head={n_head}, "
+                        f"head size {head})")
+    if problems:
+        raise ValueError("the fused decode kernel needs " + "; ".join(problems))
 
 
 def _layer_norm(x, scale, bias):
@@ -206,13 +214,7 @@ def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transiti
     _, n_layer, n_head, n_slots, head = cache_k.shape
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
-    hidden = weights.w1.shape[-1]
-    if n_slots < SLOT_CHUNK or hidden % min(MLP_CHUNK, hidden):
-        raise ValueError(f"the fused decode needs at least {SLOT_CHUNK} cache slots and an MLP width that is a "
-                         f"multiple of {MLP_CHUNK} (or below it); got a cache of shape {cache_k.shape} and MLP "
-                         f"width {hidden}")
-    if not interpret:
-        check_supported(width, n_head, n_slots)
+    check_supported(width, n_head, n_slots, hidden=weights.w1.shape[-1], gpu=not interpret)
     pad = (-n) % ROWS
     if pad:
         grow = lambda a: jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1))  # noqa: E731
