@@ -15,6 +15,11 @@ Single-stream API, vmapped by the caller: :func:`fused_blocks` works on one stre
 ``custom_vmap`` rule, so any stack of vmaps (candidates, contexts, seeds) becomes one kernel launch over the
 flattened rows. Off GPU the kernel runs in Pallas' interpreter (slow; for tests).
 
+Measured (``benchmarks/RESULTS.md``, H100): it compiles in about a second but is slower than XLA's decode in
+the planner (101.6 against 49.2 ms for one hopper context). Each program runs its rows through the blocks'
+~100 small matmuls and ~160 cache-tile loads one after another, and a context has only 256 / ``ROWS``
+programs, so the kernel is latency-bound at planning sizes. It is therefore an option, not the default.
+
 Shapes: ``D`` width, ``L`` layers, ``H`` heads, ``Dh = D / H``, ``C`` cache slots, ``N`` rows (streams).
 """
 
