@@ -204,3 +204,26 @@ def test_fused_decode_rejects_what_it_cannot_build():
         fused_decode.check_supported(n_embd=48, n_head=4, n_slots=80)
     with pytest.raises(ValueError, match="cache slots"):
         fused_decode.check_supported(n_embd=128, n_head=4, n_slots=8)
+
+
+def test_fused_decode_errors_and_empty_batches(params):
+    from wsts_jax.model import fused_decode
+
+    weights = fused_decode.stack_weights(params, CFG.n_layer, jnp.float32)
+    T = CFG.obs_dim + CFG.act_dim + 2
+    head = CFG.n_embd // CFG.n_head
+    cache = jnp.zeros((CFG.n_layer, CFG.n_head, 20, head))
+
+    def f(x, pos, k, v):
+        return fused_decode.fused_blocks(x, pos, k, v, weights, transition_dim=T, value_col=T - 1)
+
+    x = jnp.ones((CFG.n_embd,))
+    empty = jax.vmap(f)(jnp.zeros((0, CFG.n_embd)), jnp.zeros((0,), jnp.int32), cache[None][:0], cache[None][:0])
+    kv_shape = (0, CFG.n_layer, CFG.n_head, head)
+    assert [a.shape for a in empty] == [(0, CFG.n_embd), kv_shape, kv_shape]
+    with pytest.raises(ValueError, match=r"one stream .* got x \(3, 16\)"):
+        f(jnp.zeros((3, CFG.n_embd)), 3, cache, cache)
+    with pytest.raises(NotImplementedError, match="no derivatives"):
+        jax.grad(lambda x: f(x, 3, cache, cache)[0].sum())(x)
+    with pytest.raises(NotImplementedError, match="no derivatives"):
+        jax.jvp(lambda x: f(x, 3, cache, cache)[0], (x,), (x,))

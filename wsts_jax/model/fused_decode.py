@@ -217,6 +217,8 @@ def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transiti
     """
     n, width = x.shape
     _, n_layer, n_head, n_slots, head = cache_k.shape
+    if n == 0:  # an empty vmap: nothing to launch
+        return x, cache_k[:, :, :, 0], cache_v[:, :, :, 0]
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     check_supported(width, n_head, n_slots, hidden=weights.w1.shape[-1], gpu=not interpret)
@@ -258,6 +260,17 @@ def _check_shared_weights(weights_batched) -> None:
         raise NotImplementedError("fused decode: the weights must be shared across the vmapped streams")
 
 
+def _no_derivatives(fn):
+    """``fn`` with a JVP rule that raises a clear error (the kernel has none; use ``GPT.decode`` to differentiate)."""
+    wrapped = jax.custom_jvp(fn)
+
+    @wrapped.defjvp
+    def _jvp(primals, tangents):
+        raise NotImplementedError("the fused decode kernel has no derivatives; differentiate GPT.decode instead")
+
+    return wrapped
+
+
 @functools.cache
 def _single_stream(transition_dim: int, value_col: int, interpret: bool | None):
     """The single-stream function and its vmap rules, for one set of static arguments."""
@@ -289,7 +302,7 @@ def _single_stream(transition_dim: int, value_col: int, interpret: bool | None):
         args = _broadcast_batched(axis_size, in_batched[:4], (x, position, cache_k, cache_v))
         return rows(*args, weights), (True, True, True)
 
-    return one
+    return _no_derivatives(one)
 
 
 def fused_blocks(x, position, cache_k, cache_v, weights: BlockWeights, *, transition_dim: int, value_col: int,
@@ -299,5 +312,10 @@ def fused_blocks(x, position, cache_k, cache_v, weights: BlockWeights, *, transi
     vmap it over any of x, position and the caches, nested as deep as needed: every vmap becomes rows of one
     :func:`fused_rows` launch. The weights must not be vmapped (``NotImplementedError``). No derivatives.
     """
-    one = _single_stream(transition_dim, value_col, interpret)
-    return one(x, jnp.asarray(position, jnp.int32), cache_k, cache_v, weights)
+    position = jnp.asarray(position, jnp.int32)
+    if x.ndim != 1 or position.ndim != 0 or cache_k.ndim != 4 or cache_v.shape != cache_k.shape:
+        raise ValueError(
+            f"fused_blocks works on one stream (vmap it for more): expected x [D], position [], caches "
+            f"[L, H, C, Dh]; got x {x.shape}, position {position.shape}, caches {cache_k.shape} / {cache_v.shape}")
+    return _single_stream(transition_dim, value_col, interpret)(x, position, cache_k, cache_v, weights)
+
