@@ -221,6 +221,10 @@ def test_fused_decode_errors_and_empty_batches(params):
     empty = jax.vmap(f)(jnp.zeros((0, CFG.n_embd)), jnp.zeros((0,), jnp.int32), cache[None][:0], cache[None][:0])
     kv_shape = (0, CFG.n_layer, CFG.n_head, head)
     assert [a.shape for a in empty] == [(0, CFG.n_embd), kv_shape, kv_shape]
+    for outer, inner in ((0, 3), (2, 0)):  # an empty axis of a nested vmap, outer or inner
+        nested = jax.vmap(jax.vmap(f))(jnp.zeros((outer, inner, CFG.n_embd)), jnp.zeros((outer, inner), jnp.int32),
+                                       jnp.zeros((outer, inner) + cache.shape), jnp.zeros((outer, inner) + cache.shape))
+        assert [a.shape for a in nested] == [(outer, inner, CFG.n_embd)] + [(outer, inner) + kv_shape[1:]] * 2
     with pytest.raises(ValueError, match=r"one stream .* got x \(3, 16\)"):
         f(jnp.zeros((3, CFG.n_embd)), 3, cache, cache)
     with pytest.raises(NotImplementedError, match="no derivatives"):

@@ -123,7 +123,8 @@ def test_cached_planner_equals_naive_planner(params, method, n_past):
 
 
 @pytest.mark.parametrize(("share_prefix", "attention", "unroll"),
-                         [(False, "dot", 1), (True, "reduce", 1), (True, "dot", True), (False, "fused", 1)])
+                         [(False, "dot", 1), (True, "reduce", 1), (True, "dot", True),
+                          (True, "fused", 1)])  # fused overrides share_prefix=True (no shared prefix)
 def test_planner_variants_give_the_same_plan(params, share_prefix, attention, unroll):
     """The speed options (shared beam cache vs a copy per candidate, dot vs reduce attention, the fused Pallas
     decode, unrolled token loops) change no plan: same key, same tokens, same moments as the default planner."""
@@ -316,6 +317,43 @@ def test_bad_planner_config_is_an_error():
 
 
 def test_share_prefix_resolution():
-    assert resolve_share_prefix(None, "dot") == default_share_prefix()
+    assert resolve_share_prefix(None, "dot") == default_share_prefix()  # the backend's default when not given
     assert resolve_share_prefix(True, "reduce") and not resolve_share_prefix(False, None)
     assert not resolve_share_prefix(True, "fused") and not resolve_share_prefix(None, "fused")
+
+
+def test_fused_weights_are_stacked_once_per_plan(params, monkeypatch):
+    """The fused decoder's ``prepare`` stacks the blocks' weights once per (vmapped) plan, not once per token."""
+    from wsts_jax.model import fused_decode
+
+    calls = []
+    stack = fused_decode.stack_weights
+    monkeypatch.setattr(fused_decode, "stack_weights", lambda *a, **k: calls.append(1) or stack(*a, **k))
+    config = PlannerConfig(method="embs", horizon=3, beam_width=4, n_expand=2)
+    plan = make_gpt_planner(config, MODEL, CENTERS, attention="fused")
+    tokens, length = _window(5)
+    batch = lambda x: jnp.stack([x, x])  # noqa: E731  two contexts
+    jax.make_jaxpr(jax.vmap(plan, in_axes=(None, 0, 0, 0)))(
+        params, batch(tokens), batch(length), jax.random.split(jax.random.PRNGKey(0), 2))
+    assert len(calls) == 1
+
+
+def test_decoder_callbacks_get_what_prepare_returned():
+    """A decoder's ``prepare`` runs on the planner's params, and every callback gets its result."""
+    seen = []
+    base = _fake_decoder(lambda tokens, position: jnp.zeros(LAYOUT.n_classes))
+
+    def track(name, fn):
+        def wrapped(p, *args):
+            seen.append((name, sorted(p)))  # the params' keys: static, so recordable while tracing
+            return fn(p, *args)
+        return wrapped
+
+    decoder = base._replace(prepare=lambda p: {"prepared": p["raw"]}, encode=track("encode", base.encode),
+                            decode=track("decode", base.decode))
+    config = PlannerConfig(method="embs", horizon=2, beam_width=2, n_expand=2)
+    plan = make_planner(config, LAYOUT, CENTERS, decoder)
+    tokens, length = _window(1)
+    jax.make_jaxpr(plan)({"raw": jnp.zeros(())}, tokens, length, jax.random.PRNGKey(0))
+    assert {name for name, _ in seen} == {"encode", "decode"}
+    assert all(keys == ["prepared"] for _, keys in seen)

@@ -217,11 +217,11 @@ def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transiti
     """
     n, width = x.shape
     _, n_layer, n_head, n_slots, head = cache_k.shape
-    if n == 0:  # an empty vmap: nothing to launch
-        return x, cache_k[:, :, :, 0], cache_v[:, :, :, 0]
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     check_supported(width, n_head, n_slots, hidden=weights.w1.shape[-1], gpu=not interpret)
+    if n == 0:  # an empty vmap: nothing to launch
+        return x, cache_k[:, :, :, 0], cache_v[:, :, :, 0]
     pad = (-n) % ROWS
     if pad:
         grow = lambda a: jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1))  # noqa: E731
@@ -286,9 +286,10 @@ def _single_stream(transition_dim: int, value_col: int, interpret: bool | None):
         _check_shared_weights(in_batched[4])
         x, position, cache_k, cache_v = _broadcast_batched(axis_size, in_batched[:4],
                                                            (x, position, cache_k, cache_v))
+        inner = x.shape[1]
         flat = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731
         out = rows(flat(x), flat(position), flat(cache_k), flat(cache_v), weights)
-        return tuple(o.reshape((axis_size, -1) + o.shape[1:]) for o in out), (True, True, True)
+        return tuple(o.reshape((axis_size, inner) + o.shape[1:]) for o in out), (True, True, True)
 
     @custom_vmap
     def one(x, position, cache_k, cache_v, weights):
