@@ -41,8 +41,8 @@ def main():
     parser.add_argument("--methods", default="embs,wsts")
     parser.add_argument("--naive-batches", default="1", help="batches for the full-recompute planner")
     parser.add_argument("--dtype", default="float32")
-    parser.add_argument("--share-prefix", type=int, default=None, help="1: candidates share their beam's KV "
-                        "cache, 0: a copy each (default: the backend's)")
+    parser.add_argument("--share-prefix", type=lambda s: bool(int(s)), default=None,
+                        help="1: candidates share their beam's KV cache, 0: a copy each (default: the backend's)")
     parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused"),
                         help="decode attention (default: the backend's)")
     parser.add_argument("--unroll", type=int, default=1, help="lax.scan unroll of the per-token loops (0: full)")
@@ -52,6 +52,8 @@ def main():
     parser.add_argument("--out", default="benchmarks/results/planning.json")
     args = parser.parse_args()
 
+    unroll = True if args.unroll == 0 else args.unroll
+    share = resolve_share_prefix(args.share_prefix, args.attention)
     start = time.time()
     results = {"device": device_info(), "cases": []}
     print(results["device"], flush=True)
@@ -73,9 +75,6 @@ def main():
                         print("deadline reached; stopping", flush=True)
                         write_json_atomic(args.out, results)
                         return
-                    unroll = True if args.unroll == 0 else args.unroll
-                    share = resolve_share_prefix(None if args.share_prefix is None else bool(args.share_prefix),
-                                                 args.attention)
                     plan = make_gpt_planner(plan_cfg, model_cfg, centers, naive=naive,
                                             share_prefix=share, attention=args.attention,
                                             unroll=unroll)

@@ -87,7 +87,7 @@ def main():
     parser.add_argument("--batches", default="1,15")
     parser.add_argument("--method", default="embs")
     parser.add_argument("--dtype", default="float32")
-    parser.add_argument("--share-prefix", type=int, default=None)
+    parser.add_argument("--share-prefix", type=lambda s: bool(int(s)), default=None)
     parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused"))
     parser.add_argument("--calls", type=int, default=2)
     parser.add_argument("--top", type=int, default=30)
@@ -104,7 +104,7 @@ def main():
         params = init_params(model_cfg, jax.random.PRNGKey(0))
         centers = jnp.tile(jnp.linspace(-1.0, 1.0, layout.n_bins), (layout.transition_dim, 1))
         plan_cfg = planner_preset(preset, args.method)
-        share = resolve_share_prefix(None if args.share_prefix is None else bool(args.share_prefix), args.attention)
+        share = resolve_share_prefix(args.share_prefix, args.attention)
         plan = make_gpt_planner(plan_cfg, model_cfg, centers, share_prefix=share, attention=args.attention)
         for batch in [int(b) for b in args.batches.split(",") if b]:
             tokens, lengths = contexts(layout, batch, jax.random.PRNGKey(batch))

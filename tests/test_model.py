@@ -210,7 +210,7 @@ def test_fused_decode_errors_and_empty_batches(params):
     from wsts_jax.model import fused_decode
 
     weights = fused_decode.stack_weights(params, CFG.n_layer, jnp.float32)
-    T = CFG.obs_dim + CFG.act_dim + 2
+    T = CFG.transition_dim
     head = CFG.n_embd // CFG.n_head
     cache = jnp.zeros((CFG.n_layer, CFG.n_head, 20, head))
 
