@@ -92,6 +92,7 @@ def main():
     parser.add_argument("--calls", type=int, default=2)
     parser.add_argument("--top", type=int, default=30)
     parser.add_argument("--tag", default="")
+    parser.add_argument("--hlo-dir", default="", help="write each case's optimized HLO text here")
     parser.add_argument("--out", default="benchmarks/results/profile_planning.json")
     args = parser.parse_args()
 
@@ -112,6 +113,10 @@ def main():
             inputs = (params, tokens, lengths, keys)
             fn, compile_s = compile_timed(jax.vmap(plan, in_axes=(None, 0, 0, 0)), *inputs)
             wall_ms = time_runs(fn, *inputs, warmup=3, repeats=5)["median_s"] * 1e3
+            if args.hlo_dir:
+                os.makedirs(args.hlo_dir, exist_ok=True)
+                with open(os.path.join(args.hlo_dir, f"{name}_b{batch}_{args.method}{args.tag}.hlo.txt"), "w") as f:
+                    f.write(fn.as_text())
             with tempfile.TemporaryDirectory() as trace_dir:
                 with jax.profiler.trace(trace_dir):
                     for _ in range(args.calls):

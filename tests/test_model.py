@@ -64,6 +64,41 @@ def test_cached_decode_matches_full_forward(params):
     np.testing.assert_allclose(decoded, full[prefix:], atol=2e-5)
 
 
+@pytest.mark.parametrize("length", [1, 4, 5, 9, 12])
+def test_encode_equals_full_forward(params, length):
+    """GPT.encode (the last block only at ``length - 1``) gives the full forward's logits at ``length - 1``
+    and its keys/values in the first ``S`` slots, zeros after; decoding on from it matches the forward too."""
+    model = GPT(CFG)
+    size, capacity, total = 12, 19, 16
+    tokens = _random_tokens(jax.random.PRNGKey(length), (total,))
+    window = jnp.where(jnp.arange(size) < length, tokens[:size], 0)
+    logits, cache = model.apply({"params": params}, window, method=GPT.forward)
+    enc_logits, enc = jax.jit(lambda t, n: model.apply({"params": params}, t, n, capacity, method=GPT.encode))(
+        window, jnp.int32(length))
+    np.testing.assert_allclose(enc_logits, logits[length - 1], atol=2e-5)
+    for got, want in ((enc.k, cache.k), (enc.v, cache.v)):
+        assert got.shape == (CFG.n_layer, CFG.n_head, capacity, CFG.n_embd // CFG.n_head)
+        np.testing.assert_allclose(got[:, :, :size], want, atol=2e-5)
+        np.testing.assert_array_equal(got[:, :, size:], 0.0)
+
+    full = model.apply({"params": params}, tokens)
+
+    def step(cache, pos):
+        out, cache = model.apply({"params": params}, tokens[pos], pos, cache, method=GPT.decode)
+        return cache, out
+
+    _, decoded = jax.lax.scan(step, enc, jnp.arange(length, total))
+    np.testing.assert_allclose(decoded, full[length:], atol=2e-5)
+
+
+def test_encode_rejects_bad_sizes(params):
+    model = GPT(CFG)
+    with pytest.raises(ValueError, match="one stream of tokens"):
+        model.apply({"params": params}, jnp.zeros((2, 5), jnp.int32), 3, method=GPT.encode)
+    with pytest.raises(ValueError, match="8 tokens into 6 slots"):
+        model.apply({"params": params}, jnp.zeros((8,), jnp.int32), 3, 6, method=GPT.encode)
+
+
 @pytest.mark.parametrize("attention", ["dot", "reduce"])
 def test_branch_decode_matches_full_forward(params, attention):
     """A candidate branching off a shared cache (read-only) and keeping its own few keys/values gets the full

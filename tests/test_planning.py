@@ -11,6 +11,7 @@ from wsts_jax.planning.decoder import (
     Decoder,
     crop_window,
     default_share_prefix,
+    gpt_decoder,
     make_window,
     resolve_share_prefix,
 )
@@ -314,6 +315,25 @@ def test_bad_planner_config_is_an_error():
         make_planner(PlannerConfig(method="bogus"), LAYOUT, CENTERS, _fake_decoder(_reward_follows_action))
     with pytest.raises(ValueError, match="block size"):
         make_gpt_planner(PlannerConfig(context_transitions=20), MODEL, CENTERS)
+
+
+def test_encode_within_equals_encode(params):
+    """The planner's re-encode over the first ``n`` slots (gpt_decoder's encode_prefix) gives ``encode``'s
+    logits and cache (in its valid slots); a decoder without encode_prefix falls back to ``encode`` on the whole window."""
+    tokens, length = _window(3, key=4)  # 3 past transitions + obs: 24 valid slots of C + 1 = 35
+    tokens, length = tokens.at[length:length + 4].set(1), length + 4  # 4 whole transitions: C + 1 - T = 28
+    decoder = gpt_decoder(MODEL)
+    n = tokens.shape[-1] - LAYOUT.transition_dim
+    want_logits, want = jax.jit(decoder.encode)(params, tokens, length)
+    got_logits, got = jax.jit(lambda t, n_: decoder.encode_within(params, t, n_, n))(tokens, length)
+    np.testing.assert_allclose(got_logits, want_logits, atol=2e-5)
+    assert got.k.shape == want.k.shape
+    # the valid slots agree; the rest (padding, never attended before it is overwritten) may differ
+    np.testing.assert_allclose(got.k[:, :, :length], want.k[:, :, :length], atol=2e-5)
+    np.testing.assert_allclose(got.v[:, :, :length], want.v[:, :, :length], atol=2e-5)
+    plain = decoder._replace(encode_prefix=None)
+    np.testing.assert_array_equal(plain.encode_within(params, tokens, length, n)[0],
+                                  decoder.encode(params, tokens, length)[0])
 
 
 def test_share_prefix_resolution():

@@ -149,36 +149,52 @@ class Block(nn.Module):
         x = x + self.proj(attn.astype(x.dtype))
         return self._mlp(x, deterministic=True)
 
-    @staticmethod
-    def _write(buf: jax.Array, new: jax.Array, layer: int, slot: jax.Array) -> jax.Array:
-        """Write ``new [H, Dh]`` into slot ``slot`` of ``layer`` of ``buf [n_layer, H, S, Dh]``."""
-        return jax.lax.dynamic_update_slice(buf, new[None, :, None].astype(buf.dtype), (layer, 0, slot, 0))
-
-    def decode(self, x: jax.Array, position: jax.Array, cache: DecodeCache, layer: int, key_mask: jax.Array,
+    def decode(self, x: jax.Array, cache: DecodeCache, layer: int, key_mask: jax.Array, self_visible: jax.Array,
                attention: str = "dot"):
-        """One token. x ``[D]`` at window ``position``; ``cache`` holds every layer, ``[n_layer, H, C, Dh]``.
+        """One token. x ``[D]``; ``cache`` holds every layer, ``[n_layer, H, C, Dh]``, and is only read.
 
-        Writes this token's key/value into slot ``position`` of ``layer`` and attends over the visible slots
-        (key_mask ``[C]``) with :func:`_attend_one`. Returns (x ``[D]``, cache).
+        Attends over the slots of ``layer`` in key_mask ``[C]`` (the earlier tokens) and over this token's own
+        key when ``self_visible`` (``[]`` bool) under one softmax (:func:`_attend_one`). The caller writes the
+        returned key/value into the cache, all layers at once. Returns (x ``[D]``, k, v ``[H, Dh]``).
         """
         q, k, v = self._qkv(x)
-        cache = DecodeCache(k=self._write(cache.k, k, layer, position), v=self._write(cache.v, v, layer, position))
-        attn = _attend_one(q, [(cache.k[layer], cache.v[layer], key_mask)], attention)
-        return self._finish(x, attn), cache
+        segments = [(cache.k[layer], cache.v[layer], key_mask), (k[:, None], v[:, None], self_visible[None])]
+        return self._finish(x, _attend_one(q, segments, attention)), k, v
 
-    def decode_branch(self, x: jax.Array, position: jax.Array, base: DecodeCache, branch: BranchCache,
-                      layer: int, base_mask: jax.Array, branch_mask: jax.Array, attention: str = "dot"):
+    def decode_branch(self, x: jax.Array, base: DecodeCache, branch: BranchCache, layer: int,
+                      base_mask: jax.Array, branch_mask: jax.Array, self_visible: jax.Array,
+                      attention: str = "dot"):
         """One token of a candidate over its beam's read-only ``base`` cache plus its own ``branch``.
 
-        The token's key/value go to branch slot ``position - branch.start``; attention spans the base slots in
-        ``base_mask [C]`` and the branch slots in ``branch_mask [S]`` under one softmax. Returns (x, branch).
+        Attention spans the base slots in ``base_mask [C]``, the branch slots in ``branch_mask [S]`` and, when
+        ``self_visible``, this token's own key, under one softmax. Returns (x ``[D]``, k, v ``[H, Dh]``), which
+        the caller writes into the branch.
         """
         q, k, v = self._qkv(x)
-        slot = position - branch.start
-        branch = branch.replace(k=self._write(branch.k, k, layer, slot), v=self._write(branch.v, v, layer, slot))
-        attn = _attend_one(q, [(base.k[layer], base.v[layer], base_mask),
-                               (branch.k[layer], branch.v[layer], branch_mask)], attention)
-        return self._finish(x, attn), branch
+        segments = [(base.k[layer], base.v[layer], base_mask), (branch.k[layer], branch.v[layer], branch_mask),
+                    (k[:, None], v[:, None], self_visible[None])]
+        return self._finish(x, _attend_one(q, segments, attention)), k, v
+
+    def last_query(self, x: jax.Array, index: jax.Array, mask: jax.Array):
+        """The full forward's keys and values, but the block's output only at row ``index``.
+
+        x ``[S, D]``, index ``[]``, mask ``[S, S]`` -> (x ``[D]`` at ``index``, k, v ``[S, H, Dh]``). What an
+        encode needs of the last block: every key/value for the cache, one row for the logits.
+        """
+        h = self.ln1(x)
+        k, v = self._heads(self.key(h)), self._heads(self.value(h))
+        q = self._heads(self.query(jax.lax.dynamic_index_in_dim(h, index, keepdims=False)))
+        row_mask = jax.lax.dynamic_index_in_dim(mask, index, keepdims=False)
+        attn = _attend_one(q, [(jnp.swapaxes(k, 0, 1), jnp.swapaxes(v, 0, 1), row_mask)], "dot")
+        return self._finish(jax.lax.dynamic_index_in_dim(x, index, keepdims=False), attn), k, v
+
+
+def _write_token(cache, k: jax.Array, v: jax.Array, slot: jax.Array):
+    """Write one token's keys and values of every layer, ``[n_layer, H, Dh]`` each, into slot ``slot`` of a
+    :class:`DecodeCache` or :class:`BranchCache` (``[n_layer, H, S, Dh]``): one in-place update per tensor."""
+    write = lambda buf, new: jax.lax.dynamic_update_slice(  # noqa: E731
+        buf, new[:, :, None].astype(buf.dtype), (0, 0, slot, 0))
+    return cache.replace(k=write(cache.k, k), v=write(cache.v, v))
 
 
 class GPT(nn.Module):
@@ -231,6 +247,40 @@ class GPT(nn.Module):
         cache = DecodeCache(k=head_major(ks), v=head_major(vs))
         return self._logits(x, positions), cache
 
+    def encode(self, tokens: jax.Array, length: jax.Array, capacity: int | None = None):
+        """What a planner needs from a window: the logits predicting token ``length`` and the KV cache.
+
+        Same values as :meth:`forward` at row ``length - 1``, for less work: the last block computes its keys
+        and values for every position but its attention and MLP only at ``length - 1``.
+
+        tokens ``[S]`` one stream (vmap for more), length ``[]`` in ``1..S``; ``capacity`` (``>= S``, default
+        ``S``): slots of the returned cache, those past ``S`` zero. Returns (logits ``[K]``, DecodeCache
+        ``[n_layer, H, capacity, Dh]``).
+        """
+        size = tokens.shape[-1]
+        capacity = size if capacity is None else capacity
+        if tokens.ndim != 1:
+            raise ValueError(f"encode takes one stream of tokens [S], got shape {tokens.shape}: vmap it")
+        if size > self.config.block_size or capacity < size:
+            raise ValueError(f"encode of {size} tokens into {capacity} slots: need tokens <= capacity and "
+                             f"tokens <= the block size {self.config.block_size}")
+        positions = jnp.arange(size)
+        mask = attention_mask(self.layout, size, size)
+        x = self._embed(tokens, positions)
+        ks, vs = [], []
+        for block in self.blocks[:-1]:
+            x, k, v = block(x, mask)
+            ks.append(k)
+            vs.append(v)
+        last = jnp.asarray(length, jnp.int32) - 1
+        x, k, v = self.blocks[-1].last_query(x, last, mask)
+        ks.append(k)
+        vs.append(v)
+        # [S, H, Dh] per layer -> [n_layer, H, capacity, Dh]
+        pad = ((0, 0), (0, 0), (0, capacity - size), (0, 0))
+        head_major = lambda xs: jnp.pad(jnp.swapaxes(jnp.stack(xs), 1, 2), pad)  # noqa: E731
+        return self._logits(x[None], last[None])[0], DecodeCache(k=head_major(ks), v=head_major(vs))
+
     def __call__(self, tokens: jax.Array, deterministic: bool = True) -> jax.Array:
         """tokens ``[..., L]`` raw ids -> logits ``[..., L, K]`` (training and reference path)."""
         return self.forward(tokens, deterministic)[0]
@@ -239,14 +289,21 @@ class GPT(nn.Module):
         """Append one raw token at window ``position`` of a single stream.
 
         token ``[]`` int, position ``[]`` int (< cache capacity C), cache ``[n_layer, H, C, Dh]``;
-        ``attention`` picks the decode attention kernel (see :func:`_attend_one`).
+        ``attention`` picks the decode attention kernel (see :func:`_attend_one`). Every block attends over the
+        cache's earlier slots plus the token's own key; the keys and values of all layers are then written into
+        slot ``position`` at once (one in-place update per tensor, not one per layer).
         Returns (logits ``[K]`` predicting the token at ``position + 1``, updated cache).
         """
         slots = jnp.arange(cache.k.shape[-2])
-        key_mask = (slots <= position) & ~self.layout.is_value_position(slots)
+        key_mask = (slots < position) & ~self.layout.is_value_position(slots)
+        self_visible = ~self.layout.is_value_position(position)
         x = self._embed(token[None], position[None])[0]
+        ks, vs = [], []
         for i, block in enumerate(self.blocks):
-            x, cache = block.decode(x, position, cache, i, key_mask, attention)
+            x, k, v = block.decode(x, cache, i, key_mask, self_visible, attention)
+            ks.append(k)
+            vs.append(v)
+        cache = _write_token(cache, jnp.stack(ks), jnp.stack(vs), position)
         return self._logits(x[None], position[None])[0], cache
 
     def decode_fused(self, token: jax.Array, position: jax.Array, cache: DecodeCache, weights=None):
@@ -266,10 +323,7 @@ class GPT(nn.Module):
         x, k, v = fused_decode.fused_blocks(x, position, cache.k, cache.v, weights,
                                             transition_dim=self.layout.transition_dim,
                                             value_col=self.layout.value_col)
-        write = lambda buf, new: jax.lax.dynamic_update_slice(  # noqa: E731
-            buf, new[:, :, None].astype(buf.dtype), (0, 0, position, 0))
-        cache = DecodeCache(k=write(cache.k, k), v=write(cache.v, v))
-        return self._logits(x[None], position[None])[0], cache
+        return self._logits(x[None], position[None])[0], _write_token(cache, k, v, position)
 
     def decode_branch(self, token: jax.Array, position: jax.Array, base: DecodeCache, branch: BranchCache,
                       attention: str = "dot"):
@@ -282,10 +336,15 @@ class GPT(nn.Module):
         base_slots = jnp.arange(base.k.shape[-2])
         base_mask = (base_slots < branch.start) & ~self.layout.is_value_position(base_slots)
         branch_pos = branch.start + jnp.arange(branch.k.shape[-2])
-        branch_mask = (branch_pos <= position) & ~self.layout.is_value_position(branch_pos)
+        branch_mask = (branch_pos < position) & ~self.layout.is_value_position(branch_pos)
+        self_visible = ~self.layout.is_value_position(position)
         x = self._embed(token[None], position[None])[0]
+        ks, vs = [], []
         for i, block in enumerate(self.blocks):
-            x, branch = block.decode_branch(x, position, base, branch, i, base_mask, branch_mask, attention)
+            x, k, v = block.decode_branch(x, base, branch, i, base_mask, branch_mask, self_visible, attention)
+            ks.append(k)
+            vs.append(v)
+        branch = _write_token(branch, jnp.stack(ks), jnp.stack(vs), position - branch.start)
         return self._logits(x[None], position[None])[0], branch
 
 

@@ -9,7 +9,8 @@ Each planning step ``k = 0 .. H-1`` follows TT's ``beam_plan``:
    replacement from the mean-variance portfolio weights);
 5. unless ``k = H - 1``: crop the window (TT's rule), re-encode it and decode the next observation greedily.
 
-The window is re-encoded once per transition (one full forward over at most ``C`` tokens): that is what keeps
+The window is re-encoded once per transition (one forward over the ``C + 1 - T`` slots the crop can leave filled;
+the last block only at the last token, see :meth:`~wsts_jax.model.gpt.GPT.encode`): that is what keeps
 the KV cache exact under TT's crop, where positions restart at the window start. Everything has a fixed shape;
 ``lax.scan`` runs over horizon steps and over the tokens of a transition. Callers vmap over contexts.
 """
@@ -215,7 +216,10 @@ class BeamSearch:
         lay = self.layout
         tokens, length = jax.vmap(crop_window, in_axes=(None, 0, None))(lay, state.tokens, state.length)
         length = length[0]
-        logits, cache = jax.vmap(self.decoder.encode, in_axes=(None, 0, None))(params, tokens, length)
+        # TT's crop leaves at most C + 1 - T tokens: only those slots are encoded.
+        n_tokens = tokens.shape[-1] - lay.transition_dim
+        encode = lambda p, t, n: self.decoder.encode_within(p, t, n, n_tokens)  # noqa: E731
+        logits, cache = jax.vmap(encode, in_axes=(None, 0, None))(params, tokens, length)
 
         def one_token(carry, i):
             tokens, logits, cache, length, plan = carry

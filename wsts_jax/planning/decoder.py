@@ -13,6 +13,10 @@ The planner never calls the GPT directly. It sees a :class:`Decoder`:
   for a candidate that branched off a beam at window position ``start``. The beam's ``state`` is only read,
   so the ``E`` candidates of one beam share it; each keeps its own small branch state. The default (no
   branch callbacks) copies the whole state into each branch.
+* ``encode_prefix(params, tokens [S], length, capacity) -> (logits [K], state)``: ``encode`` of a window whose
+  valid tokens all lie in its first ``S`` slots, returning a state of ``capacity`` slots (the planner's
+  re-encode after TT's crop, which leaves at most ``C + 1 - T`` tokens). Default: ``encode`` of the window
+  zero-padded to ``capacity``.
 * ``prepare(params) -> params``: run once per plan, outside the planner's loops; what it returns is the
   ``params`` the other callbacks get (default: the parameters unchanged).
 
@@ -46,6 +50,14 @@ class Decoder(NamedTuple):
     branch: Callable[[Any, jax.Array], Any] | None = None
     decode_branch: Callable[[Any, jax.Array, jax.Array, Any, Any], tuple[jax.Array, Any]] | None = None
     prepare: Callable[[Any], Any] | None = None
+    encode_prefix: Callable[[Any, jax.Array, jax.Array, int], tuple[jax.Array, Any]] | None = None
+
+    def encode_within(self, params: Any, tokens: jax.Array, length: jax.Array, n_tokens: int):
+        """Encode ``tokens [C]`` when ``length <= n_tokens`` (static): with ``encode_prefix`` over the first
+        ``n_tokens`` slots only, else with ``encode`` over all of them. The state has ``C`` slots either way."""
+        if self.encode_prefix is None or n_tokens >= tokens.shape[-1]:
+            return self.encode(params, tokens, length)
+        return self.encode_prefix(params, tokens[..., :n_tokens], length, tokens.shape[-1])
 
     def prepared(self, params: Any) -> Any:
         """``params`` as the other callbacks take them (see ``prepare``)."""
@@ -111,24 +123,30 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
         def encode_fused(prepared, tokens, length):
             return encode(prepared[0], tokens, length)
 
+        def encode_prefix_fused(prepared, tokens, length, capacity):
+            return encode_prefix(prepared[0], tokens, length, capacity)
+
         def decode_fused(prepared, token, position, cache):
             params, weights = prepared
             logits, cache = model.apply({"params": params}, token, position, cache, weights,
                                         method=GPT.decode_fused)
             return logits / temperature, cache
 
+    def encode_prefix(params, tokens, length, capacity):
+        logits, cache = model.apply({"params": params}, tokens, length, capacity, method=GPT.encode)
+        return logits / temperature, cache
+
     def encode(params, tokens, length):
-        logits, cache = model.apply({"params": params}, tokens, method=GPT.forward)
-        return logits[length - 1] / temperature, cache
+        return encode_prefix(params, tokens, length, tokens.shape[-1])
 
     def decode(params, token, position, cache):
         logits, cache = model.apply({"params": params}, token, position, cache, attention, method=GPT.decode)
         return logits / temperature, cache
 
     if attention == "fused":
-        return Decoder(encode=encode_fused, decode=decode_fused, prepare=prepare)
+        return Decoder(encode=encode_fused, decode=decode_fused, prepare=prepare, encode_prefix=encode_prefix_fused)
     if branch_slots <= 0:
-        return Decoder(encode=encode, decode=decode)
+        return Decoder(encode=encode, decode=decode, encode_prefix=encode_prefix)
 
     def branch(cache, start):
         return new_branch(cache, start, branch_slots)
@@ -138,7 +156,8 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
                                            method=GPT.decode_branch)
         return logits / temperature, branch_cache
 
-    return Decoder(encode=encode, decode=decode, branch=branch, decode_branch=decode_branch)
+    return Decoder(encode=encode, decode=decode, branch=branch, decode_branch=decode_branch,
+                   encode_prefix=encode_prefix)
 
 
 def naive_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0) -> Decoder:
