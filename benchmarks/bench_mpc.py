@@ -24,6 +24,7 @@ from wsts_jax.data import fit
 from wsts_jax.envs import make_env
 from wsts_jax.evaluation.rollout import init_carry, make_rollout
 from wsts_jax.model.gpt import init_params
+from wsts_jax.planning.decoder import resolve_share_prefix
 from wsts_jax.planning.planners import make_gpt_planner
 from wsts_jax.types import TokenLayout
 
@@ -40,6 +41,9 @@ def main():
     parser.add_argument("--dtype", default="float32", help="model compute dtype (float32 / bfloat16)")
     parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused"),
                         help="decode attention (default: the backend's)")
+    parser.add_argument("--cache-dtype", default=None, help="KV-cache storage type (default: the model's)")
+    parser.add_argument("--share-prefix", type=lambda v: bool(int(v)), default=None,
+                        help="1: candidates share their beam's KV cache, 0: a copy each (default: the backend's)")
     parser.add_argument("--out", default="benchmarks/results/mpc.json")
     args = parser.parse_args()
     start = time.time()
@@ -58,7 +62,8 @@ def main():
         plan_cfg = planner_preset(args.preset, method)
 
         def make_plan(delta, plan_cfg=plan_cfg):
-            return make_gpt_planner(plan_cfg, model_cfg, centers, delta=delta, attention=args.attention)
+            return make_gpt_planner(plan_cfg, model_cfg, centers, delta=delta, attention=args.attention,
+                                    share_prefix=args.share_prefix, cache_dtype=args.cache_dtype)
 
         run = jax.jit(make_rollout(env, layout, discretizer, make_plan, plan_cfg.context_transitions,
                                    args.chunk_steps))
@@ -76,7 +81,9 @@ def main():
             compile_s = time.perf_counter() - t0
             print(f"  compiled in {compile_s:.1f} s", flush=True)
             case = {"preset": args.preset, "physics": args.physics, "method": method, "batch": batch,
-                    "dtype": args.dtype, "attention": args.attention,
+                    "dtype": args.dtype, "cache_dtype": args.cache_dtype or args.dtype,
+                    "share_prefix": resolve_share_prefix(args.share_prefix, args.attention),
+                    "attention": args.attention,
                     "compile_s": compile_s, "horizon": plan_cfg.horizon, "beam_width": plan_cfg.beam_width,
                     "chunk_s": []}
             results["cases"].append(case)

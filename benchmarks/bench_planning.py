@@ -45,6 +45,7 @@ def main():
                         help="1: candidates share their beam's KV cache, 0: a copy each (default: the backend's)")
     parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused"),
                         help="decode attention (default: the backend's)")
+    parser.add_argument("--cache-dtype", default=None, help="KV-cache storage type (default: the model's)")
     parser.add_argument("--unroll", type=int, default=1, help="lax.scan unroll of the per-token loops (0: full)")
     parser.add_argument("--tag", default="", help="a label stored with every case (e.g. an XLA flag set)")
     parser.add_argument("--repeats", type=int, default=10)
@@ -77,7 +78,7 @@ def main():
                         return
                     plan = make_gpt_planner(plan_cfg, model_cfg, centers, naive=naive,
                                             share_prefix=share, attention=args.attention,
-                                            unroll=unroll)
+                                            unroll=unroll, cache_dtype=args.cache_dtype)
                     tokens, lengths = contexts(layout, batch, jax.random.PRNGKey(batch))
                     keys = jax.random.split(jax.random.PRNGKey(1), batch)
                     fn = jax.vmap(plan, in_axes=(None, 0, 0, 0))
@@ -85,12 +86,14 @@ def main():
                     case = {"config": name, "method": method, "naive": naive, "batch": batch,
                             "horizon": plan_cfg.horizon, "beam_width": plan_cfg.beam_width,
                             "n_expand": plan_cfg.n_expand, "dtype": args.dtype,
+                            "cache_dtype": args.cache_dtype or args.dtype,
                             "share_prefix": share, "attention": args.attention or
                             default_attention(), "unroll": args.unroll, "tag": args.tag, **timing,
                             "per_context_s": timing["median_s"] / batch}
                     results["cases"].append(case)
                     write_json_atomic(args.out, results)
-                    print(f"{name:20s} {method:5s} {'naive' if naive else 'cached':6s} {args.dtype} share "
+                    print(f"{name:20s} {method:5s} {'naive' if naive else 'cached':6s} {args.dtype} "
+                          f"cache {args.cache_dtype or args.dtype} share "
                           f"{int(share)} {case['attention']} unroll {args.unroll} {args.tag} batch {batch:3d}: "
                           f"{timing['median_s'] * 1e3:9.1f} ms/plan-call  compile {timing['compile_s']:.1f} s",
                           flush=True)

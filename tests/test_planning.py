@@ -319,7 +319,8 @@ def test_bad_planner_config_is_an_error():
 
 def test_encode_within_equals_encode(params):
     """The planner's re-encode over the first ``n`` slots (gpt_decoder's encode_prefix) gives ``encode``'s
-    logits and cache (in its valid slots); a decoder without encode_prefix falls back to ``encode`` on the whole window."""
+    logits and cache (in its valid slots); a decoder without encode_prefix falls back to ``encode`` on the
+    whole window."""
     tokens, length = _window(3, key=4)  # 3 past transitions + obs: 24 valid slots of C + 1 = 35
     tokens, length = tokens.at[length:length + 4].set(1), length + 4  # 4 whole transitions: C + 1 - T = 28
     decoder = gpt_decoder(MODEL)
@@ -334,6 +335,25 @@ def test_encode_within_equals_encode(params):
     plain = decoder._replace(encode_prefix=None)
     np.testing.assert_array_equal(plain.encode_within(params, tokens, length, n)[0],
                                   decoder.encode(params, tokens, length)[0])
+
+
+@pytest.mark.parametrize("share_prefix", [False, True])
+def test_bf16_cache_is_stored_in_bf16_and_plans_alike(params, share_prefix):
+    """cache_dtype="bfloat16" stores the KV cache in bf16 (encode and every decode write), and on this model
+    plans as the float32 cache does: same executed plan, predicted return within bf16 rounding."""
+    decoder = gpt_decoder(MODEL, cache_dtype="bfloat16")
+    tokens, length = _window(5)
+    logits, cache = decoder.encode(params, tokens, length)
+    assert cache.k.dtype == cache.v.dtype == jnp.bfloat16
+    _, cache = decoder.decode(params, jnp.int32(1), length, cache)
+    assert cache.k.dtype == jnp.bfloat16
+    config = PlannerConfig(method="embs", horizon=4, beam_width=4, n_expand=2)
+    plans = [jax.jit(make_gpt_planner(config, MODEL, CENTERS, share_prefix=share_prefix, cache_dtype=c))(
+        params, tokens, length, jax.random.PRNGKey(3))[1] for c in (None, "bfloat16")]
+    np.testing.assert_array_equal(plans[0].plan, plans[1].plan)
+    np.testing.assert_allclose(plans[0].predicted_return, plans[1].predicted_return, rtol=2e-2)
+    with pytest.raises(ValueError, match="cache_dtype='bfloat16'"):
+        gpt_decoder(MODEL, attention="fused", cache_dtype="bfloat16")
 
 
 def test_share_prefix_resolution():

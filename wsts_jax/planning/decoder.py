@@ -97,8 +97,8 @@ def resolve_share_prefix(share_prefix: bool | None, attention: str | None) -> bo
 
 
 def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branch_slots: int = 0,
-                attention: str | None = None) -> Decoder:
-    """KV-cached decoding with the GPT: ``encode`` is one full forward of the window, ``decode`` one token.
+                attention: str | None = None, cache_dtype: str | None = None) -> Decoder:
+    """KV-cached decoding with the GPT: ``encode`` is one forward of the window, ``decode`` one token.
 
     Args:
       branch_slots: with ``> 0``, candidates branch off their beam's cache with a
@@ -107,10 +107,16 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
       attention: ``"dot"`` or ``"reduce"`` decode attention in XLA, or ``"fused"``: every block of a decoded
         token in one Pallas kernel (:mod:`wsts_jax.model.fused_decode`; candidates then copy their beam's
         cache, ``branch_slots`` must be 0). ``None`` picks :func:`default_attention`.
+      cache_dtype: storage type of the KV cache (e.g. ``"bfloat16"``: half the bytes every decoded token reads);
+        the model computes in its own dtype and the XLA decode attention accumulates in float32. ``None``: the
+        model's dtype.
     """
     model = GPT(config)
     attention = default_attention() if attention is None else attention
     if attention == "fused":
+        if cache_dtype is not None and jnp.dtype(cache_dtype) != jnp.dtype(config.dtype):
+            raise ValueError(f"attention='fused' keeps the cache in the model's dtype {config.dtype}, got "
+                             f"cache_dtype={cache_dtype!r}")
         if branch_slots > 0:
             raise ValueError("attention='fused' decodes over a full cache per candidate: use branch_slots=0 "
                              "(share_prefix=False)")
@@ -132,9 +138,11 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
                                         method=GPT.decode_fused)
             return logits / temperature, cache
 
+    store = (lambda x: x) if cache_dtype is None else (lambda x: x.astype(jnp.dtype(cache_dtype)))  # noqa: E731
+
     def encode_prefix(params, tokens, length, capacity):
         logits, cache = model.apply({"params": params}, tokens, length, capacity, method=GPT.encode)
-        return logits / temperature, cache
+        return logits / temperature, jax.tree_util.tree_map(store, cache)
 
     def encode(params, tokens, length):
         return encode_prefix(params, tokens, length, tokens.shape[-1])

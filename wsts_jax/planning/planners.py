@@ -62,7 +62,8 @@ def make_planner(config: PlannerConfig, layout: TokenLayout, centers: jax.Array,
 def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: jax.Array,
                      temperature: float | jax.Array = 1.0, naive: bool = False,
                      delta: float | jax.Array | None = None, share_prefix: bool | None = None,
-                     attention: str | None = None, unroll: int | bool = 1) -> PlanFn:
+                     attention: str | None = None, unroll: int | bool = 1,
+                     cache_dtype: str | None = None) -> PlanFn:
     """A planner over the GPT, KV-cached (default) or with a full forward per token (``naive=True``).
 
     Args:
@@ -72,6 +73,8 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
       attention: decode attention kernel, ``"dot"`` / ``"reduce"`` / ``"fused"`` (one Pallas kernel for all
         blocks; implies ``share_prefix=False``); ``None``: the backend's default.
       unroll: see :func:`make_planner`.
+      cache_dtype: KV-cache storage type (``None``: the model's dtype; see
+        :func:`~wsts_jax.planning.decoder.gpt_decoder`).
     """
     layout = TokenLayout(model_config.obs_dim, model_config.act_dim, model_config.n_bins)
     if layout.max_window(config.context_transitions) + 1 > model_config.block_size:
@@ -83,5 +86,5 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
         decoder = naive_decoder(model_config, temperature)
     else:
         decoder = gpt_decoder(model_config, temperature, branch_slots=layout.act_dim + 1 if share_prefix else 0,
-                              attention=attention)
+                              attention=attention, cache_dtype=cache_dtype)
     return make_planner(config, layout, centers, decoder, delta=delta, unroll=unroll)

@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# One device call: what the shorter re-encode (C+1-T slots, last block at one query) and the one-write-per-token
+# decode bought, and the bf16 KV cache, hopper config (TT's: B 128, E 2, H 15, 5-transition context), random
+# weights at TT's size. The baseline is the planner of 32b7d04, exported to .bench_base/ and carried
+# (git archive 32b7d04 wsts_jax benchmarks | tar -x -C .bench_base); every case on the same card in the same
+# call, most important first. Results: $OUT/encode_opt.json, one entry per case, merged after each.
+set -u
+source benchmarks/gpu_env.sh
+B="python3 -m benchmarks.bench_planning --naive-batches= --repeats 5"
+t0=$(date +%s)
+mkdir -p /tmp/eo
+merge() { python3 -c "import glob, json, os; from wsts_jax.io import write_json_atomic
+runs = {os.path.basename(f)[:-5]: json.load(open(f)) for f in sorted(glob.glob('/tmp/eo/*.json'))}
+write_json_atomic('$OUT/encode_opt.json', runs)"; }
+run() { local name=$1; shift; echo "== $name ($(( $(date +%s) - t0 )) s)"; timeout ${CASE_S:-110} "$@" --out /tmp/eo/$name.json; merge; }
+(cd .bench_base && PYTHONPATH=/tmp/site:$PWD run base $B --configs hopper --methods embs --batches 1,15)
+run new $B --configs hopper --methods embs --batches 1,15
+run share $B --configs hopper --methods embs --batches 1,15 --share-prefix 1
+run bf16cache $B --configs hopper --methods embs --batches 1,15 --cache-dtype bfloat16
+run wsts $B --configs hopper --methods wsts --batches 1,15
+run others $B --configs walker2d-medium,halfcheetah-medium --methods embs --batches 15
+run b64 $B --configs hopper --methods embs --batches 64
+run b64bf16 $B --configs hopper --methods embs --batches 64 --cache-dtype bfloat16
+echo "done ($(( $(date +%s) - t0 )) s)"
