@@ -13,10 +13,12 @@ merge() { python3 -c "import glob, json, os; from wsts_jax.io import write_json_
 runs = {os.path.basename(f)[:-5]: json.load(open(f)) for f in sorted(glob.glob('/tmp/eo/*.json'))}
 write_json_atomic('$OUT/encode_opt${PART:-}.json', runs)"; }
 run() { local name=$1; shift; echo "== $name ($(( $(date +%s) - t0 )) s)"; timeout ${CASE_S:-110} "$@" --out /tmp/eo/$name.json; merge; }
-part() { [ -z "${PART:-}" ] || [ "${PART}" = "$1" ]; }  # PART=a or PART=b runs half of the cases
-if part a; then
+part() { [ -z "${PART:-}" ] || [ "${PART}" = "$1" ]; }  # PART=a0 / a / b runs a part of the cases
+if part a0 || part a; then
 (cd .bench_base && PYTHONPATH=/tmp/site:$PWD run base $B --configs hopper --methods embs --batches 1,15)
 run new $B --configs hopper --methods embs --batches 1,15
+fi
+if part a; then
 run share $B --configs hopper --methods embs --batches 1,15 --share-prefix 1
 run bf16cache $B --configs hopper --methods embs --batches 1,15 --cache-dtype bfloat16
 fi
