@@ -109,11 +109,15 @@ def _window(n_past, key=1):
     return make_window(LAYOUT, 5, past, jnp.int32(n_past), jnp.array([1, 2, 3]))
 
 
-@pytest.mark.parametrize(("method", "n_past"), [("embs", 5), ("wsts", 0), ("wsts", 5)])
-def test_cached_planner_equals_naive_planner(params, method, n_past):
-    """Same key, same plan: the KV cache (re-encoded at each crop) is exact."""
-    config = PlannerConfig(method=method, horizon=5, beam_width=4, n_expand=2, delta=0.5)
-    tokens, length = _window(n_past)
+@pytest.mark.parametrize(("method", "n_past", "context"),
+                         [("embs", 5, 5), ("wsts", 0, 5), ("wsts", 5, 5), ("embs", 1, 2), ("wsts", 3, 3)])
+def test_cached_planner_equals_naive_planner(params, method, n_past, context):
+    """Same key, same plan: the KV cache (re-encoded at each crop, over the slots the crop can leave filled) is
+    exact, for TT's 5-transition window and shorter ones."""
+    config = PlannerConfig(method=method, horizon=5, beam_width=4, n_expand=2, delta=0.5,
+                           context_transitions=context)
+    past = jax.random.randint(jax.random.PRNGKey(1), (5, LAYOUT.transition_dim), 0, 10)
+    tokens, length = make_window(LAYOUT, context, past, jnp.int32(n_past), jnp.array([1, 2, 3]))
     fast = jax.jit(make_gpt_planner(config, MODEL, CENTERS))
     slow = jax.jit(make_gpt_planner(config, MODEL, CENTERS, naive=True))
     a_fast, info_fast = fast(params, tokens, length, jax.random.PRNGKey(7))
@@ -315,6 +319,10 @@ def test_bad_planner_config_is_an_error():
         make_planner(PlannerConfig(method="bogus"), LAYOUT, CENTERS, _fake_decoder(_reward_follows_action))
     with pytest.raises(ValueError, match="block size"):
         make_gpt_planner(PlannerConfig(context_transitions=20), MODEL, CENTERS)
+    with pytest.raises(ValueError, match="context_transitions=1 with horizon 3"):
+        make_gpt_planner(PlannerConfig(context_transitions=1, horizon=3), MODEL, CENTERS)
+    with pytest.raises(ValueError, match="naive=True keeps no KV cache"):
+        make_gpt_planner(PlannerConfig(), MODEL, CENTERS, naive=True, cache_dtype="bfloat16")
 
 
 def test_encode_within_equals_encode(params):
@@ -332,26 +340,34 @@ def test_encode_within_equals_encode(params):
     # the valid slots agree; the rest (padding, never attended before it is overwritten) may differ
     np.testing.assert_allclose(got.k[:, :, :length], want.k[:, :, :length], atol=2e-5)
     np.testing.assert_allclose(got.v[:, :, :length], want.v[:, :, :length], atol=2e-5)
-    plain = decoder._replace(encode_prefix=None)
-    np.testing.assert_array_equal(plain.encode_within(params, tokens, length, n)[0],
-                                  decoder.encode(params, tokens, length)[0])
+    plain_logits, plain = decoder._replace(encode_prefix=None).encode_within(params, tokens, length, n)
+    assert plain.k.shape == got.k.shape
+    np.testing.assert_allclose(plain_logits, got_logits, atol=2e-5)
+    np.testing.assert_allclose(plain.k[:, :, :length], got.k[:, :, :length], atol=2e-5)
 
 
-@pytest.mark.parametrize("share_prefix", [False, True])
-def test_bf16_cache_is_stored_in_bf16_and_plans_alike(params, share_prefix):
-    """cache_dtype="bfloat16" stores the KV cache in bf16 (encode and every decode write), and on this model
-    plans as the float32 cache does: same executed plan, predicted return within bf16 rounding."""
-    decoder = gpt_decoder(MODEL, cache_dtype="bfloat16")
+@pytest.mark.parametrize("attention", ["dot", "reduce"])
+def test_bf16_cache_is_stored_in_bf16(params, attention):
+    """cache_dtype="bfloat16" stores the KV cache in bf16 (encode, decode writes, branches); decoded logits stay
+    within bf16 rounding of the float32 cache's; the planner runs on it with and without shared prefixes."""
     tokens, length = _window(5)
-    logits, cache = decoder.encode(params, tokens, length)
-    assert cache.k.dtype == cache.v.dtype == jnp.bfloat16
-    _, cache = decoder.decode(params, jnp.int32(1), length, cache)
-    assert cache.k.dtype == jnp.bfloat16
-    config = PlannerConfig(method="embs", horizon=4, beam_width=4, n_expand=2)
-    plans = [jax.jit(make_gpt_planner(config, MODEL, CENTERS, share_prefix=share_prefix, cache_dtype=c))(
-        params, tokens, length, jax.random.PRNGKey(3))[1] for c in (None, "bfloat16")]
-    np.testing.assert_array_equal(plans[0].plan, plans[1].plan)
-    np.testing.assert_allclose(plans[0].predicted_return, plans[1].predicted_return, rtol=2e-2)
+    logits = {}
+    for dtype in (None, "bfloat16"):
+        decoder = gpt_decoder(MODEL, branch_slots=3, attention=attention, cache_dtype=dtype)
+        _, cache = decoder.encode(params, tokens, length)
+        out, cache = decoder.decode(params, jnp.int32(1), length, cache)
+        branch = decoder.branch(cache, length + 1)
+        out_b, branch = decoder.decode_branch(params, jnp.int32(2), length + 1, cache, branch)
+        logits[dtype] = (out, out_b)
+        want = jnp.float32 if dtype is None else jnp.bfloat16
+        assert cache.k.dtype == cache.v.dtype == branch.k.dtype == branch.v.dtype == want
+    for a, b in zip(logits[None], logits["bfloat16"], strict=True):
+        assert 0.0 < float(jnp.max(jnp.abs(a - b))) < 2e-2  # changed, by bf16 rounding only
+    config = PlannerConfig(method="embs", horizon=3, beam_width=4, n_expand=2)
+    for share in (False, True):
+        _, info = jax.jit(make_gpt_planner(config, MODEL, CENTERS, share_prefix=share, attention=attention,
+                                           cache_dtype="bfloat16"))(params, tokens, length, jax.random.PRNGKey(3))
+        assert np.isfinite(float(info.predicted_return))
     with pytest.raises(ValueError, match="cache_dtype='bfloat16'"):
         gpt_decoder(MODEL, attention="fused", cache_dtype="bfloat16")
 

@@ -253,7 +253,8 @@ class GPT(nn.Module):
         Same values as :meth:`forward` at row ``length - 1``, for less work: the last block computes its keys
         and values for every position but its attention and MLP only at ``length - 1``.
 
-        tokens ``[S]`` one stream (vmap for more), length ``[]`` in ``1..S``; ``capacity`` (``>= S``, default
+        tokens ``[S]`` one stream (vmap for more), length ``[]`` in ``1..S`` (traced, so not checked: outside
+        that range the logits are wrong, silently); ``capacity`` (``>= S``, default
         ``S``): slots of the returned cache, those past ``S`` zero. Returns (logits ``[K]``, DecodeCache
         ``[n_layer, H, capacity, Dh]``).
         """
@@ -261,8 +262,8 @@ class GPT(nn.Module):
         capacity = size if capacity is None else capacity
         if tokens.ndim != 1:
             raise ValueError(f"encode takes one stream of tokens [S], got shape {tokens.shape}: vmap it")
-        if size > self.config.block_size or capacity < size:
-            raise ValueError(f"encode of {size} tokens into {capacity} slots: need tokens <= capacity and "
+        if not 0 < size <= self.config.block_size or capacity < size:
+            raise ValueError(f"encode of {size} tokens into {capacity} slots: need 1 <= tokens <= capacity and "
                              f"tokens <= the block size {self.config.block_size}")
         positions = jnp.arange(size)
         mask = attention_mask(self.layout, size, size)
@@ -290,8 +291,9 @@ class GPT(nn.Module):
 
         token ``[]`` int, position ``[]`` int (< cache capacity C), cache ``[n_layer, H, C, Dh]``;
         ``attention`` picks the decode attention kernel (see :func:`_attend_one`). Every block attends over the
-        cache's earlier slots plus the token's own key; the keys and values of all layers are then written into
-        slot ``position`` at once (one in-place update per tensor, not one per layer).
+        cache's earlier slots plus the token's own key (unless ``position`` is a value column); the keys and
+        values of all layers are then written into slot ``position`` at once (one in-place update per tensor,
+        not one per layer).
         Returns (logits ``[K]`` predicting the token at ``position + 1``, updated cache).
         """
         slots = jnp.arange(cache.k.shape[-2])
@@ -330,7 +332,9 @@ class GPT(nn.Module):
         """Append one raw token at window ``position`` of a candidate that branched off ``base``.
 
         The base cache holds the beam's window up to ``branch.start`` and is only read; the branch holds the
-        candidate's tokens from ``branch.start`` on. Same result as :meth:`decode` on the merged cache.
+        candidate's tokens from ``branch.start`` on; like :meth:`decode`, every block also attends over the
+        token's own key (unless ``position`` is a value column) and all layers are written at once. Same result
+        as :meth:`decode` on the merged cache.
         Returns (logits ``[K]``, updated branch).
         """
         base_slots = jnp.arange(base.k.shape[-2])

@@ -15,8 +15,8 @@ The planner never calls the GPT directly. It sees a :class:`Decoder`:
   branch callbacks) copies the whole state into each branch.
 * ``encode_prefix(params, tokens [S], length, capacity) -> (logits [K], state)``: ``encode`` of a window whose
   valid tokens all lie in its first ``S`` slots, returning a state of ``capacity`` slots (the planner's
-  re-encode after TT's crop, which leaves at most ``C + 1 - T`` tokens). Default: ``encode`` of the window
-  zero-padded to ``capacity``.
+  re-encode after TT's crop, which leaves at most ``C + 1 - T`` tokens). Default (``encode_prefix=None``):
+  ``encode`` over the whole window.
 * ``prepare(params) -> params``: run once per plan, outside the planner's loops; what it returns is the
   ``params`` the other callbacks get (default: the parameters unchanged).
 
@@ -53,9 +53,11 @@ class Decoder(NamedTuple):
     encode_prefix: Callable[[Any, jax.Array, jax.Array, int], tuple[jax.Array, Any]] | None = None
 
     def encode_within(self, params: Any, tokens: jax.Array, length: jax.Array, n_tokens: int):
-        """Encode ``tokens [C]`` when ``length <= n_tokens`` (static): with ``encode_prefix`` over the first
-        ``n_tokens`` slots only, else with ``encode`` over all of them. The state has ``C`` slots either way."""
-        if self.encode_prefix is None or n_tokens >= tokens.shape[-1]:
+        """Encode a window ``tokens [S]`` (the planner's ``[C + 1]``) whose ``length`` is at most ``n_tokens``
+        (static): with ``encode_prefix`` over the first ``n_tokens`` slots only, else with ``encode`` over all
+        of them. The state has ``S`` slots either way. ``length`` is not checked (it is traced): a longer one
+        gives wrong logits, silently."""
+        if self.encode_prefix is None or not 0 < n_tokens < tokens.shape[-1]:
             return self.encode(params, tokens, length)
         return self.encode_prefix(params, tokens[..., :n_tokens], length, tokens.shape[-1])
 
@@ -108,8 +110,9 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
         token in one Pallas kernel (:mod:`wsts_jax.model.fused_decode`; candidates then copy their beam's
         cache, ``branch_slots`` must be 0). ``None`` picks :func:`default_attention`.
       cache_dtype: storage type of the KV cache (e.g. ``"bfloat16"``: half the bytes every decoded token reads);
-        the model computes in its own dtype and the XLA decode attention accumulates in float32. ``None``: the
-        model's dtype.
+        the model computes in its own dtype. ``"reduce"`` attention computes in float32 over the stored keys
+        and values; ``"dot"`` multiplies in the cache's dtype (the query and the attention weights rounded to
+        it) and accumulates in float32. ``None``: the model's dtype.
     """
     model = GPT(config)
     attention = default_attention() if attention is None else attention

@@ -43,6 +43,9 @@ def make_planner(config: PlannerConfig, layout: TokenLayout, centers: jax.Array,
     """
     if config.horizon < 1 or config.beam_width < 1 or config.n_expand < 1:
         raise ValueError(f"horizon, beam_width and n_expand must be >= 1, got {config}")
+    if config.horizon > 1 and config.context_transitions < 2:
+        raise ValueError(f"context_transitions={config.context_transitions} with horizon {config.horizon}: TT's "
+                         "crop would leave an empty window after the first planned transition; use >= 2")
     if config.method == "embs":
         select = select_top_b
     elif config.method == "wsts":
@@ -74,8 +77,10 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
         blocks; implies ``share_prefix=False``); ``None``: the backend's default.
       unroll: see :func:`make_planner`.
       cache_dtype: KV-cache storage type (``None``: the model's dtype; see
-        :func:`~wsts_jax.planning.decoder.gpt_decoder`).
+        :func:`~wsts_jax.planning.decoder.gpt_decoder`). The naive planner has no cache and rejects it.
     """
+    if naive and cache_dtype is not None:
+        raise ValueError(f"naive=True keeps no KV cache: cache_dtype={cache_dtype!r} does not apply")
     layout = TokenLayout(model_config.obs_dim, model_config.act_dim, model_config.n_bins)
     if layout.max_window(config.context_transitions) + 1 > model_config.block_size:
         raise ValueError(
