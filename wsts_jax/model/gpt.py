@@ -72,8 +72,8 @@ def _attend_one(q: jax.Array, segments, attention: str) -> jax.Array:
     """Attention of one query over key/value segments that share one softmax.
 
     q ``[H, Dh]``; segments: ``(k [H, S_i, Dh], v [H, S_i, Dh], mask [S_i])`` tuples. ``attention="dot"`` uses
-    batched matmuls (float32 accumulation), ``"reduce"`` multiply-reduce passes in float32. Returns float32
-    ``[H * Dh]``.
+    batched matmuls (float32 accumulation), ``"reduce"`` multiply-reduce passes in float32; a one-slot segment
+    (a token's own key) always takes the multiply-reduce form. Returns float32 ``[H * Dh]``.
     """
     if attention not in ("dot", "reduce"):
         raise ValueError(f"unknown decode attention {attention!r}: expected 'dot' or 'reduce'")
@@ -81,7 +81,7 @@ def _attend_one(q: jax.Array, segments, attention: str) -> jax.Array:
     q = q.astype(f32) / jnp.sqrt(jnp.asarray(q.shape[-1], f32))
     scores = []
     for k, _, mask in segments:
-        if attention == "dot":
+        if attention == "dot" and k.shape[-2] > 1:
             s = jnp.einsum("hd,hsd->hs", q.astype(k.dtype), k, preferred_element_type=f32)
         else:
             s = jnp.sum(q[:, None, :] * k.astype(f32), axis=-1)
@@ -91,7 +91,7 @@ def _attend_one(q: jax.Array, segments, attention: str) -> jax.Array:
     for _, v, _ in segments:
         p = probs[:, offset: offset + v.shape[-2]]
         offset += v.shape[-2]
-        if attention == "dot":
+        if attention == "dot" and v.shape[-2] > 1:
             out = out + jnp.einsum("hs,hsd->hd", p.astype(v.dtype), v, preferred_element_type=f32)
         else:
             out = out + jnp.sum(p[..., None] * v.astype(f32), axis=-2)
