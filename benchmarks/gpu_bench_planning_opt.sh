@@ -6,12 +6,8 @@
 set -u
 source benchmarks/gpu_env.sh
 B="python3 -m benchmarks.bench_planning --naive-batches= --repeats 5"
-t0=$(date +%s)
-mkdir -p /tmp/po
-merge() { python3 -c "import glob, json, os; from wsts_jax.io import write_json_atomic
-runs = {os.path.basename(f)[:-5]: json.load(open(f)) for f in sorted(glob.glob('/tmp/po/*.json'))}
-write_json_atomic('$OUT/planning_opt.json', runs)"; }
-run() { local name=$1; shift; echo "== $name ($(( $(date +%s) - t0 )) s)"; timeout ${CASE_S:-120} "$@" --out /tmp/po/$name.json; merge; }
+CASES_DIR=/tmp/po CASES_OUT=$OUT/planning_opt.json CASE_DEFAULT_S=120
+source benchmarks/gpu_cases.sh
 (cd .bench_base && PYTHONPATH=/tmp/site:$PWD run base $B --configs hopper --methods embs --batches 1,15)
 run new $B --configs hopper --methods embs --batches 1,15
 run bf16 $B --configs hopper --methods embs --batches 1,15 --dtype bfloat16

@@ -7,12 +7,8 @@
 set -u
 source benchmarks/gpu_env.sh
 B="python3 -m benchmarks.bench_planning --naive-batches= --repeats 5"
-t0=$(date +%s)
-mkdir -p /tmp/eo
-merge() { python3 -c "import glob, json, os; from wsts_jax.io import write_json_atomic
-runs = {os.path.basename(f)[:-5]: json.load(open(f)) for f in sorted(glob.glob('/tmp/eo/*.json'))}
-write_json_atomic('$OUT/encode_opt${PART:-}.json', runs)"; }
-run() { local name=$1; shift; echo "== $name ($(( $(date +%s) - t0 )) s)"; timeout ${CASE_S:-110} "$@" --out /tmp/eo/$name.json; merge; }
+CASES_DIR=/tmp/eo CASES_OUT=$OUT/encode_opt${PART:-}.json CASE_DEFAULT_S=110
+source benchmarks/gpu_cases.sh
 part() { [ -z "${PART:-}" ] || [ "${PART}" = "$1" ]; }  # PART=a0 / a / b runs a part of the cases
 if part a0 || part a; then
 (cd .bench_base && PYTHONPATH=/tmp/site:$PWD run base $B --configs hopper --methods embs --batches 1,15)
