@@ -14,9 +14,8 @@ import time
 import jax
 import jax.numpy as jnp
 
-from benchmarks.common import device_info, time_compiled, write_json_atomic
-from wsts_jax.configs import model_preset, planner_preset
-from wsts_jax.model.gpt import init_params
+from benchmarks.common import device_info, random_model, time_compiled, write_json_atomic
+from wsts_jax.configs import planner_preset
 from wsts_jax.planning.decoder import default_attention, make_window, resolve_share_prefix
 from wsts_jax.planning.planners import make_gpt_planner
 from wsts_jax.types import TokenLayout
@@ -60,13 +59,7 @@ def main():
     print(results["device"], flush=True)
     for name in args.configs.split(","):
         preset = CONFIGS[name]
-        model_cfg = model_preset(preset)
-        if args.dtype != "float32":
-            import dataclasses
-            model_cfg = dataclasses.replace(model_cfg, dtype=args.dtype)
-        layout = TokenLayout(model_cfg.obs_dim, model_cfg.act_dim, model_cfg.n_bins)
-        params = init_params(model_cfg, jax.random.PRNGKey(0))
-        centers = jnp.tile(jnp.linspace(-1.0, 1.0, layout.n_bins), (layout.transition_dim, 1))
+        model_cfg, layout, params, centers = random_model(preset, args.dtype)
         for method in args.methods.split(","):
             plan_cfg = planner_preset(preset, method)
             for naive in (False, True):

@@ -13,13 +13,11 @@ from __future__ import annotations
 import argparse
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.bench_planning import CONFIGS, contexts
-from benchmarks.common import device_info, write_json_atomic
-from wsts_jax.configs import model_preset, planner_preset
-from wsts_jax.model.gpt import init_params
+from benchmarks.common import device_info, random_model, write_json_atomic
+from wsts_jax.configs import planner_preset
 from wsts_jax.planning.planners import make_gpt_planner
 from wsts_jax.types import TokenLayout
 
@@ -46,10 +44,7 @@ def main():
     args = parser.parse_args()
 
     preset = CONFIGS[args.config]
-    model_cfg = model_preset(preset)
-    layout = TokenLayout(model_cfg.obs_dim, model_cfg.act_dim, model_cfg.n_bins)
-    params = init_params(model_cfg, jax.random.PRNGKey(0))
-    centers = jnp.tile(jnp.linspace(-1.0, 1.0, layout.n_bins), (layout.transition_dim, 1))
+    model_cfg, layout, params, centers = random_model(preset)
     tokens, lengths = contexts(layout, args.batch, jax.random.PRNGKey(7))
     keys = jax.random.split(jax.random.PRNGKey(8), args.batch)
     results = {"device": device_info(), "config": args.config, "batch": args.batch, "cases": []}

@@ -1,17 +1,39 @@
-"""Shared benchmark helpers: device description, compile/run timing, atomic JSON results."""
+"""Shared benchmark helpers: device description, compile/run timing, atomic JSON results, a random model."""
 
 from __future__ import annotations
 
+import dataclasses
 import platform
 import statistics
 import subprocess
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
 
+from wsts_jax.configs import ModelConfig, model_preset
 from wsts_jax.io import write_json_atomic  # noqa: F401  (re-exported for the scripts)
+from wsts_jax.model.gpt import init_params, layout_of
+from wsts_jax.types import TokenLayout
+
+
+class RandomModel(NamedTuple):
+    """A preset's model with random weights, for timing: planning cost does not depend on the weights."""
+
+    config: ModelConfig
+    layout: TokenLayout
+    params: Any
+    centers: jax.Array  # [T, N] evenly spaced bin centres in [-1, 1] for every column
+
+
+def random_model(preset: str, dtype: str = "float32") -> RandomModel:
+    """``preset``'s model config in ``dtype``, weights from ``PRNGKey(0)``, and evenly spaced bin centres."""
+    config = dataclasses.replace(model_preset(preset), dtype=dtype)
+    layout = layout_of(config)
+    centers = jnp.tile(jnp.linspace(-1.0, 1.0, layout.n_bins), (layout.transition_dim, 1))
+    return RandomModel(config, layout, init_params(config, jax.random.PRNGKey(0)), centers)
 
 
 def device_info() -> dict[str, Any]:

@@ -11,21 +11,17 @@ from __future__ import annotations
 
 import argparse
 import collections
-import dataclasses
 import glob
 import os
 import tempfile
 
 import jax
-import jax.numpy as jnp
 
 from benchmarks.bench_planning import CONFIGS, contexts
-from benchmarks.common import block, compile_timed, device_info, time_runs, write_json_atomic
-from wsts_jax.configs import model_preset, planner_preset
-from wsts_jax.model.gpt import init_params
+from benchmarks.common import block, compile_timed, device_info, random_model, time_runs, write_json_atomic
+from wsts_jax.configs import planner_preset
 from wsts_jax.planning.decoder import resolve_share_prefix
 from wsts_jax.planning.planners import make_gpt_planner
-from wsts_jax.types import TokenLayout
 
 
 def kernel_events(trace_dir: str) -> tuple[list[dict], list[str]]:
@@ -100,10 +96,7 @@ def main():
     print(results["device"], flush=True)
     for name in args.configs.split(","):
         preset = CONFIGS[name]
-        model_cfg = dataclasses.replace(model_preset(preset), dtype=args.dtype)
-        layout = TokenLayout(model_cfg.obs_dim, model_cfg.act_dim, model_cfg.n_bins)
-        params = init_params(model_cfg, jax.random.PRNGKey(0))
-        centers = jnp.tile(jnp.linspace(-1.0, 1.0, layout.n_bins), (layout.transition_dim, 1))
+        model_cfg, layout, params, centers = random_model(preset, args.dtype)
         plan_cfg = planner_preset(preset, args.method)
         share = resolve_share_prefix(args.share_prefix, args.attention)
         plan = make_gpt_planner(plan_cfg, model_cfg, centers, share_prefix=share, attention=args.attention)

@@ -1,7 +1,7 @@
 """The planner's three model calls, timed alone at its shapes: one window re-encode of ``B`` beams, one decoded
 token for ``B`` beams, one branch-decoded token for ``B`` candidates over their beams' caches.
 
-TT's hopper model size (random weights), ``B = 128`` (TT's beam width), a full 5-transition window. Medians of
+TT's hopper model size (random weights), ``B = 128`` (TT's beam width), the preset's full window. Medians of
 ``--repeats`` calls of each jitted function after one warm-up; compile not included.
 
     python -m benchmarks.time_decode_parts --attention dot --out benchmarks/results/decode_parts.json
@@ -14,9 +14,8 @@ import argparse
 import jax
 import jax.numpy as jnp
 
-from benchmarks.common import device_info, time_runs, write_json_atomic
-from wsts_jax.configs import model_preset
-from wsts_jax.model.gpt import init_params
+from benchmarks.common import device_info, random_model, time_runs, write_json_atomic
+from wsts_jax.configs import planner_preset
 from wsts_jax.planning.decoder import gpt_decoder
 
 
@@ -29,15 +28,15 @@ def main():
     parser.add_argument("--out", default="benchmarks/results/decode_parts.json")
     args = parser.parse_args()
 
-    cfg = model_preset(args.preset)
-    params = init_params(cfg, jax.random.PRNGKey(0))
-    T = cfg.obs_dim + cfg.act_dim + 2
-    slots = 5 * T  # the planner's window: C + 1 = 5 T slots, at most 4 T filled after TT's crop
+    cfg, layout, params, _ = random_model(args.preset)
+    T = layout.transition_dim
+    context = planner_preset(args.preset, "embs").context_transitions
+    slots = layout.max_window(context) + 1  # the planner's window: C + 1 slots, at most C + 1 - T filled after the crop
     decoder = gpt_decoder(cfg, branch_slots=cfg.act_dim + 1, attention=args.attention)
     tokens = jax.random.randint(jax.random.PRNGKey(1), (args.beams, slots), 0, cfg.n_bins)
-    length = jnp.int32(4 * T)
+    length = jnp.int32(slots - T)
     if hasattr(decoder, "encode_within"):  # absent in older checkouts (the baseline)
-        encode = jax.jit(jax.vmap(lambda t: decoder.encode_within(params, t, length, 4 * T)))
+        encode = jax.jit(jax.vmap(lambda t: decoder.encode_within(params, t, length, slots - T)))
     else:
         encode = jax.jit(jax.vmap(lambda t: decoder.encode(params, t, length)))
     _, cache = encode(tokens)

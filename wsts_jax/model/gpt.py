@@ -189,6 +189,18 @@ class Block(nn.Module):
         return self._finish(jax.lax.dynamic_index_in_dim(x, index, keepdims=False), attn), k, v
 
 
+def _cache_of(ks: list[jax.Array], vs: list[jax.Array], capacity: int | None = None) -> DecodeCache:
+    """Every layer's keys and values ``[..., S, H, Dh]`` -> a :class:`DecodeCache` ``[..., n_layer, H, capacity,
+    Dh]`` (default ``capacity = S``; slots past ``S`` zero)."""
+
+    def head_major(xs):
+        out = jnp.swapaxes(jnp.stack(xs, axis=-4), -3, -2)
+        extra = (capacity or out.shape[-2]) - out.shape[-2]
+        return jnp.pad(out, [(0, 0)] * (out.ndim - 2) + [(0, extra), (0, 0)]) if extra else out
+
+    return DecodeCache(k=head_major(ks), v=head_major(vs))
+
+
 def _write_token(cache, k: jax.Array, v: jax.Array, slot: jax.Array):
     """Write one token's keys and values of every layer, ``[n_layer, H, Dh]`` each, into slot ``slot`` of a
     :class:`DecodeCache` or :class:`BranchCache` (``[n_layer, H, S, Dh]``): one in-place update per tensor."""
@@ -242,10 +254,7 @@ class GPT(nn.Module):
             x, k, v = block(x, mask, deterministic)
             ks.append(k)
             vs.append(v)
-        # [..., L, H, Dh] per layer -> [..., n_layer, H, L, Dh]
-        head_major = lambda xs: jnp.swapaxes(jnp.stack(xs, axis=-4), -3, -2)  # noqa: E731
-        cache = DecodeCache(k=head_major(ks), v=head_major(vs))
-        return self._logits(x, positions), cache
+        return self._logits(x, positions), _cache_of(ks, vs)
 
     def encode(self, tokens: jax.Array, length: jax.Array, capacity: int | None = None):
         """What a planner needs from a window: the logits predicting token ``length`` and the KV cache.
@@ -277,10 +286,7 @@ class GPT(nn.Module):
         x, k, v = self.blocks[-1].last_query(x, last, mask)
         ks.append(k)
         vs.append(v)
-        # [S, H, Dh] per layer -> [n_layer, H, capacity, Dh]
-        pad = ((0, 0), (0, 0), (0, capacity - size), (0, 0))
-        head_major = lambda xs: jnp.pad(jnp.swapaxes(jnp.stack(xs), 1, 2), pad)  # noqa: E731
-        return self._logits(x[None], last[None])[0], DecodeCache(k=head_major(ks), v=head_major(vs))
+        return self._logits(x[None], last[None])[0], _cache_of(ks, vs, capacity)
 
     def __call__(self, tokens: jax.Array, deterministic: bool = True) -> jax.Array:
         """tokens ``[..., L]`` raw ids -> logits ``[..., L, K]`` (training and reference path)."""
