@@ -4,6 +4,7 @@ import json
 import os
 
 import numpy as np
+import pytest
 
 from wsts_jax import cli
 from wsts_jax.configs import PlannerConfig, TrainConfig
@@ -23,6 +24,15 @@ def test_config_flags_override_presets():
                               "--train-max-steps", "5"])
     tcfg = cli.config_from_args(TrainConfig, args, prefix="train-")
     assert tcfg.betas == (0.8, 0.9) and tcfg.max_steps == 5
+
+
+@pytest.mark.parametrize("command", ["demo", "train", "evaluate", "report", "generate", "import-tt"])
+def test_every_subcommand_prints_its_help(command, capsys):
+    """``--help`` formats every option's help text (a stray ``%`` in a config field's comment once broke it)."""
+    with pytest.raises(SystemExit) as exit_info:
+        cli.build_parser().parse_args([command, "--help"])
+    assert exit_info.value.code == 0
+    assert "usage: wsts-jax " + command in capsys.readouterr().out
 
 
 def test_train_evaluate_report_end_to_end(tmp_path, capsys):

@@ -59,7 +59,7 @@ def add_config_args(parser: argparse.ArgumentParser, cls, prefix: str = "", skip
         flag = "--" + prefix + field.name.replace("_", "-")
         group.add_argument(flag, dest=prefix.replace("-", "_") + field.name, default=argparse.SUPPRESS, metavar="V",
                            type=lambda s, a=hints[field.name]: _parse_value(s, a),
-                           help=f"{helps.get(field.name, '')} (default {field.default!r})")
+                           help=f"{helps.get(field.name, '')} (default {field.default!r})".replace("%", "%%"))
 
 
 def config_from_args(cls, args: argparse.Namespace, base=None, prefix: str = ""):
