@@ -1,11 +1,14 @@
 """Does a bf16 KV cache change the plans? The same contexts and keys planned with a float32 and a bf16 cache.
 
 Random weights at TT's size (the hardest case for agreement: near-flat logits put many tokens near a sampling
-boundary), TT's hopper planning config. Reports, per method, the share of contexts whose executed plan and whose
+boundary) with random contexts, or a trained model (``--model DIR``, from ``wsts-jax train``) with contexts cut
+from a dataset (``--dataset FILE``: 5 real transitions and the next observation, as MPC builds them); TT's
+planning config of ``--config``. Reports, per method, the share of contexts whose executed plan and whose
 first action tokens are identical, and the relative difference of the predicted return. As a yardstick, the same
 for two float32 planners that differ only in rounding (the ``dot`` and ``reduce`` decode attention kernels).
 
     python -m benchmarks.cache_agreement --batch 64 --out benchmarks/results/cache_agreement.json
+    python -m benchmarks.cache_agreement --model runs/hopper --dataset hopper-medium.hdf5 --out ...
 """
 
 from __future__ import annotations
@@ -13,11 +16,17 @@ from __future__ import annotations
 import argparse
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.bench_planning import CONFIGS, contexts
 from benchmarks.common import device_info, random_model, write_json_atomic
-from wsts_jax.configs import planner_preset
+from wsts_jax.configs import DataConfig, planner_preset
+from wsts_jax.data import load_dataset
+from wsts_jax.data.episodes import episodes_from_config
+from wsts_jax.evaluation.rollout import transition_tokens
+from wsts_jax.model.checkpoint import load_model
+from wsts_jax.planning.decoder import make_window
 from wsts_jax.planning.planners import make_gpt_planner
 from wsts_jax.types import TokenLayout
 
@@ -34,25 +43,59 @@ def compare(layout: TokenLayout, method: str, name: str, ref, low) -> dict:
             "return_rel_diff_median": float(np.median(rel)), "return_rel_diff_max": float(rel.max())}
 
 
+def dataset_contexts(model, path: str, batch: int, seed: int = 0, n_past: int = 5):
+    """``batch`` planning windows from random steps of a dataset's episodes: the ``n_past`` transitions before
+    the step (obs, action, reward, TT's value placeholder) and the step's observation, tokenized with the
+    model's discretizer. Returns (tokens ``[batch, C + 1]``, lengths ``[batch]``)."""
+    layout = model.layout
+    episodes = episodes_from_config(load_dataset(path), DataConfig())
+    long_enough = np.flatnonzero(episodes.lengths > n_past)
+    if long_enough.size == 0:
+        raise ValueError(f"{path}: no episode longer than {n_past} steps to cut a context from")
+    rng = np.random.default_rng(seed)
+    eps = rng.choice(long_enough, batch)
+    steps = rng.integers(n_past, episodes.lengths[eps])
+    rows = episodes.rows[(episodes.starts[eps] + steps)[:, None] + np.arange(-n_past, 1)[None]]  # [b, n_past+1, T]
+    o, a = layout.obs_dim, layout.obs_dim + layout.act_dim
+    rows = jnp.asarray(rows)
+    tok = jax.vmap(jax.vmap(lambda r: transition_tokens(layout, model.discretizer, r[:o], r[o:a], r[a])))
+    past = tok(rows[:, :-1])
+    obs = model.discretizer.encode(rows[:, -1, :o])
+    n = jnp.full((batch,), n_past, jnp.int32)
+    return jax.vmap(lambda p, k, x: make_window(layout, n_past, p, k, x))(past, n, obs)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--config", default="hopper")
     parser.add_argument("--methods", default="embs,wsts")
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--cache-dtype", default="bfloat16")
+    parser.add_argument("--model", help="trained model directory (default: random weights at TT's size)")
+    parser.add_argument("--dataset", help="with --model: the dataset to cut contexts from (hdf5 / Minari)")
     parser.add_argument("--out", default="benchmarks/results/cache_agreement.json")
     args = parser.parse_args()
 
     preset = CONFIGS[args.config]
-    model_cfg, layout, params, centers = random_model(preset)
-    tokens, lengths = contexts(layout, args.batch, jax.random.PRNGKey(7))
+    if args.model:
+        if not args.dataset:
+            parser.error("--model needs --dataset (the contexts are cut from it)")
+        model = load_model(args.model)
+        model_cfg, layout, params, temperature = model.config, model.layout, model.params, model.temperature
+        centers = jnp.asarray(model.discretizer.centers)
+        tokens, lengths = dataset_contexts(model, args.dataset, args.batch)
+    else:
+        model_cfg, layout, params, centers = random_model(preset)
+        temperature = 1.0
+        tokens, lengths = contexts(layout, args.batch, jax.random.PRNGKey(7))
     keys = jax.random.split(jax.random.PRNGKey(8), args.batch)
-    results = {"device": device_info(), "config": args.config, "batch": args.batch, "cases": []}
+    results = {"device": device_info(), "config": args.config, "batch": args.batch,
+               "model": args.model or "random weights", "dataset": args.dataset, "cases": []}
     for method in args.methods.split(","):
         plan_cfg = planner_preset(preset, method)
 
         def run(plan_cfg=plan_cfg, **options):
-            plan = make_gpt_planner(plan_cfg, model_cfg, centers, **options)
+            plan = make_gpt_planner(plan_cfg, model_cfg, centers, temperature, **options)
             return jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0)))(params, tokens, lengths, keys)[1]
 
         ref = run(attention="reduce")

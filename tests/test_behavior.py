@@ -144,6 +144,18 @@ def test_random_dataset_round_trips_through_the_loader(toy, tmp_path):
     assert not [f for f in os.listdir(tmp_path) if f.startswith(".tmp-")]
 
 
+def test_default_streams_keep_whole_episodes(toy):
+    """Without n_streams, every stream runs at least the episode limit, so episodes are cut only where a stream
+    ends (D4RL's layout), never at a fixed fragment length."""
+    limit = toy.max_steps
+    ds = generate_dataset("toy", "expert", linear(toy, 0.0, "coast"), 3 * limit + 7, seed=0, env=toy)
+    attrs = ds.metadata["attrs"]
+    assert attrs["n_streams"] == 3 and attrs["n_forced_timeouts"] <= 3
+    ends = np.flatnonzero(ds.terminals | ds.timeouts)
+    lengths = np.diff(np.concatenate([[-1], ends]))
+    assert lengths.max() == limit and np.count_nonzero(lengths == limit) == 3  # each stream's whole episode
+
+
 def test_deterministic_given_the_seed(toy):
     a = generate_dataset("toy", "random", None, 60, seed=5, n_streams=3, env=toy)
     b = generate_dataset("toy", "random", None, 60, seed=5, n_streams=3, env=toy)

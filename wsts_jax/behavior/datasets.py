@@ -40,6 +40,13 @@ INFO_KEYS = ("qpos", "qvel", "action_log_probs")
 DEFAULT_STREAMS = 1000
 
 
+def streams_for(n_rows: int, max_steps: int) -> int:
+    """Parallel streams for a policy's ``n_rows`` transitions such that every stream runs at least ``max_steps``
+    steps (the episode limit), as D4RL's data is whole episodes: ``max(1, n_rows // max_steps)``. Fewer, longer
+    streams would only cost time; more, shorter ones would cut every episode at ``n_rows / streams`` steps."""
+    return max(1, n_rows // max(1, max_steps))
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Policy:
     """A behaviour policy ready for the rollout.
@@ -148,7 +155,7 @@ def _attr_value(value: Any):
 
 
 def generate_dataset(env_name: str, kind: str, policy=None, n_transitions: int = 1_000_000, seed: int = 0,
-                     physics: str | None = "gym", n_streams: int = DEFAULT_STREAMS,
+                     physics: str | None = "gym", n_streams: int | None = None,
                      reference_returns: dict | None = None, env: FunctionalEnv | None = None) -> OfflineDataset:
     """One D4RL-style dataset of ``n_transitions`` rows.
 
@@ -161,7 +168,9 @@ def generate_dataset(env_name: str, kind: str, policy=None, n_transitions: int =
       n_transitions: total rows.
       seed: everything random (resets, actions) derives from ``jax.random.key(seed)``.
       physics: the env's physics variant (``"gym"`` by default; ignored for the toy).
-      n_streams: parallel environments in the rollout (split over the policies).
+      n_streams: parallel environments in the rollout (split over the policies). ``None``: as many as keep
+        every stream at least one episode limit long (:func:`streams_for`, per policy), at most
+        ``DEFAULT_STREAMS``.
       reference_returns: optional ``{"random": R, "expert": R}`` stored in the attrs (normalized scores).
       env: an already-made env (else ``make_env(env_name, physics)``).
 
@@ -177,6 +186,8 @@ def generate_dataset(env_name: str, kind: str, policy=None, n_transitions: int =
         env = make_env(env_name, None if env_name == "toy" else physics)
     items = _policies_for(kind, policy, env)
     rows = _shares(n_transitions, len(items))
+    if n_streams is None:
+        n_streams = min(DEFAULT_STREAMS, len(items) * streams_for(max(rows), env.max_steps))
     arrays = rollout_policies(env, items, rows, jax.random.key(seed), n_streams)
     returns = episode_returns(arrays["rewards"], arrays["terminals"] | arrays["timeouts"])
     attrs = {
