@@ -202,7 +202,8 @@ def cmd_generate(args) -> int:
         print(f"generate: note: the reference returns were measured in physics {recorded_physics!r}, "
               f"the data is made in {physics!r}")
     n = args.n or D4RL_SIZES[args.dataset]
-    print(f"generate: {n} transitions of {args.env}-{args.dataset} ({physics} physics) in one compiled rollout; "
+    where = "" if args.env == "toy" else f" ({physics} physics)"
+    print(f"generate: {n} transitions of {args.env}-{args.dataset}{where} in one compiled rollout; "
           "no progress until it ends (minutes on a CPU for D4RL's sizes)", flush=True)
     start = time.perf_counter()
     dataset = generate_dataset(args.env, args.dataset, policy, n, args.seed, physics, reference_returns=refs)
