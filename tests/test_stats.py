@@ -198,6 +198,39 @@ def test_load_results_and_errors(tmp_path):
         report.load_results([tmp_path / "wrong.json"])
 
 
+def test_results_of_one_cell_merge_only_when_disjoint_and_alike(tmp_path):
+    first = dict(_result("hopper-medium", "hopper", "embs", None, [60.0, 70.0]), source="a.json",
+                 eval_config={"env": "hopper", "max_steps": 1000, "seed": 0, "n_seeds": 2})
+    later = json.loads(json.dumps(first))
+    later.update(source="b.json", eval_config=dict(first["eval_config"], seed=2))
+    for i, s in enumerate(later["seeds"]):
+        s["seed"] = 2 + i
+    merged = report.select_results([first, later])[("hopper-medium", "embs")]
+    assert [s["seed"] for s in merged["seeds"]] == [0, 1, 2, 3]
+    with pytest.raises(ValueError, match=r"seeds \[0, 1\] are in both a.json and a.json"):
+        report.select_results([first, first])
+    shorter = dict(later, eval_config=dict(later["eval_config"], max_steps=10))
+    with pytest.raises(ValueError, match=r"a.json and b.json differ in eval_config \['max_steps'\]"):
+        report.select_results([first, shorter])
+
+
+def test_load_results_skips_resume_state_and_names_binary_files(tmp_path):
+    good = tmp_path / "run.json"
+    report.save_result(SYNTHETIC[0], good)
+    (tmp_path / "run.json.state.json").write_text(json.dumps({"fingerprint": "x", "steps_done": 5}))
+    loaded = report.load_results(sorted(tmp_path.glob("*.json")))
+    assert len(loaded) == 1 and loaded[0]["source"] == str(good)
+    (tmp_path / "data.hdf5").write_bytes(b"\x89HDF\r\n\x1a\n\xff\xfe")
+    with pytest.raises(ValueError, match=r"data\.hdf5: not a JSON text file"):
+        report.load_results([tmp_path / "data.hdf5"])
+
+
+@pytest.mark.parametrize("reps", [0, -5])
+def test_bootstrap_needs_replicates(reps):
+    with pytest.raises(ValueError, match=f"reps = {reps}: expected an integer >= 1"):
+        stats.stratified_bootstrap_ci({"a": [1.0, 2.0]}, stats.aggregate_mean, reps=reps)
+
+
 def _is_png(path):
     with open(path, "rb") as f:
         return f.read(8) == b"\x89PNG\r\n\x1a\n" and os.path.getsize(path) > 1000

@@ -9,10 +9,48 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import types
+import typing
 from typing import Any, Literal
 
 D4RL_ENVS = ("hopper", "walker2d", "halfcheetah")
 D4RL_DATASETS = ("medium", "medium-replay", "medium-expert")
+
+
+def _check_fields(config: Any, rules: dict[str, tuple[Any, str]]) -> None:
+    """Reject a config whose fields break their type hints or ``rules``.
+
+    Checks, per field: ``None`` only where the hint allows it; a ``Literal`` value among its choices; and for
+    every ``rules[name] = (predicate, expected)`` that ``predicate(value)`` holds (skipped for ``None``). The
+    error names the class, the field, the value and what was expected.
+    """
+    cls = type(config)
+    hints = typing.get_type_hints(cls)
+    for field in dataclasses.fields(cls):
+        value, hint = getattr(config, field.name), hints[field.name]
+        where = f"{cls.__name__}.{field.name} = {value!r}"
+        options = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
+        if value is None:
+            if type(None) not in options:
+                raise ValueError(f"{where}: None is not allowed here (expected {hint})")
+            continue
+        for option in options:
+            if typing.get_origin(option) is Literal and value not in typing.get_args(option):
+                raise ValueError(f"{where}: expected one of {typing.get_args(option)}")
+        if field.name in rules:
+            predicate, expected = rules[field.name]
+            if not predicate(value):
+                raise ValueError(f"{where}: expected {expected}")
+
+
+def _positive_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool) and x >= 1
+
+
+_POSITIVE_INT = (_positive_int, "an integer >= 1")
+_POSITIVE = (lambda x: x > 0, "a number > 0")
+_NON_NEGATIVE = (lambda x: x >= 0, "a number >= 0")
+_DISCOUNT = (lambda x: 0 < x <= 1, "a discount in (0, 1]")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -26,6 +64,10 @@ class DataConfig:
     seq_transitions: int = 10  # transitions per training window (block size = seq_transitions * T - 1)
     holdout_fraction: float = 0.05  # fraction of episodes held out for calibration / validation
     seed: int = 0  # seed of the held-out split
+
+    def __post_init__(self):
+        _check_fields(self, {"n_bins": _POSITIVE_INT, "discount": _DISCOUNT, "seq_transitions": _POSITIVE_INT,
+                             "holdout_fraction": (lambda x: 0 <= x < 1, "a fraction in [0, 1)")})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +83,13 @@ class ModelConfig:
     n_embd: int = 128  # model width (TT's args store width per head; import-tt converts)
     dropout: float = 0.1  # embedding, attention and residual dropout
     dtype: Literal["float32", "bfloat16"] = "float32"  # compute dtype; params stay float32
+
+    def __post_init__(self):
+        _check_fields(self, {name: _POSITIVE_INT for name in ("obs_dim", "act_dim", "n_bins", "seq_transitions",
+                                                              "n_layer", "n_head", "n_embd")}
+                      | {"dropout": (lambda x: 0 <= x < 1, "a probability in [0, 1)")})
+        if self.n_embd % self.n_head:
+            raise ValueError(f"ModelConfig: n_embd = {self.n_embd} must be a multiple of n_head = {self.n_head}")
 
     @property
     def transition_dim(self) -> int:
@@ -72,6 +121,17 @@ class TrainConfig:
     max_steps: int | None = None  # hard cap on optimizer steps (None: derived from n_epochs)
     seed: int = 42
 
+    def __post_init__(self):
+        betas_ok = (lambda b: isinstance(b, (tuple, list)) and len(b) == 2 and all(0 <= x < 1 for x in b),
+                    "two numbers in [0, 1), e.g. 0.9,0.95")
+        _check_fields(self, {"batch_size": _POSITIVE_INT, "learning_rate": _POSITIVE, "betas": betas_ok,
+                             "weight_decay": _NON_NEGATIVE, "grad_clip": _POSITIVE, "n_epochs": _POSITIVE,
+                             "warmup_epochs": _NON_NEGATIVE, "final_epochs": _POSITIVE,
+                             "final_lr_fraction": (lambda x: 0 <= x <= 1, "a fraction in [0, 1]"),
+                             "action_weight": _NON_NEGATIVE, "reward_weight": _NON_NEGATIVE,
+                             "value_weight": _NON_NEGATIVE, "steps_per_call": _POSITIVE_INT,
+                             "checkpoint_every": _POSITIVE_INT, "max_steps": _POSITIVE_INT})
+
 
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
@@ -89,17 +149,28 @@ class PlannerConfig:
     delta: float = 1.0  # WSTS risk aversion; 0 = greedy argmax of the mean
     covariance: Literal["diagonal", "qp"] = "diagonal"  # closed form, or jaxopt's OSQP on the same problem
 
+    def __post_init__(self):
+        _check_fields(self, {"horizon": _POSITIVE_INT, "beam_width": _POSITIVE_INT, "n_expand": _POSITIVE_INT,
+                             "cdf_act": (lambda x: 0 < x <= 1, "a probability mass in (0, 1], or none"),
+                             "k_act": _POSITIVE_INT, "temperature": _POSITIVE,
+                             "context_transitions": _POSITIVE_INT, "discount": _DISCOUNT,
+                             "delta": _NON_NEGATIVE})
+
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
     """MPC evaluation of a planner in an MJX environment."""
 
     env: str = "hopper"
-    physics: Literal["gym", "gym-fast", "brax"] = "gym"
+    physics: Literal["gym", "gym-fast", "brax"] | None = "gym"  # None: the env's only physics (the toy)
     n_seeds: int = 15
     max_steps: int = 1000
     chunk_steps: int = 50  # scan chunk between host-side progress updates and partial results
     seed: int = 0
+
+    def __post_init__(self):
+        _check_fields(self, {"n_seeds": _POSITIVE_INT, "max_steps": _POSITIVE_INT,
+                             "chunk_steps": _POSITIVE_INT})
 
 
 # --------------------------------------------------------------------------------------------------------------

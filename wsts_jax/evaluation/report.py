@@ -50,17 +50,52 @@ def validate_result(result: Mapping, source: str = "<result>") -> dict:
 
 
 def load_results(paths: Iterable[str | os.PathLike]) -> list[dict]:
-    """Read and validate result files; ValueError names the file and the problem (bad JSON, missing key)."""
+    """Read and validate result files; ValueError names the file and the problem (bad JSON, missing key).
+
+    An evaluation's resume metadata (``<out>.state.json``, present while a run is unfinished) is skipped, so a
+    glob such as ``results/*.json`` works during a run. Each result gets a ``"source"`` key (its path) unless it
+    has one.
+    """
     out = []
     for path in paths:
         path = os.fspath(path)
+        if path.endswith(".state.json"):
+            continue
         try:
             with open(path) as f:
                 data = json.load(f)
         except json.JSONDecodeError as e:
             raise ValueError(f"{path}: not valid JSON ({e})") from e
-        out.append(validate_result(data, source=path))
+        except UnicodeDecodeError as e:
+            raise ValueError(f"{path}: not a JSON text file (a result file from 'wsts-jax evaluate' was "
+                             f"expected)") from e
+        result = validate_result(data, source=path)
+        result.setdefault("source", path)
+        out.append(result)
     return out
+
+
+#: Settings that may differ between result files merged into one table cell (a run split over seed ranges).
+_MERGE_FREE = {"eval_config": ("seed", "n_seeds", "chunk_steps"), "planner_config": ("delta",)}
+
+
+def _merge(into: dict, other: Mapping, key) -> dict:
+    """Two results of one (dataset, planner, delta) as one: their seeds, if no seed is in both and their
+    settings agree (up to :data:`_MERGE_FREE`); else a ValueError naming both files."""
+    a, b = into.get("source", "<result>"), other.get("source", "<result>")
+    seen = {int(s["seed"]) for s in into["seeds"]}
+    both = sorted(seen & {int(s["seed"]) for s in other["seeds"]})
+    if both:
+        raise ValueError(f"{key}: seeds {both} are in both {a} and {b}; pass each run's results once")
+    for section, free in _MERGE_FREE.items():
+        x, y = into.get(section), other.get(section)
+        if isinstance(x, Mapping) and isinstance(y, Mapping):
+            diff = sorted(k for k in set(x) | set(y) if k not in free and x.get(k) != y.get(k))
+            if diff:
+                raise ValueError(f"{key}: {a} and {b} differ in {section} {diff} "
+                                 f"({[x.get(k) for k in diff]} vs {[y.get(k) for k in diff]}); "
+                                 "only results of the same settings are merged into one cell")
+    return {**into, "seeds": list(into["seeds"]) + list(other["seeds"]), "source": f"{a} + {b}"}
 
 
 def save_result(result: Mapping, path: str | os.PathLike) -> str:
@@ -87,7 +122,8 @@ def _row_key(dataset: str, kind: str, env: str):
 def select_results(results: Sequence[Mapping], deltas: Mapping[str, float] | None = None) -> dict:
     """Group results to {(dataset, planner): result} with one delta per cell.
 
-    Results with equal (dataset, planner, delta) are merged (their seeds concatenated). If a dataset has
+    Results with equal (dataset, planner, delta) are merged (their seeds concatenated; a seed in two files, or
+    settings that differ, is a ValueError: see :func:`_merge`). If a dataset has
     WSTS results at several deltas, ``deltas[dataset]`` picks one; else the paper's delta for that dataset
     (``configs.WSTS_DELTA``) if it was evaluated; else the delta with the highest mean score, which is chosen
     after seeing the scores: such a result is marked ``"post_hoc_delta": True`` (the table flags it).
@@ -96,7 +132,7 @@ def select_results(results: Sequence[Mapping], deltas: Mapping[str, float] | Non
     for r in results:
         key = (r["dataset"], r["planner"], None if r["delta"] is None else float(r["delta"]))
         if key in merged:
-            merged[key] = {**merged[key], "seeds": list(merged[key]["seeds"]) + list(r["seeds"])}
+            merged[key] = _merge(merged[key], r, key)
         else:
             merged[key] = dict(r)
     cells: dict = {}

@@ -123,6 +123,10 @@ def stratified_bootstrap_ci(
     Returns:
       (point, lower, upper) floats; point = ``metric_fn`` on the original data.
     """
+    if not (isinstance(reps, int | np.integer) and reps >= 1):
+        raise ValueError(f"reps = {reps!r}: expected an integer >= 1 (bootstrap replicates)")
+    if not 0 < ci < 1:
+        raise ValueError(f"ci = {ci!r}: expected a coverage in (0, 1)")
     scores = _as_matrix(score_dict)  # [n_runs, n_tasks]
     n_runs, n_tasks = scores.shape
     rng = np.random.default_rng(seed)

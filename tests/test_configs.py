@@ -1,0 +1,45 @@
+"""Configs reject bad values at construction, naming the class, the field, the value and what was expected."""
+
+import dataclasses
+
+import pytest
+
+from wsts_jax.configs import DataConfig, EvalConfig, ModelConfig, PlannerConfig, TrainConfig, from_dict, to_dict
+
+BAD = [
+    (EvalConfig, {"chunk_steps": 0}, r"EvalConfig.chunk_steps = 0: expected an integer >= 1"),
+    (EvalConfig, {"n_seeds": -1}, r"EvalConfig.n_seeds = -1"),
+    (EvalConfig, {"max_steps": 0}, r"EvalConfig.max_steps = 0"),
+    (EvalConfig, {"physics": "mujoco"}, r"physics = 'mujoco': expected one of \('gym', 'gym-fast', 'brax'\)"),
+    (PlannerConfig, {"covariance": "bogus"}, r"covariance = 'bogus': expected one of"),
+    (PlannerConfig, {"temperature": 0.0}, r"temperature = 0.0: expected a number > 0"),
+    (PlannerConfig, {"cdf_act": 1.5}, r"cdf_act = 1.5: expected a probability mass in \(0, 1\]"),
+    (PlannerConfig, {"delta": -1.0}, r"delta = -1.0: expected a number >= 0"),
+    (PlannerConfig, {"beam_width": 2.5}, r"beam_width = 2.5: expected an integer >= 1"),
+    (PlannerConfig, {"horizon": None}, r"horizon = None: None is not allowed"),
+    (ModelConfig, {"dtype": "float16"}, r"dtype = 'float16': expected one of \('float32', 'bfloat16'\)"),
+    (ModelConfig, {"n_head": 3, "n_embd": 8}, r"n_embd = 8 must be a multiple of n_head = 3"),
+    (ModelConfig, {"dropout": 1.0}, r"dropout = 1.0"),
+    (TrainConfig, {"batch_size": 0}, r"batch_size = 0"),
+    (TrainConfig, {"max_steps": -1}, r"max_steps = -1"),
+    (TrainConfig, {"betas": (0.9,)}, r"betas = \(0.9,\): expected two numbers"),
+    (TrainConfig, {"learning_rate": None}, r"learning_rate = None: None is not allowed"),
+    (DataConfig, {"holdout_fraction": 1.0}, r"holdout_fraction = 1.0"),
+    (DataConfig, {"discretizer": "kmeans"}, r"discretizer = 'kmeans'"),
+]
+
+
+@pytest.mark.parametrize("cls, fields, message", BAD)
+def test_bad_values_are_named(cls, fields, message):
+    with pytest.raises(ValueError, match=message):
+        cls(**fields)
+    with pytest.raises(ValueError, match=message):  # replace() and from_dict() go through the same check
+        dataclasses.replace(cls(), **fields)
+
+
+def test_defaults_and_optional_fields_are_accepted():
+    for cls in (DataConfig, ModelConfig, TrainConfig, PlannerConfig, EvalConfig):
+        assert from_dict(cls, to_dict(cls())) == cls()
+    PlannerConfig(cdf_act=None, k_act=None, delta=0.0)
+    TrainConfig(max_steps=None)
+    EvalConfig(env="toy", physics=None)
