@@ -35,6 +35,16 @@ def test_every_subcommand_prints_its_help(command, capsys):
     assert "usage: wsts-jax " + command in capsys.readouterr().out
 
 
+def test_model_env_comes_from_its_training_data():
+    class Model:
+        def __init__(self, name):
+            self.metadata = {"env_name": name}
+
+    assert cli.model_env(Model("walker2d-medium-replay")) == "walker2d"
+    assert cli.model_env(Model("toy-random")) == "toy" and cli.model_env(Model("hopper")) == "hopper"
+    assert cli.model_env(Model(None)) is None and cli.model_env(Model("my-data")) is None
+
+
 def test_train_evaluate_report_end_to_end(tmp_path, capsys):
     data = str(tmp_path / "d.hdf5")
     save_d4rl_hdf5(data, learnable_dataset(n_episodes=6, length=20))
@@ -45,11 +55,26 @@ def test_train_evaluate_report_end_to_end(tmp_path, capsys):
                      "--train-batch-size", "8"]) == 0
     assert os.path.exists(os.path.join(model, "model.json"))
     out = str(tmp_path / "r.json")
-    # the toy env has the learnable data's shapes (obs 2, act 1)
-    assert cli.main(["evaluate", "--model", model, "--planner", "wsts", "--env", "toy", "--physics", "none",
-                     "--seeds", "2", "--max-steps", "4", "--chunk-steps", "2", "--ref-returns", "0,4",
-                     "--plan-horizon", "2", "--plan-beam-width", "2", "--plan-context-transitions", "2",
-                     "--out", out, "--no-progress"]) == 0
+    # the toy env has the learnable data's shapes (obs 2, act 1); its physics (none) is the default
+    evaluate = ["evaluate", "--model", model, "--planner", "wsts", "--env", "toy", "--seeds", "2",
+                "--max-steps", "4", "--chunk-steps", "2", "--plan-horizon", "2", "--plan-beam-width", "2",
+                "--plan-context-transitions", "2", "--out", out, "--no-progress"]
+    capsys.readouterr()
+    assert cli.main(evaluate + ["--chunk-steps", "0", "--ref-returns", "0,4"]) == 2  # a one-line error, no hang
+    assert "error: EvalConfig.chunk_steps = 0: expected an integer >= 1" in capsys.readouterr().err
+    assert cli.main(evaluate) == 2
+    assert "--ref-returns RANDOM,EXPERT" in capsys.readouterr().err
+    assert cli.main(evaluate + ["--ref-returns", "0,4", "--plan-context-transitions", "5"]) == 2
+    assert "--plan-context-transitions" in capsys.readouterr().err
+    for bad, message in ((["--ref-returns", "a,b"], "--ref-returns: expected comma-separated numbers"),
+                         (["--ref-returns", "5"], "--ref-returns: expected 2 comma-separated numbers"),
+                         (["--ref-returns", "5,5"], "must differ"),
+                         (["--ref-returns", "0,4", "--deltas", "0.1,,1"], "--deltas: expected comma-separated"),
+                         (["--ref-returns", "0,4", "--deltas", "-1"], "--deltas: every value must be >= 0")):
+        with pytest.raises(SystemExit, match=message):
+            cli.main(evaluate + bad)
+    assert not os.path.exists(out)
+    assert cli.main(evaluate + ["--ref-returns", "0,4"]) == 0
     result = json.load(open(out))
     assert result["complete"] and len(result["seeds"]) == 2 and result["planner"] == "wsts"
     assert all(np.isfinite(s["score"]) for s in result["seeds"])
@@ -67,7 +92,10 @@ def test_generate_random_dataset_and_missing_policies(tmp_path, capsys):
     assert ds.n_transitions == 3000 and ds.obs_dim == 2 and ds.source == "generated"
     assert cli.main(["generate", "--env", "toy", "--dataset", "random", "--out", out]) == 0  # cached: made once
     assert "exists" in capsys.readouterr().out
-    import pytest
+    with pytest.raises(SystemExit, match="--n must be >= 1"):
+        cli.main(["generate", "--env", "toy", "--dataset", "random", "--n", "0", "--out", str(tmp_path / "z.hdf5")])
+    with pytest.raises(SystemExit, match="is a directory"):
+        cli.main(["generate", "--env", "toy", "--dataset", "random", "--n", "10", "--out", str(tmp_path)])
 
     with pytest.raises(SystemExit, match="no behaviour policies"):
         cli.main(["generate", "--env", "toy", "--dataset", "medium", "--out", str(tmp_path / "m.hdf5"),

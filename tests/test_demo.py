@@ -4,6 +4,8 @@ import dataclasses
 import json
 import os
 
+import pytest
+
 from wsts_jax import demo
 from wsts_jax.configs import PlannerConfig, TrainConfig
 
@@ -26,3 +28,7 @@ def test_demo_pipeline_end_to_end(tmp_path, monkeypatch):
     # rerunning reuses the dataset and the trained model (each stage reads the previous stage's artifact)
     again = demo.run_demo(out, "tiny", log=lambda *_: None)
     assert again["table"] == summary["table"]
+    # another preset does not silently reuse this one's data and model
+    monkeypatch.setitem(demo.DEMO_PRESETS, "tiny2", dataclasses.replace(tiny, seeds=3))
+    with pytest.raises(ValueError, match="holds a demo made with preset 'tiny'"):
+        demo.run_demo(out, "tiny2", log=lambda *_: None)

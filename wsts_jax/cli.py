@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import inspect
+import math
 import re
 import sys
 import time
@@ -84,8 +85,10 @@ def cmd_demo(args) -> int:
 
 
 def cmd_train(args) -> int:
+    from wsts_jax.sharding import initialize_distributed
     from wsts_jax.training.loop import train
 
+    initialize_distributed()  # before any other JAX call (multi-host runs)
     model_base = configs.model_preset(args.preset) if args.preset else ModelConfig()
     train_base = configs.train_preset(args.preset) if args.preset else TrainConfig()
     data_cfg = config_from_args(DataConfig, args, prefix="data-")
@@ -97,14 +100,36 @@ def cmd_train(args) -> int:
     return 0
 
 
+def parse_floats(flag: str, text: str, count: int | None = None, minimum: float | None = None) -> list[float]:
+    """``"0.1,1"`` -> ``[0.1, 1.0]``; a SystemExit naming ``flag`` for junk, a wrong count or a value below
+    ``minimum``."""
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise SystemExit(f"{flag}: expected comma-separated numbers, got {text!r}") from None
+    if count is not None and len(values) != count:
+        raise SystemExit(f"{flag}: expected {count} comma-separated numbers, got {len(values)} in {text!r}")
+    if not all(math.isfinite(v) for v in values):
+        raise SystemExit(f"{flag}: expected finite numbers, got {text!r}")
+    if minimum is not None and any(v < minimum for v in values):
+        raise SystemExit(f"{flag}: every value must be >= {minimum:g}, got {text!r}")
+    return values
+
+
+def model_env(model) -> str | None:
+    """The environment a model's training data came from, from its ``env_name`` metadata (``hopper-medium``
+    -> ``hopper``); None where unknown."""
+    name = str(model.metadata.get("env_name") or "")
+    return next((e for e in (*configs.D4RL_ENVS, "toy") if name == e or name.startswith(e + "-")), None)
+
+
 def cmd_evaluate(args) -> int:
     import json
 
     from wsts_jax.evaluation.evaluate import evaluate
     from wsts_jax.model.checkpoint import load_model
+    from wsts_jax.sharding import initialize_distributed
 
-    model = load_model(args.model)
-    dataset = args.dataset_name or args.preset or model.metadata.get("env_name")
     if args.preset:
         env, _ = configs.split_dataset_name(args.preset)
         planner_base = configs.planner_preset(args.preset, args.planner)
@@ -115,18 +140,26 @@ def cmd_evaluate(args) -> int:
         raise SystemExit("evaluate: give --preset (e.g. hopper-medium) or --env")
     planner_cfg = config_from_args(PlannerConfig, args, planner_base, prefix="plan-")
     planner_cfg = dataclasses.replace(planner_cfg, method=args.planner)
-    physics = None if args.physics.lower() == "none" else args.physics
+    physics = args.physics or ("none" if env == "toy" else "gym")
+    physics = None if physics.lower() in ("none", "jax") else physics
     eval_cfg = EvalConfig(env=env, physics=physics, n_seeds=args.seeds, max_steps=args.max_steps,
                           chunk_steps=args.chunk_steps, seed=args.seed)
-    ref = None
-    if args.ref_returns:
-        ref = tuple(float(x) for x in args.ref_returns.split(","))
-    elif model.metadata.get("reference_returns"):
+    ref = tuple(parse_floats("--ref-returns", args.ref_returns, count=2)) if args.ref_returns else None
+    if ref is not None and ref[0] == ref[1]:
+        raise SystemExit(f"--ref-returns: the random and expert returns must differ, got {args.ref_returns!r}")
+    deltas = parse_floats("--deltas", args.deltas, minimum=0.0) if args.deltas else None
+    if deltas and args.planner == "embs":
+        raise SystemExit("--deltas applies to --planner wsts only (EM-BS has no risk aversion)")
+    check_writable(args.out)
+    initialize_distributed()  # before any other JAX call (multi-host runs)
+    model = load_model(args.model)
+    trained_on = model_env(model)
+    if trained_on is not None and trained_on != env:
+        raise SystemExit(f"evaluate: {args.model} was trained on {model.metadata.get('env_name')!r} "
+                         f"({trained_on}), not on env {env!r}")
+    dataset = args.dataset_name or args.preset or model.metadata.get("env_name")
+    if ref is None and model.metadata.get("reference_returns"):
         ref = tuple(model.metadata["reference_returns"])
-    deltas = [float(d) for d in args.deltas.split(",")] if args.deltas else None
-    from wsts_jax.sharding import initialize_distributed
-
-    initialize_distributed()
     results = evaluate(model, planner_cfg, eval_cfg, args.out, dataset=dataset, deltas=deltas, ref_returns=ref,
                        progress=not args.no_progress, n_devices=args.devices)
     for r in results:
@@ -139,6 +172,8 @@ def cmd_evaluate(args) -> int:
 def cmd_report(args) -> int:
     from wsts_jax.evaluation.report import load_results, results_table, write_report
 
+    if args.reps < 1:
+        raise SystemExit(f"report: --reps must be >= 1 (bootstrap resamples), got {args.reps}")
     results = load_results(args.results)
     print(results_table(results))
     if args.out:
@@ -191,6 +226,10 @@ def cmd_generate(args) -> int:
 
     if args.dataset not in KINDS:
         raise SystemExit(f"generate: --dataset must be one of {KINDS}, got {args.dataset!r}")
+    if args.n is not None and args.n < 1:
+        raise SystemExit(f"generate: --n must be >= 1 (transitions), got {args.n}")
+    if os.path.isdir(args.out):
+        raise SystemExit(f"generate: --out {args.out} is a directory; give the hdf5 file to write")
     if os.path.exists(args.out) and not args.force:
         print(f"{args.out} exists (generated once; --force to regenerate)")
         return 0
@@ -201,7 +240,8 @@ def cmd_generate(args) -> int:
     if recorded_physics and physics != recorded_physics:
         print(f"generate: note: the reference returns were measured in physics {recorded_physics!r}, "
               f"the data is made in {physics!r}")
-    n = args.n or D4RL_SIZES[args.dataset]
+    check_writable(args.out)
+    n = args.n if args.n is not None else D4RL_SIZES[args.dataset]
     where = "" if args.env == "toy" else f" ({physics} physics)"
     print(f"generate: {n} transitions of {args.env}-{args.dataset}{where} in one compiled rollout; "
           "no progress until it ends (minutes on a CPU for D4RL's sizes)", flush=True)
@@ -211,6 +251,20 @@ def cmd_generate(args) -> int:
     print(f"generate: wrote {args.out} in {time.perf_counter() - start:.0f} s")
     print(dataset.summary())
     return 0
+
+
+def check_writable(path: str) -> None:
+    """Fail now, not after minutes of work, if ``path``'s directory cannot be created or written."""
+    import os
+    import tempfile
+
+    directory = os.path.dirname(os.path.abspath(path))
+    try:
+        os.makedirs(directory, exist_ok=True)
+        with tempfile.TemporaryFile(dir=directory):
+            pass
+    except OSError as e:
+        raise SystemExit(f"cannot write {path}: {e.strerror or e} (directory {directory})") from None
 
 
 def cmd_import_tt(args) -> int:
@@ -250,14 +304,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--planner", choices=["embs", "wsts"], default="wsts")
     p.add_argument("--preset", help="D4RL dataset name: sets env, TT's planning config and the paper's delta")
     p.add_argument("--env", help="environment when no preset is given (hopper, walker2d, halfcheetah, toy)")
-    p.add_argument("--physics", default="gym",
-                   help="gym (Gymnasium XML in MJX, default), gym-fast (the same, solver capped) or brax")
+    p.add_argument("--physics", default=None,
+                   help="gym (Gymnasium XML in MJX, the default for hopper/walker2d/halfcheetah), gym-fast (the "
+                        "same, solver capped) or brax; none for the toy (its default)")
     p.add_argument("--seeds", type=int, default=15)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=1000)
     p.add_argument("--chunk-steps", type=int, default=50)
     p.add_argument("--deltas", help="comma-separated WSTS deltas to sweep (vmapped)")
-    p.add_argument("--ref-returns", help="random,expert returns for normalized scores (default D4RL's)")
+    p.add_argument("--ref-returns", metavar="RANDOM,EXPERT",
+                   help="random and expert returns for normalized scores (default: the model's, else D4RL's; "
+                        "needed for the toy)")
     p.add_argument("--dataset-name", help="dataset name recorded in the results")
     p.add_argument("--out", required=True, help="result JSON (resumes from <out>.state.npz)")
     p.add_argument("--devices", type=int, help="spread seeds x deltas over this many devices (default: all)")
@@ -292,9 +349,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Errors that are the user's input, not a bug: printed as one line (set WSTS_JAX_TRACEBACK=1 for the traceback).
+USER_ERRORS = (ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError)
+
+
 def main(argv: list[str] | None = None) -> int:
+    import os
+
     args = build_parser().parse_args(argv)
-    return args.fn(args)
+    try:
+        return args.fn(args)
+    except USER_ERRORS as e:
+        if os.environ.get("WSTS_JAX_TRACEBACK"):
+            raise
+        print(f"wsts-jax {args.command}: error: {e}\n(set WSTS_JAX_TRACEBACK=1 to see where)", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -108,11 +108,22 @@ def run_demo(out_dir: str = "wsts-demo", preset: str = "small", log=print) -> di
     """Run the four stages; returns paths and the printed table. Every stage writes its artifact to out_dir."""
     from wsts_jax.evaluation.evaluate import evaluate
     from wsts_jax.evaluation.report import load_results, results_table, write_report
+    from wsts_jax.io import write_json_atomic
     from wsts_jax.model.checkpoint import load_model
     from wsts_jax.training.loop import train
 
     cfg = DEMO_PRESETS[preset]
     os.makedirs(out_dir, exist_ok=True)
+    # The stages reuse what an earlier run left in out_dir: only if it was made with the same preset.
+    config_path = os.path.join(out_dir, "demo_config.json")
+    settings = json.loads(json.dumps({"preset": preset, "config": dataclasses.asdict(cfg)}))
+    if os.path.exists(config_path):
+        with open(config_path) as f:
+            before = json.load(f)
+        if before != settings:
+            raise ValueError(f"{out_dir} holds a demo made with preset {before.get('preset')!r} (other settings); "
+                             f"use another --out for preset {preset!r}, or delete {out_dir}")
+    write_json_atomic(config_path, settings)
     t_start = time.perf_counter()
     log(f"[demo] device: {jax.devices()[0].device_kind}; preset {preset!r}; output in {out_dir}/")
     env = make_env("toy", max_steps=cfg.episode_steps)
@@ -151,7 +162,6 @@ def run_demo(out_dir: str = "wsts-demo", preset: str = "small", log=print) -> di
     log("[demo] 4/4 normalized scores (100 = best PD controller, 0 = random actions):\n" + table)
     summary = {"table": table, "report": {k: str(v) for k, v in report_paths.items()}, "results": result_paths,
                "dataset": data_path, "model": model_dir, "seconds": time.perf_counter() - t_start}
-    with open(os.path.join(out_dir, "demo.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+    write_json_atomic(os.path.join(out_dir, "demo.json"), summary)
     log(f"[demo] done in {summary['seconds']:.0f} s; plots in {os.path.join(out_dir, 'report')}/")
     return summary

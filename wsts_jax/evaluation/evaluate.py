@@ -102,7 +102,8 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     check_dataset_matches_env(model.config.obs_dim, model.config.act_dim, action_bounds, env)
     if ref_returns is None:
         if eval_cfg.env not in D4RL_REF:
-            raise ValueError(f"no reference returns for env {eval_cfg.env!r}: pass ref_returns=(random, expert)")
+            raise ValueError(f"no reference returns for env {eval_cfg.env!r}: pass ref_returns=(random, expert) "
+                             f"(the CLI's --ref-returns RANDOM,EXPERT)")
         ref_returns = D4RL_REF[eval_cfg.env]
     deltas = [float(planner_cfg.delta)] if not deltas else [float(d) for d in deltas]
     if planner_cfg.method == "embs":
@@ -114,6 +115,8 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
 
     def make_plan(delta):
         return make_gpt_planner(planner_cfg, model.config, centers, model.temperature, delta=delta)
+
+    make_plan(deltas[0])  # the planner's own checks (window vs block size, ...) before anything is compiled
 
     run_chunk = jax.jit(make_rollout(env, layout, model.discretizer, make_plan, planner_cfg.context_transitions,
                                      eval_cfg.chunk_steps))

@@ -85,7 +85,9 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
     if layout.max_window(config.context_transitions) + 1 > model_config.block_size:
         raise ValueError(
             f"a {config.context_transitions}-transition window ({layout.max_window(config.context_transitions)} "
-            f"tokens + 1 spare) exceeds the model's block size {model_config.block_size}")
+            f"tokens + 1 spare) exceeds the model's block size {model_config.block_size} "
+            f"({model_config.seq_transitions} transitions of {layout.transition_dim} tokens, less one): plan with "
+            f"fewer context_transitions (--plan-context-transitions) or train with more seq_transitions")
     share_prefix = resolve_share_prefix(share_prefix, attention)
     if naive:
         decoder = naive_decoder(model_config, temperature)

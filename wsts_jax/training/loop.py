@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import os
 import time
@@ -69,17 +70,35 @@ def _restore(manager, template: TrainState) -> TrainState:
     return manager.restore(manager.latest_step(), args=ocp.args.StandardRestore(template))
 
 
+def dataset_digest(dataset: OfflineDataset) -> str:
+    """A short content hash of a dataset's arrays (what a resumed run must train on again)."""
+    digest = hashlib.sha256()
+    for key in ("observations", "actions", "rewards", "terminals", "timeouts"):
+        array = np.ascontiguousarray(getattr(dataset, key))
+        digest.update(f"{key}{array.dtype}{array.shape}".encode())
+        digest.update(array.tobytes())
+    return digest.hexdigest()[:16]
+
+
 def _check_same_run(out_dir: str, record: dict) -> None:
-    """A resumed run must use the same configs as the one that wrote the checkpoint."""
+    """A resumed run must use the same configs and the same data as the one that wrote the checkpoint."""
     path = os.path.join(out_dir, TRAIN_JSON)
     if not os.path.exists(path):
         return
     with open(path) as f:
         old = json.load(f)
+    if old.get("dataset_digest", record["dataset_digest"]) != record["dataset_digest"]:
+        raise ValueError(f"{path}: the checkpointed run trained on other data ({old.get('dataset')}, digest "
+                         f"{old.get('dataset_digest')}) than {record['dataset']} (digest {record['dataset_digest']}); "
+                         "use a new --out directory or the same dataset")
     for key in ("data", "model", "train"):
-        if old.get(key) != record[key]:
-            raise ValueError(f"{path}: {key} config differs from the checkpointed run's; use a new --out "
-                             f"directory or the same settings (old {old.get(key)}, new {record[key]})")
+        before, now = old.get(key) or {}, record[key]
+        changed = {k: (before.get(k), now.get(k)) for k in sorted(set(before) | set(now))
+                   if before.get(k) != now.get(k)}
+        if changed:
+            listed = ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changed.items())
+            raise ValueError(f"{path}: the {key} config differs from the checkpointed run's ({listed}); use a new "
+                             "--out directory or the same settings")
 
 
 def _trim_metrics(path: str, step: int) -> None:
@@ -133,8 +152,12 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
     warmup, final, total = schedule_steps(train_cfg, store.n_windows)
     chunk = max(1, min(train_cfg.steps_per_call, total))
     total = -(-total // chunk) * chunk  # whole compiled chunks
+    mesh = batch_mesh(n_devices)  # device count and batch split checked before anything is written
+    if train_cfg.batch_size % mesh.devices.size:
+        raise ValueError(f"batch size {train_cfg.batch_size} does not split over {mesh.devices.size} devices")
     record = {"data": to_dict(data_cfg), "model": to_dict(model_cfg), "train": to_dict(train_cfg),
-              "dataset": dataset_path, "env_name": dataset.env_name, "n_windows": int(store.n_windows),
+              "dataset": dataset_path, "dataset_digest": dataset_digest(dataset), "env_name": dataset.env_name,
+              "n_windows": int(store.n_windows),
               "schedule": {"warmup_steps": warmup, "decay_end_steps": final, "total_steps": total}}
     record = json.loads(json.dumps(record))  # the JSON view (tuples -> lists), as it is stored
     os.makedirs(out_dir, exist_ok=True)
@@ -157,10 +180,7 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
         _trim_metrics(metrics_path, int(state.step))
 
     batch_sharding = None
-    mesh = batch_mesh(n_devices)
     if mesh.devices.size > 1:
-        if train_cfg.batch_size % mesh.devices.size:
-            raise ValueError(f"batch size {train_cfg.batch_size} does not split over {mesh.devices.size} devices")
         batch_sharding = NamedSharding(mesh, PartitionSpec("batch"))
         state, store = replicate(state, mesh), replicate(store, mesh)
         log(f"[train] data parallel over {mesh.devices.size} devices")
