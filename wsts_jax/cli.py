@@ -132,6 +132,8 @@ def cmd_evaluate(args) -> int:
 
     if args.preset:
         env, _ = configs.split_dataset_name(args.preset)
+        if args.env and args.env != env:
+            raise SystemExit(f"evaluate: --preset {args.preset} is env {env!r}, but --env {args.env!r} was given")
         planner_base = configs.planner_preset(args.preset, args.planner)
     else:
         env = args.env
