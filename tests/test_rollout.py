@@ -138,6 +138,14 @@ def test_evaluate_resumes_after_interruption(tmp_path):
                  ref_returns=ref, progress=False, log=lambda *_: None)
 
 
+def test_steps_done_stops_at_the_episode_limit(tmp_path):
+    cfg = EvalConfig(env="toy", physics=None, n_seeds=1, max_steps=5, chunk_steps=3)
+    result = evaluate(toy_model(), TINY_PLAN, cfg, str(tmp_path / "r.json"), ref_returns=(0.0, 5.0),
+                      progress=False, log=lambda *_: None)[0]
+    assert result["complete"] and result["steps_done"] == 5 and result["seeds"][0]["length"] <= 5
+    assert result["timing"]["run_steps"] == 3  # the second chunk ran 3 steps; the first one compiled
+
+
 def test_delta_sweep_writes_one_file_per_delta(tmp_path):
     model = toy_model()
     cfg = EvalConfig(env="toy", physics=None, n_seeds=2, max_steps=4, chunk_steps=4)

@@ -185,11 +185,13 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
         carry.episode_return.block_until_ready()
         seconds = time.perf_counter() - t0
         # the first chunk of a process includes the compile; it is recorded apart from the run time
-        timing["compile_s" if chunks == 0 and timing["run_s"] == 0.0 else "run_s"] += seconds
-        steps_done += eval_cfg.chunk_steps
+        compiling = chunks == 0 and timing["run_s"] == 0.0
+        timing["compile_s" if compiling else "run_s"] += seconds
+        if not compiling:
+            timing["run_steps"] = timing.get("run_steps", 0) + eval_cfg.chunk_steps  # steps the scan computed
+        steps_done = min(steps_done + eval_cfg.chunk_steps, eval_cfg.max_steps)  # the env stops at max_steps
         chunks += 1
-        batch = total
-        timing["env_steps_per_s"] = (steps_done - eval_cfg.chunk_steps) * batch / max(timing["run_s"], 1e-9)
+        timing["env_steps_per_s"] = timing.get("run_steps", 0) * total / max(timing["run_s"], 1e-9)
         save_carry(state_path, carry)
         write_json_atomic(meta_path, {"fingerprint": fingerprint, "settings": settings, "steps_done": steps_done,
                                       "timing": timing})
