@@ -170,6 +170,8 @@ def test_results_table_exact():
     assert "| 67.0 ± 0.6 | 0.5 * |" in flagged and "chosen after seeing the scores" in flagged
     partial = report.results_table([dict(SYNTHETIC[0], complete=False)])
     assert "70.0 ± 5.8 †" in partial and "incomplete evaluation" in partial
+    one_seed = report.results_table([dict(SYNTHETIC[0], seeds=SYNTHETIC[0]["seeds"][:1])])
+    assert "| medium | hopper | 60.0 (1 seed) | - |" in one_seed
     only_embs = report.results_table(SYNTHETIC[:1])
     assert "| medium | hopper | 70.0 ± 5.8 | - |  |" in only_embs
     assert only_embs.endswith("| average | | 70.0 | - | |\n")

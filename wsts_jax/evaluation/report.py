@@ -186,7 +186,8 @@ def results_table(results: Sequence[Mapping], deltas: Mapping[str, float] | None
             means[planner].append(mean)
             partial = r.get("complete") is False
             notes["partial"] |= partial
-            cells.append(f"{mean:.1f} ± {se:.1f}" + (" †" if partial else ""))
+            spread = f" ± {se:.1f}" if len(r["seeds"]) > 1 else " (1 seed)"  # no standard error from one seed
+            cells.append(f"{mean:.1f}{spread}" + (" †" if partial else ""))
         wsts = chosen.get((dataset, "wsts"))
         delta = _fmt_delta(wsts["delta"]) if wsts is not None else ""
         if wsts is not None and wsts.get("post_hoc_delta"):
