@@ -50,6 +50,16 @@ def _parse_value(text: str, annotation):
     return text
 
 
+def _value_parser(annotation):
+    """``_parse_value`` for one field type, named after it (argparse says "invalid int value: '2.5'")."""
+
+    def parse(text: str):
+        return _parse_value(text, annotation)
+
+    parse.__name__ = getattr(annotation, "__name__", None) or str(annotation).replace("typing.", "")
+    return parse
+
+
 def add_config_args(parser: argparse.ArgumentParser, cls, prefix: str = "", skip: tuple[str, ...] = ()) -> None:
     """One ``--<prefix><field>`` option per dataclass field (default: the preset's value)."""
     hints = typing.get_type_hints(cls)
@@ -60,7 +70,7 @@ def add_config_args(parser: argparse.ArgumentParser, cls, prefix: str = "", skip
             continue
         flag = "--" + prefix + field.name.replace("_", "-")
         group.add_argument(flag, dest=prefix.replace("-", "_") + field.name, default=argparse.SUPPRESS, metavar="V",
-                           type=lambda s, a=hints[field.name]: _parse_value(s, a),
+                           type=_value_parser(hints[field.name]),
                            help=f"{helps.get(field.name, '')} (default {field.default!r})".replace("%", "%%"))
 
 
