@@ -2,7 +2,7 @@
 
 Random weights at TT's size (the hardest case for agreement: near-flat logits put many tokens near a sampling
 boundary) with random contexts, or a trained model (``--model DIR``, from ``wsts-jax train``) with contexts cut
-from a dataset (``--dataset FILE``: 5 real transitions and the next observation, as MPC builds them); TT's
+from a dataset (``--dataset FILE``: the last real transitions and the next observation, as MPC builds them); TT's
 planning config of ``--config``. Reports, per method, the share of contexts whose executed plan and whose
 first action tokens are identical, and the relative difference of the predicted return. As a yardstick, the same
 for two float32 planners that differ only in rounding (the ``dot`` and ``reduce`` decode attention kernels).
@@ -43,12 +43,16 @@ def compare(layout: TokenLayout, method: str, name: str, ref, low) -> dict:
             "return_rel_diff_median": float(np.median(rel)), "return_rel_diff_max": float(rel.max())}
 
 
-def dataset_contexts(model, path: str, batch: int, seed: int = 0, n_past: int = 5):
-    """``batch`` planning windows from random steps of a dataset's episodes: the ``n_past`` transitions before
-    the step (obs, action, reward, TT's value placeholder) and the step's observation, tokenized with the
-    model's discretizer. Returns (tokens ``[batch, C + 1]``, lengths ``[batch]``)."""
-    layout = model.layout
+def dataset_contexts(model, path: str, batch: int, context_transitions: int, seed: int = 0):
+    """``batch`` planning windows from random steps of a dataset's episodes, as MPC builds them: the last
+    ``context_transitions`` real transitions before the step (obs, action, reward, TT's value placeholder) and
+    the step's observation, tokenized with the model's discretizer and cropped by TT's rule (which keeps
+    ``context_transitions - 1`` of them whole). Returns (tokens ``[batch, C + 1]``, lengths ``[batch]``)."""
+    layout, n_past = model.layout, context_transitions
     episodes = episodes_from_config(load_dataset(path), DataConfig())
+    if (episodes.obs_dim, episodes.act_dim) != (layout.obs_dim, layout.act_dim):
+        raise ValueError(f"{path}: obs/act sizes {episodes.obs_dim}/{episodes.act_dim}, but the model expects "
+                         f"{layout.obs_dim}/{layout.act_dim}")
     long_enough = np.flatnonzero(episodes.lengths > n_past)
     if long_enough.size == 0:
         raise ValueError(f"{path}: no episode longer than {n_past} steps to cut a context from")
@@ -62,7 +66,7 @@ def dataset_contexts(model, path: str, batch: int, seed: int = 0, n_past: int = 
     past = tok(rows[:, :-1])
     obs = model.discretizer.encode(rows[:, -1, :o])
     n = jnp.full((batch,), n_past, jnp.int32)
-    return jax.vmap(lambda p, k, x: make_window(layout, n_past, p, k, x))(past, n, obs)
+    return jax.vmap(lambda p, k, x: make_window(layout, context_transitions, p, k, x))(past, n, obs)
 
 
 def main():
@@ -83,7 +87,8 @@ def main():
         model = load_model(args.model)
         model_cfg, layout, params, temperature = model.config, model.layout, model.params, model.temperature
         centers = jnp.asarray(model.discretizer.centers)
-        tokens, lengths = dataset_contexts(model, args.dataset, args.batch)
+        tokens, lengths = dataset_contexts(model, args.dataset, args.batch,
+                                           planner_preset(preset, "embs").context_transitions)
     else:
         model_cfg, layout, params, centers = random_model(preset)
         temperature = 1.0

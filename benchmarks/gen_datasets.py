@@ -223,7 +223,8 @@ def main():
     parser.add_argument("--n-replay", type=int, default=300_000)
     parser.add_argument("--policies", nargs="?", const=default_policy_root(), default=None,
                         help="skip training: datasets from this policy tree (no value: the shipped policies)")
-    parser.add_argument("--n-streams", type=int, default=1000, help="parallel envs in the dataset rollout")
+    parser.add_argument("--n-streams", type=int, default=None,
+                        help="parallel envs in the dataset rollout (default: each runs >= one 1000-step episode)")
     parser.add_argument("--deadline-s", type=float, default=450.0, help="start no new env after this many seconds")
     args = parser.parse_args()
     if args.eval_episodes < 100:

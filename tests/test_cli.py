@@ -63,16 +63,19 @@ def test_train_evaluate_report_end_to_end(tmp_path, capsys):
     assert cli.main(evaluate + ["--chunk-steps", "0", "--ref-returns", "0,4"]) == 2  # a one-line error, no hang
     assert "error: EvalConfig.chunk_steps = 0: expected an integer >= 1" in capsys.readouterr().err
     assert cli.main(evaluate) == 2
-    assert "--ref-returns RANDOM,EXPERT" in capsys.readouterr().err
+    assert "--ref-returns=RANDOM,EXPERT" in capsys.readouterr().err
     assert cli.main(evaluate + ["--ref-returns", "0,4", "--plan-context-transitions", "5"]) == 2
     assert "--plan-context-transitions" in capsys.readouterr().err
     for bad, message in ((["--ref-returns", "a,b"], "--ref-returns: expected comma-separated numbers"),
                          (["--ref-returns", "5"], "--ref-returns: expected 2 comma-separated numbers"),
                          (["--ref-returns", "5,5"], "must differ"),
                          (["--ref-returns", "0,4", "--deltas", "0.1,,1"], "--deltas: expected comma-separated"),
-                         (["--ref-returns", "0,4", "--deltas", "-1"], "--deltas: every value must be >= 0")):
-        with pytest.raises(SystemExit, match=message):
-            cli.main(evaluate + bad)
+                         (["--ref-returns", "0,4", "--deltas", "-1"], "--deltas: every value must be >= 0"),
+                         (["--ref-returns", "0,4", "--deltas", "0.5,0.5"], "a delta appears twice"),
+                         (["--ref-returns", "0,4", "--preset", "hopper-medium"], "is env 'hopper', but --env"),
+                         (["--ref-returns", "0,4", "--out", str(tmp_path)], "is a directory")):
+        assert cli.main(evaluate + bad) == 2
+        assert message in capsys.readouterr().err
     assert not os.path.exists(out)
     assert cli.main(evaluate + ["--ref-returns", "0,4"]) == 0
     result = json.load(open(out))
@@ -92,11 +95,10 @@ def test_generate_random_dataset_and_missing_policies(tmp_path, capsys):
     assert ds.n_transitions == 3000 and ds.obs_dim == 2 and ds.source == "generated"
     assert cli.main(["generate", "--env", "toy", "--dataset", "random", "--out", out]) == 0  # cached: made once
     assert "exists" in capsys.readouterr().out
-    with pytest.raises(SystemExit, match="--n must be >= 1"):
-        cli.main(["generate", "--env", "toy", "--dataset", "random", "--n", "0", "--out", str(tmp_path / "z.hdf5")])
-    with pytest.raises(SystemExit, match="is a directory"):
-        cli.main(["generate", "--env", "toy", "--dataset", "random", "--n", "10", "--out", str(tmp_path)])
-
-    with pytest.raises(SystemExit, match="no behaviour policies"):
-        cli.main(["generate", "--env", "toy", "--dataset", "medium", "--out", str(tmp_path / "m.hdf5"),
-                  "--policies", str(tmp_path)])
+    for args, message in ((["--n", "0", "--out", str(tmp_path / "z.hdf5")], "--n must be >= 1"),
+                          (["--n", "10", "--out", str(tmp_path)], "is a directory")):
+        assert cli.main(["generate", "--env", "toy", "--dataset", "random"] + args) == 2
+        assert message in capsys.readouterr().err
+    assert cli.main(["generate", "--env", "toy", "--dataset", "medium", "--out", str(tmp_path / "m.hdf5"),
+                     "--policies", str(tmp_path)]) == 2
+    assert "no behaviour policies" in capsys.readouterr().err

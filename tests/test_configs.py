@@ -12,9 +12,9 @@ BAD = [
     (EvalConfig, {"max_steps": 0}, r"EvalConfig.max_steps = 0"),
     (EvalConfig, {"physics": "mujoco"}, r"physics = 'mujoco': expected one of \('gym', 'gym-fast', 'brax'\)"),
     (PlannerConfig, {"covariance": "bogus"}, r"covariance = 'bogus': expected one of"),
-    (PlannerConfig, {"temperature": 0.0}, r"temperature = 0.0: expected a number > 0"),
+    (PlannerConfig, {"temperature": 0.0}, r"temperature = 0.0: expected a finite number > 0"),
     (PlannerConfig, {"cdf_act": 1.5}, r"cdf_act = 1.5: expected a probability mass in \(0, 1\]"),
-    (PlannerConfig, {"delta": -1.0}, r"delta = -1.0: expected a number >= 0"),
+    (PlannerConfig, {"delta": -1.0}, r"delta = -1.0: expected a finite number >= 0"),
     (PlannerConfig, {"beam_width": 2.5}, r"beam_width = 2.5: expected an integer >= 1"),
     (PlannerConfig, {"horizon": None}, r"horizon = None: None is not allowed"),
     (ModelConfig, {"dtype": "float16"}, r"dtype = 'float16': expected one of \('float32', 'bfloat16'\)"),
@@ -35,6 +35,20 @@ def test_bad_values_are_named(cls, fields, message):
         cls(**fields)
     with pytest.raises(ValueError, match=message):  # replace() and from_dict() go through the same check
         dataclasses.replace(cls(), **fields)
+
+
+def test_numpy_and_jax_scalars_become_python_numbers():
+    import jax.numpy as jnp
+    import numpy as np
+
+    cfg = PlannerConfig(beam_width=np.int64(32), horizon=jnp.int32(5), delta=np.float32(0.5))
+    assert (cfg.beam_width, cfg.horizon, cfg.delta) == (32, 5, 0.5)
+    assert type(cfg.beam_width) is int and type(cfg.delta) is float
+    assert from_dict(PlannerConfig, to_dict(cfg)) == cfg
+    for bad, message in (({"delta": float("inf")}, "finite"), ({"delta": True}, "delta = True"),
+                         ({"cdf_act": "0.5"}, "cdf_act = '0.5'")):
+        with pytest.raises(ValueError, match=message):
+            PlannerConfig(**bad)
 
 
 def test_defaults_and_optional_fields_are_accepted():

@@ -30,5 +30,5 @@ def test_demo_pipeline_end_to_end(tmp_path, monkeypatch):
     assert again["table"] == summary["table"]
     # another preset does not silently reuse this one's data and model
     monkeypatch.setitem(demo.DEMO_PRESETS, "tiny2", dataclasses.replace(tiny, seeds=3))
-    with pytest.raises(ValueError, match="holds a demo made with preset 'tiny'"):
+    with pytest.raises(ValueError, match=r"preset 'tiny' and other settings \(config.seeds: 2 -> 3, preset"):
         demo.run_demo(out, "tiny2", log=lambda *_: None)

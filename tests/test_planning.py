@@ -316,7 +316,11 @@ def test_wsts_weights_are_a_distribution_and_beams_shrink(params):
 
 def test_bad_planner_config_is_an_error():
     with pytest.raises(ValueError, match="method = .bogus.: expected one of"):
-        make_planner(PlannerConfig(method="bogus"), LAYOUT, CENTERS, _fake_decoder(_reward_follows_action))
+        PlannerConfig(method="bogus")
+    unchecked = PlannerConfig()
+    object.__setattr__(unchecked, "method", "bogus")  # past the config's own check: the planner still refuses
+    with pytest.raises(ValueError, match="unknown planner method 'bogus'"):
+        make_planner(unchecked, LAYOUT, CENTERS, _fake_decoder(_reward_follows_action))
     with pytest.raises(ValueError, match="block size"):
         make_gpt_planner(PlannerConfig(context_transitions=20), MODEL, CENTERS)
     with pytest.raises(ValueError, match="context_transitions=1 with horizon 3"):

@@ -211,6 +211,10 @@ def test_results_of_one_cell_merge_only_when_disjoint_and_alike(tmp_path):
     assert [s["seed"] for s in merged["seeds"]] == [0, 1, 2, 3]
     with pytest.raises(ValueError, match=r"seeds \[0, 1\] are in both a.json and a.json"):
         report.select_results([first, first])
+    other_model = [dict(first, model_digest="m1"), dict(first, model_digest="m2", source="c.json")]
+    assert len(report.select_results(other_model)[("hopper-medium", "embs")]["seeds"]) == 4  # independent runs
+    with pytest.raises(ValueError, match=r"a.json and b.json differ in reference_returns"):
+        report.select_results([dict(first, reference_returns=[0, 10]), dict(later, reference_returns=[0, 20])])
     shorter = dict(later, eval_config=dict(later["eval_config"], max_steps=10))
     with pytest.raises(ValueError, match=r"a.json and b.json differ in eval_config \['max_steps'\]"):
         report.select_results([first, shorter])

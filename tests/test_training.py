@@ -131,5 +131,9 @@ def test_resume_with_other_settings_is_an_error(tmp_path, trained):
     out = str(tmp_path / "r")
     quiet = dict(progress=False, log=lambda *_: None)
     train(learnable_dataset(), out, TINY_DATA, TINY_MODEL, cfg, stop_after=50, **quiet)
-    with pytest.raises(ValueError, match="train config differs"):
+    with pytest.raises(ValueError, match=r"the train config differs .*max_steps .* -> 7"):
         train(learnable_dataset(), out, TINY_DATA, TINY_MODEL, TrainConfig(max_steps=7), **quiet)
+    other = learnable_dataset()
+    other.rewards[0] += 1.0  # one reward changed: other data, same shapes and configs
+    with pytest.raises(ValueError, match="trained on other data"):
+        train(other, out, TINY_DATA, TINY_MODEL, cfg, **quiet)

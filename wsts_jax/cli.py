@@ -21,6 +21,7 @@ import typing
 
 from wsts_jax import configs
 from wsts_jax.configs import DataConfig, EvalConfig, ModelConfig, PlannerConfig, TrainConfig
+from wsts_jax.errors import InputError
 
 _FIELD_COMMENT = re.compile(r"^\s+(\w+):[^#]*#\s*(.+)$")
 
@@ -111,25 +112,25 @@ def cmd_train(args) -> int:
 
 
 def parse_floats(flag: str, text: str, count: int | None = None, minimum: float | None = None) -> list[float]:
-    """``"0.1,1"`` -> ``[0.1, 1.0]``; a SystemExit naming ``flag`` for junk, a wrong count or a value below
+    """``"0.1,1"`` -> ``[0.1, 1.0]``; an InputError naming ``flag`` for junk, a wrong count or a value below
     ``minimum``."""
     try:
         values = [float(x) for x in text.split(",")]
     except ValueError:
-        raise SystemExit(f"{flag}: expected comma-separated numbers, got {text!r}") from None
+        raise InputError(f"{flag}: expected comma-separated numbers, got {text!r}") from None
     if count is not None and len(values) != count:
-        raise SystemExit(f"{flag}: expected {count} comma-separated numbers, got {len(values)} in {text!r}")
+        raise InputError(f"{flag}: expected {count} comma-separated numbers, got {len(values)} in {text!r}")
     if not all(math.isfinite(v) for v in values):
-        raise SystemExit(f"{flag}: expected finite numbers, got {text!r}")
+        raise InputError(f"{flag}: expected finite numbers, got {text!r}")
     if minimum is not None and any(v < minimum for v in values):
-        raise SystemExit(f"{flag}: every value must be >= {minimum:g}, got {text!r}")
+        raise InputError(f"{flag}: every value must be >= {minimum:g}, got {text!r}")
     return values
 
 
 def model_env(model) -> str | None:
     """The environment a model's training data came from, from its ``env_name`` metadata (``hopper-medium``
     -> ``hopper``); None where unknown."""
-    name = str(model.metadata.get("env_name") or "")
+    name = str(model.metadata.get("env_name") or "").replace("_", "-")  # D4RL's files: hopper_medium_replay-v2
     return next((e for e in (*configs.D4RL_ENVS, "toy") if name == e or name.startswith(e + "-")), None)
 
 
@@ -143,31 +144,36 @@ def cmd_evaluate(args) -> int:
     if args.preset:
         env, _ = configs.split_dataset_name(args.preset)
         if args.env and args.env != env:
-            raise SystemExit(f"evaluate: --preset {args.preset} is env {env!r}, but --env {args.env!r} was given")
+            raise InputError(f"--preset {args.preset} is env {env!r}, but --env {args.env!r} was given")
         planner_base = configs.planner_preset(args.preset, args.planner)
     else:
         env = args.env
         planner_base = PlannerConfig(method=args.planner)
     if env is None:
-        raise SystemExit("evaluate: give --preset (e.g. hopper-medium) or --env")
+        raise InputError("give --preset (e.g. hopper-medium) or --env")
     planner_cfg = config_from_args(PlannerConfig, args, planner_base, prefix="plan-")
     planner_cfg = dataclasses.replace(planner_cfg, method=args.planner)
     physics = args.physics or ("none" if env == "toy" else "gym")
-    physics = None if physics.lower() in ("none", "jax") else physics
+    if physics.lower() in ("none", "jax"):  # the toy's only physics; any other env names its own
+        if env != "toy":
+            raise InputError(f"--physics {physics}: env {env!r} runs in MJX: gym, gym-fast or brax")
+        physics = None
     eval_cfg = EvalConfig(env=env, physics=physics, n_seeds=args.seeds, max_steps=args.max_steps,
                           chunk_steps=args.chunk_steps, seed=args.seed)
     ref = tuple(parse_floats("--ref-returns", args.ref_returns, count=2)) if args.ref_returns else None
     if ref is not None and ref[0] == ref[1]:
-        raise SystemExit(f"--ref-returns: the random and expert returns must differ, got {args.ref_returns!r}")
+        raise InputError(f"--ref-returns: the random and expert returns must differ, got {args.ref_returns!r}")
     deltas = parse_floats("--deltas", args.deltas, minimum=0.0) if args.deltas else None
+    if deltas and len(set(deltas)) != len(deltas):
+        raise InputError(f"--deltas: a delta appears twice in {args.deltas!r}")
     if deltas and args.planner == "embs":
-        raise SystemExit("--deltas applies to --planner wsts only (EM-BS has no risk aversion)")
+        raise InputError("--deltas applies to --planner wsts only (EM-BS has no risk aversion)")
     check_writable(args.out)
     initialize_distributed()  # before any other JAX call (multi-host runs)
     model = load_model(args.model)
     trained_on = model_env(model)
     if trained_on is not None and trained_on != env:
-        raise SystemExit(f"evaluate: {args.model} was trained on {model.metadata.get('env_name')!r} "
+        raise InputError(f"{args.model} was trained on {model.metadata.get('env_name')!r} "
                          f"({trained_on}), not on env {env!r}")
     dataset = args.dataset_name or args.preset or model.metadata.get("env_name")
     if ref is None and model.metadata.get("reference_returns"):
@@ -185,7 +191,7 @@ def cmd_report(args) -> int:
     from wsts_jax.evaluation.report import load_results, results_table, write_report
 
     if args.reps < 1:
-        raise SystemExit(f"report: --reps must be >= 1 (bootstrap resamples), got {args.reps}")
+        raise InputError(f"--reps must be >= 1 (bootstrap resamples), got {args.reps}")
     results = load_results(args.results)
     print(results_table(results))
     if args.out:
@@ -214,7 +220,7 @@ def behaviour_policies(root: str, env: str, kind: str):
 
     base = os.path.join(root, env)
     if kind != "random" and not os.path.isdir(base):
-        raise SystemExit(f"generate: no behaviour policies for {env!r} under {root} (expected {base}/medium, "
+        raise InputError(f"no behaviour policies for {env!r} under {root} (expected {base}/medium, "
                          f"{base}/expert, {base}/replay/step_*); train them with benchmarks/gen_datasets.py")
     refs_path = os.path.join(base, "reference_returns.json")
     record = json.load(open(refs_path)) if os.path.exists(refs_path) else {}
@@ -227,7 +233,7 @@ def behaviour_policies(root: str, env: str, kind: str):
         return (os.path.join(base, "medium"), os.path.join(base, "expert")), refs, physics
     steps = sorted(glob.glob(os.path.join(base, "replay", "step_*")), key=lambda p: int(p.rsplit("_", 1)[1]))
     if not steps:
-        raise SystemExit(f"generate: no training snapshots under {base}/replay for medium-replay")
+        raise InputError(f"no training snapshots under {base}/replay for medium-replay")
     return steps, refs, physics
 
 
@@ -237,11 +243,11 @@ def cmd_generate(args) -> int:
     from wsts_jax.behavior import KINDS, generate_dataset, write_dataset
 
     if args.dataset not in KINDS:
-        raise SystemExit(f"generate: --dataset must be one of {KINDS}, got {args.dataset!r}")
+        raise InputError(f"--dataset must be one of {KINDS}, got {args.dataset!r}")
     if args.n is not None and args.n < 1:
-        raise SystemExit(f"generate: --n must be >= 1 (transitions), got {args.n}")
+        raise InputError(f"--n must be >= 1 (transitions), got {args.n}")
     if os.path.isdir(args.out):
-        raise SystemExit(f"generate: --out {args.out} is a directory; give the hdf5 file to write")
+        raise InputError(f"--out {args.out} is a directory; give the hdf5 file to write")
     if os.path.exists(args.out) and not args.force:
         print(f"{args.out} exists (generated once; --force to regenerate)")
         return 0
@@ -270,13 +276,15 @@ def check_writable(path: str) -> None:
     import os
     import tempfile
 
+    if os.path.isdir(path):
+        raise InputError(f"{path} is a directory; give the file to write")
     directory = os.path.dirname(os.path.abspath(path))
     try:
         os.makedirs(directory, exist_ok=True)
         with tempfile.TemporaryFile(dir=directory):
             pass
     except OSError as e:
-        raise SystemExit(f"cannot write {path}: {e.strerror or e} (directory {directory})") from None
+        raise InputError(f"cannot write {path}: {e.strerror or e} (directory {directory})") from None
 
 
 def cmd_import_tt(args) -> int:
@@ -324,9 +332,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=1000)
     p.add_argument("--chunk-steps", type=int, default=50)
     p.add_argument("--deltas", help="comma-separated WSTS deltas to sweep (vmapped)")
-    p.add_argument("--ref-returns", metavar="RANDOM,EXPERT",
+    p.add_argument("--ref-returns", metavar="=RANDOM,EXPERT",
                    help="random and expert returns for normalized scores (default: the model's, else D4RL's; "
-                        "needed for the toy)")
+                        "needed for the toy; write --ref-returns=-20.3,3234.3 when RANDOM is negative)")
     p.add_argument("--dataset-name", help="dataset name recorded in the results")
     p.add_argument("--out", required=True, help="result JSON (resumes from <out>.state.npz)")
     p.add_argument("--devices", type=int, help="spread seeds x deltas over this many devices (default: all)")
@@ -361,8 +369,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-#: Errors that are the user's input, not a bug: printed as one line (set WSTS_JAX_TRACEBACK=1 for the traceback).
-USER_ERRORS = (ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError)
+#: Errors in the user's input, not bugs: printed as one line (WSTS_JAX_TRACEBACK=1 for the traceback). Anything
+#: else keeps its traceback.
+USER_ERRORS = (InputError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError)
 
 
 def main(argv: list[str] | None = None) -> int:

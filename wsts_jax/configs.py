@@ -9,9 +9,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import types
 import typing
 from typing import Any, Literal
+
+import numpy as np
+
+from wsts_jax.errors import InputError
 
 D4RL_ENVS = ("hopper", "walker2d", "halfcheetah")
 D4RL_DATASETS = ("medium", "medium-replay", "medium-expert")
@@ -28,29 +33,41 @@ def _check_fields(config: Any, rules: dict[str, tuple[Any, str]]) -> None:
     hints = typing.get_type_hints(cls)
     for field in dataclasses.fields(cls):
         value, hint = getattr(config, field.name), hints[field.name]
+        if not isinstance(value, bool | str | tuple | list) and hasattr(value, "item") and np.ndim(value) == 0:
+            value = value.item()  # numpy / JAX scalars (a sweep over np.arange) -> plain Python numbers
+            object.__setattr__(config, field.name, value)
         where = f"{cls.__name__}.{field.name} = {value!r}"
         options = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
         if value is None:
             if type(None) not in options:
-                raise ValueError(f"{where}: None is not allowed here (expected {hint})")
+                raise InputError(f"{where}: None is not allowed here (expected {hint})")
             continue
         for option in options:
             if typing.get_origin(option) is Literal and value not in typing.get_args(option):
-                raise ValueError(f"{where}: expected one of {typing.get_args(option)}")
+                raise InputError(f"{where}: expected one of {typing.get_args(option)}")
         if field.name in rules:
             predicate, expected = rules[field.name]
-            if not predicate(value):
-                raise ValueError(f"{where}: expected {expected}")
+            try:
+                ok = predicate(value)
+            except TypeError:
+                ok = False
+            if not ok:
+                raise InputError(f"{where}: expected {expected}")
 
 
 def _positive_int(x) -> bool:
     return isinstance(x, int) and not isinstance(x, bool) and x >= 1
 
 
+def _number(x) -> bool:
+    """A finite real number (not a bool)."""
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
 _POSITIVE_INT = (_positive_int, "an integer >= 1")
-_POSITIVE = (lambda x: x > 0, "a number > 0")
-_NON_NEGATIVE = (lambda x: x >= 0, "a number >= 0")
-_DISCOUNT = (lambda x: 0 < x <= 1, "a discount in (0, 1]")
+_POSITIVE = (lambda x: _number(x) and x > 0, "a finite number > 0")
+_NON_NEGATIVE = (lambda x: _number(x) and x >= 0, "a finite number >= 0")
+_DISCOUNT = (lambda x: _number(x) and 0 < x <= 1, "a discount in (0, 1]")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,7 +84,7 @@ class DataConfig:
 
     def __post_init__(self):
         _check_fields(self, {"n_bins": _POSITIVE_INT, "discount": _DISCOUNT, "seq_transitions": _POSITIVE_INT,
-                             "holdout_fraction": (lambda x: 0 <= x < 1, "a fraction in [0, 1)")})
+                             "holdout_fraction": (lambda x: _number(x) and 0 <= x < 1, "a fraction in [0, 1)")})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,9 +104,9 @@ class ModelConfig:
     def __post_init__(self):
         _check_fields(self, {name: _POSITIVE_INT for name in ("obs_dim", "act_dim", "n_bins", "seq_transitions",
                                                               "n_layer", "n_head", "n_embd")}
-                      | {"dropout": (lambda x: 0 <= x < 1, "a probability in [0, 1)")})
+                      | {"dropout": (lambda x: _number(x) and 0 <= x < 1, "a probability in [0, 1)")})
         if self.n_embd % self.n_head:
-            raise ValueError(f"ModelConfig: n_embd = {self.n_embd} must be a multiple of n_head = {self.n_head}")
+            raise InputError(f"ModelConfig: n_embd = {self.n_embd} must be a multiple of n_head = {self.n_head}")
 
     @property
     def transition_dim(self) -> int:
@@ -122,12 +139,12 @@ class TrainConfig:
     seed: int = 42
 
     def __post_init__(self):
-        betas_ok = (lambda b: isinstance(b, (tuple, list)) and len(b) == 2 and all(0 <= x < 1 for x in b),
+        betas_ok = (lambda b: isinstance(b, tuple | list) and len(b) == 2 and all(_number(x) and 0 <= x < 1 for x in b),
                     "two numbers in [0, 1), e.g. 0.9,0.95")
         _check_fields(self, {"batch_size": _POSITIVE_INT, "learning_rate": _POSITIVE, "betas": betas_ok,
                              "weight_decay": _NON_NEGATIVE, "grad_clip": _POSITIVE, "n_epochs": _POSITIVE,
                              "warmup_epochs": _NON_NEGATIVE, "final_epochs": _POSITIVE,
-                             "final_lr_fraction": (lambda x: 0 <= x <= 1, "a fraction in [0, 1]"),
+                             "final_lr_fraction": (lambda x: _number(x) and 0 <= x <= 1, "a fraction in [0, 1]"),
                              "action_weight": _NON_NEGATIVE, "reward_weight": _NON_NEGATIVE,
                              "value_weight": _NON_NEGATIVE, "steps_per_call": _POSITIVE_INT,
                              "checkpoint_every": _POSITIVE_INT, "max_steps": _POSITIVE_INT})
@@ -151,7 +168,7 @@ class PlannerConfig:
 
     def __post_init__(self):
         _check_fields(self, {"horizon": _POSITIVE_INT, "beam_width": _POSITIVE_INT, "n_expand": _POSITIVE_INT,
-                             "cdf_act": (lambda x: 0 < x <= 1, "a probability mass in (0, 1], or none"),
+                             "cdf_act": (lambda x: _number(x) and 0 < x <= 1, "a probability mass in (0, 1], or none"),
                              "k_act": _POSITIVE_INT, "temperature": _POSITIVE,
                              "context_transitions": _POSITIVE_INT, "discount": _DISCOUNT,
                              "delta": _NON_NEGATIVE})
@@ -216,7 +233,7 @@ def split_dataset_name(name: str) -> tuple[str, str]:
             kind = name[len(env) + 1 :]
             if kind in D4RL_DATASETS:
                 return env, kind
-    raise ValueError(
+    raise InputError(
         f"unknown dataset preset {name!r}: expected '<env>-<dataset>' with env in {D4RL_ENVS} "
         f"and dataset in {D4RL_DATASETS}"
     )
@@ -257,7 +274,7 @@ def from_dict(cls: type, data: dict[str, Any]) -> Any:
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
-        raise ValueError(f"{cls.__name__}: unknown keys {unknown}; expected a subset of {sorted(names)}")
+        raise InputError(f"{cls.__name__}: unknown keys {unknown}; expected a subset of {sorted(names)}")
     kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items()}
     return cls(**kwargs)
 

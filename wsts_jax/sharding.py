@@ -15,6 +15,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from wsts_jax.errors import InputError
+
 
 def initialize_distributed() -> None:
     """``jax.distributed.initialize()`` when a multi-process run is configured; a no-op otherwise."""
@@ -27,7 +29,7 @@ def batch_mesh(n_devices: int | None = None) -> Mesh:
     devices = jax.devices()
     if n_devices is not None:
         if not 1 <= n_devices <= len(devices):
-            raise ValueError(f"n_devices={n_devices}, but {len(devices)} devices are visible")
+            raise InputError(f"n_devices={n_devices}, but {len(devices)} devices are visible")
         devices = devices[:n_devices]
     return Mesh(np.asarray(devices), ("batch",))
 
@@ -45,7 +47,7 @@ def shard_batch(tree: Any, mesh: Mesh) -> Any:
 
     def place(x):
         if np.ndim(x) == 0 or x.shape[0] % n:
-            raise ValueError(f"a leaf of shape {np.shape(x)} cannot be split over {n} devices along axis 0")
+            raise InputError(f"a leaf of shape {np.shape(x)} cannot be split over {n} devices along axis 0")
         return jax.device_put(x, sharding)
 
     return jax.tree_util.tree_map(place, tree)

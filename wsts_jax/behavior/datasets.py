@@ -33,6 +33,7 @@ from wsts_jax.data.dataset import OfflineDataset, save_d4rl_hdf5
 from wsts_jax.data.episodes import episode_returns
 from wsts_jax.envs import make_env
 from wsts_jax.envs.functional import FunctionalEnv
+from wsts_jax.errors import InputError
 from wsts_jax.io import atomic_path
 
 KINDS = ("random", "medium", "expert", "medium-expert", "medium-replay")
@@ -101,10 +102,10 @@ def rollout_policies(env: FunctionalEnv, policies: Sequence[Policy], rows: Seque
     rows in the layout described in the module docstring) plus ``forced_timeouts [N] bool``.
     """
     if len(policies) != len(rows) or not policies:
-        raise ValueError(f"need one row count per policy, got {len(policies)} policies and {len(rows)} counts")
+        raise InputError(f"need one row count per policy, got {len(policies)} policies and {len(rows)} counts")
     act = policies[0].act
     if any(p.act is not act for p in policies):
-        raise ValueError("the policies of one dataset must share one act function (stack-able parameters)")
+        raise InputError("the policies of one dataset must share one act function (stack-able parameters)")
     streams = max(1, min(n_streams // len(policies), max(rows)))
     steps = max(1, math.ceil(max(rows) / streams))
     params = _stack([p.params for p in policies]) if policies[0].params is not None else None
@@ -135,15 +136,15 @@ def _policies_for(kind: str, policy, env: FunctionalEnv) -> list[Policy]:
     if kind == "random":
         return [random_policy(env)]
     if policy is None:
-        raise ValueError(f"dataset kind {kind!r} needs a behaviour policy")
+        raise InputError(f"dataset kind {kind!r} needs a behaviour policy")
     items = list(policy) if isinstance(policy, (list, tuple)) else [policy]
     items = [policy_from_dir(p) if isinstance(p, (str, os.PathLike)) else p for p in items]
     if kind in ("medium", "expert") and len(items) != 1:
-        raise ValueError(f"dataset kind {kind!r} takes one policy, got {len(items)}")
+        raise InputError(f"dataset kind {kind!r} takes one policy, got {len(items)}")
     if kind == "medium-expert" and len(items) != 2:
-        raise ValueError(f"'medium-expert' takes (medium, expert) policies, got {len(items)}")
+        raise InputError(f"'medium-expert' takes (medium, expert) policies, got {len(items)}")
     if kind == "medium-replay" and len(items) < 1:
-        raise ValueError("'medium-replay' takes the training snapshots up to the medium one, earliest first")
+        raise InputError("'medium-replay' takes the training snapshots up to the medium one, earliest first")
     return items
 
 
@@ -179,9 +180,9 @@ def generate_dataset(env_name: str, kind: str, policy=None, n_transitions: int =
       (qpos, qvel, action_log_probs) and ``metadata["attrs"]`` (env, physics, kind, seed, policies, ...).
     """
     if kind not in KINDS:
-        raise ValueError(f"unknown dataset kind {kind!r}; known: {KINDS}")
+        raise InputError(f"unknown dataset kind {kind!r}; known: {KINDS}")
     if n_transitions < 1:
-        raise ValueError(f"n_transitions must be >= 1, got {n_transitions}")
+        raise InputError(f"n_transitions must be >= 1, got {n_transitions}")
     if env is None:
         env = make_env(env_name, None if env_name == "toy" else physics)
     items = _policies_for(kind, policy, env)
@@ -244,7 +245,7 @@ def dataset_path(cache_dir: str | os.PathLike, env_name: str, kind: str, physics
                  seed: int) -> str:
     """Where the cache keeps one dataset: ``<cache_dir>/<env>-<kind>-<physics>-n<N>-s<seed>.hdf5``."""
     if kind not in KINDS:
-        raise ValueError(f"unknown dataset kind {kind!r}; known: {KINDS}")
+        raise InputError(f"unknown dataset kind {kind!r}; known: {KINDS}")
     variant = "jax" if env_name == "toy" else (physics or "gym")
     return os.path.join(os.fspath(cache_dir), f"{env_name}-{kind}-{variant}-n{int(n_transitions)}-s{int(seed)}.hdf5")
 

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from wsts_jax.errors import InputError
 from wsts_jax.io import write_json_atomic
 from wsts_jax.model.checkpoint import load_params, save_params
 
@@ -67,7 +68,7 @@ class PolicyConfig:
 
     def __post_init__(self):
         if self.algo not in ALGOS:
-            raise ValueError(f"unknown algo {self.algo!r}; known: {ALGOS}")
+            raise InputError(f"unknown algo {self.algo!r}; known: {ALGOS}")
 
 
 def _factory_kwargs(config: PolicyConfig) -> dict:
@@ -80,7 +81,7 @@ def _factory_kwargs(config: PolicyConfig) -> dict:
     if "activation" in kwargs:
         name = kwargs["activation"]
         if name not in brax_networks.ACTIVATION:
-            raise ValueError(f"unknown activation {name!r}; known: {sorted(brax_networks.ACTIVATION)}")
+            raise InputError(f"unknown activation {name!r}; known: {sorted(brax_networks.ACTIVATION)}")
         kwargs["activation"] = brax_networks.ACTIVATION[name]
     return kwargs
 
@@ -213,7 +214,7 @@ def load_policy(directory: str) -> tuple[PolicyConfig, dict, dict]:
     with open(path, encoding="utf-8") as f:
         meta = json.load(f)
     if "config" not in meta:
-        raise ValueError(f"{path}: missing key 'config'")
+        raise InputError(f"{path}: missing key 'config'")
     config = PolicyConfig(**meta["config"])
     tree = load_params(os.path.join(directory, PARAMS_DIR))
     return config, tree, meta.get("metadata", {})

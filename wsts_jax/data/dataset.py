@@ -23,6 +23,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from wsts_jax.errors import InputError
 from wsts_jax.io import atomic_path
 
 D4RL_REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
@@ -32,7 +33,7 @@ _MINARI_FILE = "main_data.hdf5"
 _MINARI_METADATA = "metadata.json"
 
 
-class DatasetError(ValueError):
+class DatasetError(InputError):
     """Bad dataset input; the message names the file, the key and what was expected."""
 
 

@@ -8,6 +8,7 @@ import numpy as np
 from wsts_jax.envs.functional import FunctionalEnv
 from wsts_jax.envs.gym_mjx import FAST_SOLVER, SPECS, GymMJXEnv, load_gym_model
 from wsts_jax.envs.toy import PointMass
+from wsts_jax.errors import InputError
 
 #: Task names ``make_env`` knows. ``"toy"`` is the pure-JAX point mass for fast tests.
 ENV_NAMES: tuple[str, ...] = ("hopper", "walker2d", "halfcheetah", "toy")
@@ -48,10 +49,10 @@ def make_env(name: str, physics: str | None = None, max_steps: int = MAX_STEPS) 
       ValueError: unknown name or physics.
     """
     if name not in ENV_NAMES:
-        raise ValueError(f"unknown environment {name!r}; known: {ENV_NAMES}")
+        raise InputError(f"unknown environment {name!r}; known: {ENV_NAMES}")
     if name == "toy":
         if physics not in (None, "jax"):
-            raise ValueError(f"the toy environment is pure JAX (physics None or 'jax'), got {physics!r}")
+            raise InputError(f"the toy environment is pure JAX (physics None or 'jax'), got {physics!r}")
         return FunctionalEnv(
             name=name,
             physics="jax",
@@ -75,7 +76,7 @@ def make_env(name: str, physics: str | None = None, max_steps: int = MAX_STEPS) 
         low, high = _bounds(brax_env.sys.actuator_ctrlrange)
         obs_dim = jax.eval_shape(brax_env.reset, jax.random.key(0)).obs.shape[-1]
     else:
-        raise ValueError(f"unknown physics {physics!r}; known: {PHYSICS}")
+        raise InputError(f"unknown physics {physics!r}; known: {PHYSICS}")
     return FunctionalEnv(
         name=name,
         physics=physics,
@@ -91,7 +92,7 @@ def make_env(name: str, physics: str | None = None, max_steps: int = MAX_STEPS) 
 def normalized_score(name: str, episode_return):
     """D4RL's normalized score ``100 * (R - R_random) / (R_expert - R_random)`` (array in, array out)."""
     if name not in D4RL_REF:
-        raise ValueError(f"no D4RL reference returns for {name!r}; known: {tuple(D4RL_REF)}")
+        raise InputError(f"no D4RL reference returns for {name!r}; known: {tuple(D4RL_REF)}")
     random_return, expert_return = D4RL_REF[name]
     return 100.0 * (np.asarray(episode_return) - random_return) / (expert_return - random_return)
 
@@ -100,7 +101,7 @@ def action_bounds_of(actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-dimension ``(min [act_dim], max [act_dim])`` of a dataset's ``actions [N, act_dim]``."""
     actions = np.asarray(actions)
     if actions.ndim != 2:
-        raise ValueError(f"actions must be [N, act_dim], got shape {actions.shape}")
+        raise InputError(f"actions must be [N, act_dim], got shape {actions.shape}")
     return actions.min(axis=0), actions.max(axis=0)
 
 
@@ -144,4 +145,4 @@ def check_dataset_matches_env(
                     f" vs {where} low {env.action_low[dims]} high {env.action_high[dims]}"
                 )
     if problems:
-        raise ValueError("dataset does not match the environment: " + "; ".join(problems))
+        raise InputError("dataset does not match the environment: " + "; ".join(problems))

@@ -25,6 +25,7 @@ import numpy as np
 from wsts_jax.configs import EvalConfig, PlannerConfig, to_dict
 from wsts_jax.envs import make_env
 from wsts_jax.envs.registry import check_dataset_matches_env
+from wsts_jax.errors import InputError
 from wsts_jax.evaluation.rollout import init_carry, make_rollout
 from wsts_jax.evaluation.stats import normalized_score
 from wsts_jax.io import write_bytes_atomic, write_json_atomic
@@ -52,15 +53,26 @@ def load_carry(path: str, template: Any) -> Any:
     leaves, treedef = jax.tree_util.tree_flatten(template)
     with np.load(path, allow_pickle=False) as data:
         if len(data.files) != len(leaves):
-            raise ValueError(f"{path}: {len(data.files)} arrays saved, the rollout state has {len(leaves)}")
+            raise InputError(f"{path}: {len(data.files)} arrays saved, the rollout state has {len(leaves)}")
         restored = []
         for i, want in enumerate(leaves):
             got = data[f"leaf_{i:05d}"]
             if got.shape != np.shape(want) or got.dtype != np.asarray(want).dtype:
-                raise ValueError(f"{path}: array {i} is {got.dtype}{list(got.shape)}, expected "
+                raise InputError(f"{path}: array {i} is {got.dtype}{list(got.shape)}, expected "
                                  f"{np.asarray(want).dtype}{list(np.shape(want))}")
             restored.append(jnp.asarray(got))
     return jax.tree_util.tree_unflatten(treedef, restored)
+
+
+def params_digest(params: Any) -> str:
+    """A short content hash of a model's parameters: which model a result came from (``report`` merges the
+    seeds of one model's runs only if they are disjoint)."""
+    digest = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(params):
+        array = np.asarray(leaf)
+        digest.update(f"{array.dtype}{array.shape}".encode())
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()[:16]
 
 
 def result_paths(out: str, deltas: list[float] | None) -> list[str]:
@@ -102,8 +114,8 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     check_dataset_matches_env(model.config.obs_dim, model.config.act_dim, action_bounds, env)
     if ref_returns is None:
         if eval_cfg.env not in D4RL_REF:
-            raise ValueError(f"no reference returns for env {eval_cfg.env!r}: pass ref_returns=(random, expert) "
-                             f"(the CLI's --ref-returns RANDOM,EXPERT)")
+            raise InputError(f"no reference returns for env {eval_cfg.env!r}: pass ref_returns=(random, expert) "
+                             f"(the CLI's --ref-returns=RANDOM,EXPERT)")
         ref_returns = D4RL_REF[eval_cfg.env]
     deltas = [float(planner_cfg.delta)] if not deltas else [float(d) for d in deltas]
     if planner_cfg.method == "embs":
@@ -136,6 +148,7 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     settings = {"planner": to_dict(planner_cfg), "eval": to_dict(eval_cfg), "deltas": deltas,
                 "model": to_dict(model.config), "temperature": model.temperature}
     fingerprint = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+    model_digest = params_digest(model.params)
     state_path = out + ".state.npz"
     meta_path = out + ".state.json"
     steps_done, timing = 0, {"compile_s": 0.0, "run_s": 0.0}
@@ -143,10 +156,12 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
         with open(meta_path) as f:
             meta = json.load(f)
         if meta.get("fingerprint") != fingerprint:
-            raise ValueError(f"{state_path}: saved by an evaluation with other settings; delete it or use the "
+            raise InputError(f"{state_path}: saved by an evaluation with other settings; delete it or use the "
                              f"same settings (saved {meta.get('settings')}, now {settings})")
         carry = shard_batch(load_carry(state_path, carry), mesh)
         steps_done, timing = meta["steps_done"], meta["timing"]
+        # a state saved before run_steps was recorded: every chunk after the first was a run chunk
+        timing.setdefault("run_steps", max(steps_done - eval_cfg.chunk_steps, 0))
         log(f"[evaluate] resumed at step {steps_done}")
 
     os.makedirs(os.path.dirname(os.path.abspath(out)) or ".", exist_ok=True)
@@ -172,7 +187,8 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
                 "planner": planner_cfg.method, "delta": delta if planner_cfg.method == "wsts" else None,
                 "seeds": rows, "device": _device_name(), "complete": complete, "steps_done": steps_done,
                 "reference_returns": list(ref_returns), "planner_config": to_dict(planner_cfg),
-                "eval_config": to_dict(eval_cfg), "temperature": model.temperature, "timing": dict(timing),
+                "eval_config": to_dict(eval_cfg), "temperature": model.temperature, "model_digest": model_digest,
+                "timing": dict(timing),
                 "n_devices": int(mesh.devices.size),
             })
         return out_list

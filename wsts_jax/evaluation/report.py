@@ -18,6 +18,7 @@ from collections.abc import Iterable, Mapping, Sequence
 import numpy as np
 
 from wsts_jax.configs import WSTS_DELTA
+from wsts_jax.errors import InputError
 from wsts_jax.evaluation import plots, stats
 from wsts_jax.io import write_json_atomic, write_text_atomic
 
@@ -31,21 +32,21 @@ DATASET_KIND_ORDER = ("medium-replay", "medium", "medium-expert")
 def validate_result(result: Mapping, source: str = "<result>") -> dict:
     """Check one result dict; raise ValueError naming ``source`` and the offending key."""
     if not isinstance(result, Mapping):
-        raise ValueError(f"{source}: expected a JSON object, got {type(result).__name__}")
+        raise InputError(f"{source}: expected a JSON object, got {type(result).__name__}")
     for key in REQUIRED_KEYS:
         if key not in result:
-            raise ValueError(f"{source}: missing key {key!r}")
+            raise InputError(f"{source}: missing key {key!r}")
     if result["planner"] not in PLANNERS:
-        raise ValueError(f"{source}: key 'planner' must be one of {PLANNERS}, got {result['planner']!r}")
+        raise InputError(f"{source}: key 'planner' must be one of {PLANNERS}, got {result['planner']!r}")
     if result["delta"] is not None and not isinstance(result["delta"], int | float):
-        raise ValueError(f"{source}: key 'delta' must be a number or null, got {result['delta']!r}")
+        raise InputError(f"{source}: key 'delta' must be a number or null, got {result['delta']!r}")
     seeds = result["seeds"]
     if not isinstance(seeds, list) or not seeds:
-        raise ValueError(f"{source}: key 'seeds' must be a non-empty list")
+        raise InputError(f"{source}: key 'seeds' must be a non-empty list")
     for i, s in enumerate(seeds):
         for key in REQUIRED_SEED_KEYS:
             if not isinstance(s, Mapping) or key not in s:
-                raise ValueError(f"{source}: seeds[{i}] missing key {key!r}")
+                raise InputError(f"{source}: seeds[{i}] missing key {key!r}")
     return dict(result)
 
 
@@ -65,9 +66,9 @@ def load_results(paths: Iterable[str | os.PathLike]) -> list[dict]:
             with open(path) as f:
                 data = json.load(f)
         except json.JSONDecodeError as e:
-            raise ValueError(f"{path}: not valid JSON ({e})") from e
+            raise InputError(f"{path}: not valid JSON ({e})") from e
         except UnicodeDecodeError as e:
-            raise ValueError(f"{path}: not a JSON text file (a result file from 'wsts-jax evaluate' was "
+            raise InputError(f"{path}: not a JSON text file (a result file from 'wsts-jax evaluate' was "
                              f"expected)") from e
         result = validate_result(data, source=path)
         result.setdefault("source", path)
@@ -80,22 +81,34 @@ _MERGE_FREE = {"eval_config": ("seed", "n_seeds", "chunk_steps"), "planner_confi
 
 
 def _merge(into: dict, other: Mapping, key) -> dict:
-    """Two results of one (dataset, planner, delta) as one: their seeds, if no seed is in both and their
-    settings agree (up to :data:`_MERGE_FREE`); else a ValueError naming both files."""
+    """Two results of one (dataset, planner, delta) as one cell: their seeds concatenated.
+
+    Refused (an InputError naming both files) where the results were normalized differently (env, physics,
+    reference returns), ran other settings (up to :data:`_MERGE_FREE`), or share a seed while coming from the
+    same model (``model_digest``; files without one count as the same model): the same run passed twice. Runs
+    of different models on the same seeds are independent and merge.
+    """
     a, b = into.get("source", "<result>"), other.get("source", "<result>")
-    seen = {int(s["seed"]) for s in into["seeds"]}
-    both = sorted(seen & {int(s["seed"]) for s in other["seeds"]})
-    if both:
-        raise ValueError(f"{key}: seeds {both} are in both {a} and {b}; pass each run's results once")
+    for name in ("env", "physics", "reference_returns"):
+        if into.get(name) != other.get(name):
+            raise InputError(f"{key}: {a} and {b} differ in {name} ({into.get(name)!r} vs {other.get(name)!r}); "
+                             "only results of the same settings are merged into one cell")
     for section, free in _MERGE_FREE.items():
         x, y = into.get(section), other.get(section)
         if isinstance(x, Mapping) and isinstance(y, Mapping):
             diff = sorted(k for k in set(x) | set(y) if k not in free and x.get(k) != y.get(k))
             if diff:
-                raise ValueError(f"{key}: {a} and {b} differ in {section} {diff} "
+                raise InputError(f"{key}: {a} and {b} differ in {section} {diff} "
                                  f"({[x.get(k) for k in diff]} vs {[y.get(k) for k in diff]}); "
                                  "only results of the same settings are merged into one cell")
-    return {**into, "seeds": list(into["seeds"]) + list(other["seeds"]), "source": f"{a} + {b}"}
+    if into.get("model_digest") == other.get("model_digest"):
+        both = sorted({int(s["seed"]) for s in into["seeds"]} & {int(s["seed"]) for s in other["seeds"]})
+        if both:
+            same = "the same model" if into.get("model_digest") else "files that record no model digest"
+            raise InputError(f"{key}: seeds {both} are in both {a} and {b}, from {same}: the same run passed "
+                             "twice? One model's runs merge only over disjoint seeds")
+    return {**into, "seeds": list(into["seeds"]) + list(other["seeds"]), "source": f"{a} + {b}",
+            "complete": into.get("complete", True) is not False and other.get("complete", True) is not False}
 
 
 def save_result(result: Mapping, path: str | os.PathLike) -> str:
@@ -143,7 +156,7 @@ def select_results(results: Sequence[Mapping], deltas: Mapping[str, float] | Non
         if deltas is not None and dataset in deltas and planner == "wsts":
             want = float(deltas[dataset])
             if want not in by_delta:
-                raise ValueError(f"{dataset}: no wsts result at delta {want}, have {sorted(by_delta)}")
+                raise InputError(f"{dataset}: no wsts result at delta {want}, have {sorted(by_delta)}")
             chosen[(dataset, planner)] = by_delta[want]
         elif len(by_delta) == 1:
             chosen[(dataset, planner)] = next(iter(by_delta.values()))

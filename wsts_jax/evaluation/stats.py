@@ -12,6 +12,8 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
+from wsts_jax.errors import InputError
+
 
 def normalized_score(returns, random_return, expert_return) -> np.ndarray:
     """D4RL normalized score ``100 * (R - R_random) / (R_expert - R_random)`` (broadcasting, float64)."""
@@ -27,7 +29,7 @@ def mean_and_stderr(x) -> tuple[float, float]:
     """
     x = np.asarray(x, np.float64).ravel()
     if x.size == 0:
-        raise ValueError("mean_and_stderr of an empty sample")
+        raise InputError("mean_and_stderr of an empty sample")
     if x.size == 1:
         return float(x[0]), 0.0
     return float(x.mean()), float(x.std(ddof=1) / np.sqrt(x.size))
@@ -45,7 +47,7 @@ def iqm(x, axis=None) -> np.ndarray:
     x = np.moveaxis(x, axis, -1)
     n = x.shape[-1]
     if n == 0:
-        raise ValueError("iqm of an empty sample")
+        raise InputError("iqm of an empty sample")
     g = int(0.25 * n)
     return np.sort(x, axis=-1)[..., g : n - g].mean(axis=-1)
 
@@ -54,11 +56,11 @@ def score_matrix(score_dict: Mapping[str, np.ndarray]) -> np.ndarray:
     """Stack {task: [n_runs]} into ``[n_runs, n_tasks]`` (task order = dict order)."""
     cols = [np.asarray(v, np.float64).ravel() for v in score_dict.values()]
     if not cols:
-        raise ValueError("empty score dict")
+        raise InputError("empty score dict")
     n = {c.size for c in cols}
     if len(n) != 1 or 0 in n:
         sizes = {k: np.size(v) for k, v in score_dict.items()}
-        raise ValueError(f"every task needs the same positive number of runs, got {sizes}")
+        raise InputError(f"every task needs the same positive number of runs, got {sizes}")
     return np.stack(cols, axis=-1)
 
 
@@ -124,9 +126,9 @@ def stratified_bootstrap_ci(
       (point, lower, upper) floats; point = ``metric_fn`` on the original data.
     """
     if not (isinstance(reps, int | np.integer) and reps >= 1):
-        raise ValueError(f"reps = {reps!r}: expected an integer >= 1 (bootstrap replicates)")
+        raise InputError(f"reps = {reps!r}: expected an integer >= 1 (bootstrap replicates)")
     if not 0 < ci < 1:
-        raise ValueError(f"ci = {ci!r}: expected a coverage in (0, 1)")
+        raise InputError(f"ci = {ci!r}: expected a coverage in (0, 1)")
     scores = _as_matrix(score_dict)  # [n_runs, n_tasks]
     n_runs, n_tasks = scores.shape
     rng = np.random.default_rng(seed)

@@ -25,6 +25,7 @@ import numpy as np
 
 from wsts_jax.configs import ModelConfig, from_dict, to_dict
 from wsts_jax.data.discretizer import Discretizer
+from wsts_jax.errors import InputError
 from wsts_jax.io import write_json_atomic
 from wsts_jax.model.gpt import GPT, layout_of
 from wsts_jax.types import TokenLayout
@@ -79,11 +80,11 @@ class TrainedModel:
     def logits(self, tokens) -> jax.Array:
         tokens = jnp.asarray(tokens, jnp.int32)
         if tokens.ndim != 2:
-            raise ValueError(f"tokens must be [batch, length], got shape {tokens.shape}")
+            raise InputError(f"tokens must be [batch, length], got shape {tokens.shape}")
         if tokens.shape[1] > self.config.block_size:
-            raise ValueError(f"length {tokens.shape[1]} exceeds the block size {self.config.block_size}")
+            raise InputError(f"length {tokens.shape[1]} exceeds the block size {self.config.block_size}")
         if tokens.size and (int(tokens.min()) < 0 or int(tokens.max()) > self.config.n_bins):
-            raise ValueError(f"token ids must lie in 0..{self.config.n_bins} (the last is the stop token)")
+            raise InputError(f"token ids must lie in 0..{self.config.n_bins} (the last is the stop token)")
         return _forward(self.config, self.params, tokens)
 
     def save(self, directory: str) -> str:
@@ -115,11 +116,11 @@ def load_model(directory: str) -> TrainedModel:
         meta = json.load(f)
     for key in ("model", "temperature"):
         if key not in meta:
-            raise ValueError(f"{path}: missing key {key!r}")
+            raise InputError(f"{path}: missing key {key!r}")
     config = from_dict(ModelConfig, meta["model"])
     discretizer = Discretizer.load(directory)
     if discretizer.transition_dim != config.transition_dim or discretizer.n_bins != config.n_bins:
-        raise ValueError(f"{directory}: discretizer is [{discretizer.transition_dim} columns, {discretizer.n_bins} "
+        raise InputError(f"{directory}: discretizer is [{discretizer.transition_dim} columns, {discretizer.n_bins} "
                          f"bins] but the model expects [{config.transition_dim}, {config.n_bins}]")
     params = load_params(os.path.join(directory, PARAMS_DIR))
     return TrainedModel(config=config, params=params, discretizer=discretizer,

@@ -56,6 +56,7 @@ from wsts_jax.configs import DataConfig, ModelConfig
 from wsts_jax.data.dataset import OfflineDataset, load_dataset
 from wsts_jax.data.discretizer import Discretizer
 from wsts_jax.data.episodes import Episodes, episodes_from_config
+from wsts_jax.errors import InputError
 from wsts_jax.model.checkpoint import TrainedModel, load_model
 from wsts_jax.model.gpt import attention_mask, init_params, layout_of
 
@@ -92,12 +93,12 @@ def read_tt_args(checkpoint_dir: str) -> dict[str, Any]:
         args = json.load(f)
     missing = [k for k in REQUIRED_ARGS if k not in args]
     if missing:
-        raise ValueError(f"{path}: missing keys {missing}; a TT training args.json has {list(REQUIRED_ARGS)}")
+        raise InputError(f"{path}: missing keys {missing}; a TT training args.json has {list(REQUIRED_ARGS)}")
     if int(args.get("step", 1)) != 1:
-        raise ValueError(f"{path}: step = {args['step']}: only models trained on consecutive transitions "
+        raise InputError(f"{path}: step = {args['step']}: only models trained on consecutive transitions "
                          "(step 1, TT's default) can plan")
     if args.get("discretizer", "QuantileDiscretizer") != "QuantileDiscretizer":
-        raise ValueError(f"{path}: discretizer {args['discretizer']!r}: only QuantileDiscretizer is supported")
+        raise InputError(f"{path}: discretizer {args['discretizer']!r}: only QuantileDiscretizer is supported")
     return args
 
 
@@ -124,7 +125,7 @@ def load_state_dict(path: str) -> dict[str, np.ndarray]:
     torch = require_torch()
     state = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(state, Mapping):
-        raise ValueError(f"{path}: expected a state_dict (a mapping of tensors), got {type(state).__name__}")
+        raise InputError(f"{path}: expected a state_dict (a mapping of tensors), got {type(state).__name__}")
     return {str(k): v.detach().cpu().to(torch.float32).numpy() for k, v in state.items()}
 
 
@@ -198,12 +199,12 @@ def check_state_dict(state: Mapping[str, np.ndarray], config: ModelConfig, where
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
     if missing or unexpected:
-        raise ValueError(f"{where}: keys do not match a TT GPT with {_describe(config)}: "
+        raise InputError(f"{where}: keys do not match a TT GPT with {_describe(config)}: "
                          f"missing keys {missing}, unexpected keys {unexpected}")
     for key, shape in expected.items():
         got = tuple(state[key].shape)
         if got != shape:
-            raise ValueError(f"{where}: key '{key}': expected shape {list(shape)} for {_describe(config)}, "
+            raise InputError(f"{where}: key '{key}': expected shape {list(shape)} for {_describe(config)}, "
                              f"got {list(got)}")
 
 
@@ -219,7 +220,7 @@ def check_attention_masks(state: Mapping[str, np.ndarray], config: ModelConfig, 
         if not np.array_equal(theirs, ours):
             bad = np.argwhere(theirs != ours)
             q, k = (int(x) for x in bad[0])
-            raise ValueError(
+            raise InputError(
                 f"{where}: key '{key}': the attention mask differs from ours (causal, every value column "
                 f"{layout_of(config).value_col} mod {config.transition_dim} hidden) at {len(bad)} entries, first "
                 f"at query {q}, key {k}: TT's buffer says {'visible' if theirs[q, k] else 'hidden'}"
@@ -256,7 +257,7 @@ def check_param_tree(params: Any, config: ModelConfig) -> None:
     ref_shapes = jax.tree_util.tree_map(lambda a: tuple(a.shape), reference)
     got_shapes = jax.tree_util.tree_map(lambda a: tuple(a.shape), params)
     if ref_shapes != got_shapes:
-        raise ValueError(f"converted parameters do not match the Flax GPT: expected {ref_shapes}, got {got_shapes}")
+        raise InputError(f"converted parameters do not match the Flax GPT: expected {ref_shapes}, got {got_shapes}")
 
 
 def _describe(config: ModelConfig) -> str:
@@ -279,7 +280,7 @@ def tt_loaded_dataset(dataset: OfflineDataset, termination_penalty: float | None
     """
     n = dataset.n_transitions - 1
     if n < 1:
-        raise ValueError(f"{dataset.where}: {dataset.n_transitions} transition(s); TT's loader drops the last row, "
+        raise InputError(f"{dataset.where}: {dataset.n_transitions} transition(s); TT's loader drops the last row, "
                          "so at least 2 are needed")
     rewards = dataset.rewards[:n].copy()
     terminals = dataset.terminals[:n]

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from wsts_jax.configs import ModelConfig, PlannerConfig
+from wsts_jax.errors import InputError
 from wsts_jax.planning.beam_search import BeamSearch, PlanInfo, make_select_wsts, select_top_b
 from wsts_jax.planning.decoder import Decoder, gpt_decoder, naive_decoder, resolve_share_prefix
 from wsts_jax.types import TokenLayout
@@ -42,16 +43,16 @@ def make_planner(config: PlannerConfig, layout: TokenLayout, centers: jax.Array,
       unroll: ``lax.scan`` unroll of the per-token loops (fewer, larger kernels against a longer compile).
     """
     if config.horizon < 1 or config.beam_width < 1 or config.n_expand < 1:
-        raise ValueError(f"horizon, beam_width and n_expand must be >= 1, got {config}")
+        raise InputError(f"horizon, beam_width and n_expand must be >= 1, got {config}")
     if config.horizon > 1 and config.context_transitions < 2:
-        raise ValueError(f"context_transitions={config.context_transitions} with horizon {config.horizon}: TT's "
+        raise InputError(f"context_transitions={config.context_transitions} with horizon {config.horizon}: TT's "
                          "crop would leave an empty window after the first planned transition; use >= 2")
     if config.method == "embs":
         select = select_top_b
     elif config.method == "wsts":
         select = make_select_wsts(config.delta if delta is None else delta, config.covariance)
     else:
-        raise ValueError(f"unknown planner method {config.method!r}: expected 'embs' or 'wsts'")
+        raise InputError(f"unknown planner method {config.method!r}: expected 'embs' or 'wsts'")
     search = BeamSearch(layout=layout, config=config, decoder=decoder, centers=jnp.asarray(centers),
                         select=select, unroll=unroll)
 
@@ -80,10 +81,10 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
         :func:`~wsts_jax.planning.decoder.gpt_decoder`). The naive planner has no cache and rejects it.
     """
     if naive and cache_dtype is not None:
-        raise ValueError(f"naive=True keeps no KV cache: cache_dtype={cache_dtype!r} does not apply")
+        raise InputError(f"naive=True keeps no KV cache: cache_dtype={cache_dtype!r} does not apply")
     layout = TokenLayout(model_config.obs_dim, model_config.act_dim, model_config.n_bins)
     if layout.max_window(config.context_transitions) + 1 > model_config.block_size:
-        raise ValueError(
+        raise InputError(
             f"a {config.context_transitions}-transition window ({layout.max_window(config.context_transitions)} "
             f"tokens + 1 spare) exceeds the model's block size {model_config.block_size} "
             f"({model_config.seq_transitions} transitions of {layout.transition_dim} tokens, less one): plan with "

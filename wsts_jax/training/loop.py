@@ -36,6 +36,7 @@ from wsts_jax.data import (
     make_token_store,
     split_holdout,
 )
+from wsts_jax.errors import InputError
 from wsts_jax.io import write_json_atomic, write_text_atomic
 from wsts_jax.model.checkpoint import TrainedModel
 from wsts_jax.model.gpt import GPT, init_params
@@ -88,7 +89,7 @@ def _check_same_run(out_dir: str, record: dict) -> None:
     with open(path) as f:
         old = json.load(f)
     if old.get("dataset_digest", record["dataset_digest"]) != record["dataset_digest"]:
-        raise ValueError(f"{path}: the checkpointed run trained on other data ({old.get('dataset')}, digest "
+        raise InputError(f"{path}: the checkpointed run trained on other data ({old.get('dataset')}, digest "
                          f"{old.get('dataset_digest')}) than {record['dataset']} (digest {record['dataset_digest']}); "
                          "use a new --out directory or the same dataset")
     for key in ("data", "model", "train"):
@@ -97,7 +98,7 @@ def _check_same_run(out_dir: str, record: dict) -> None:
                    if before.get(k) != now.get(k)}
         if changed:
             listed = ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changed.items())
-            raise ValueError(f"{path}: the {key} config differs from the checkpointed run's ({listed}); use a new "
+            raise InputError(f"{path}: the {key} config differs from the checkpointed run's ({listed}); use a new "
                              "--out directory or the same settings")
 
 
@@ -154,7 +155,7 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
     total = -(-total // chunk) * chunk  # whole compiled chunks
     mesh = batch_mesh(n_devices)  # device count and batch split checked before anything is written
     if train_cfg.batch_size % mesh.devices.size:
-        raise ValueError(f"batch size {train_cfg.batch_size} does not split over {mesh.devices.size} devices")
+        raise InputError(f"batch size {train_cfg.batch_size} does not split over {mesh.devices.size} devices")
     record = {"data": to_dict(data_cfg), "model": to_dict(model_cfg), "train": to_dict(train_cfg),
               "dataset": dataset_path, "dataset_digest": dataset_digest(dataset), "env_name": dataset.env_name,
               "n_windows": int(store.n_windows),
