@@ -246,8 +246,7 @@ def cmd_generate(args) -> int:
         raise InputError(f"--dataset must be one of {KINDS}, got {args.dataset!r}")
     if args.n is not None and args.n < 1:
         raise InputError(f"--n must be >= 1 (transitions), got {args.n}")
-    if os.path.isdir(args.out):
-        raise InputError(f"--out {args.out} is a directory; give the hdf5 file to write")
+    check_writable(args.out)
     if os.path.exists(args.out) and not args.force:
         print(f"{args.out} exists (generated once; --force to regenerate)")
         return 0
@@ -258,7 +257,6 @@ def cmd_generate(args) -> int:
     if recorded_physics and physics != recorded_physics:
         print(f"generate: note: the reference returns were measured in physics {recorded_physics!r}, "
               f"the data is made in {physics!r}")
-    check_writable(args.out)
     n = args.n if args.n is not None else D4RL_SIZES[args.dataset]
     where = "" if args.env == "toy" else f" ({physics} physics)"
     print(f"generate: {n} transitions of {args.env}-{args.dataset}{where} in one compiled rollout; "

@@ -279,5 +279,14 @@ def from_dict(cls: type, data: dict[str, Any]) -> Any:
     return cls(**kwargs)
 
 
+def json_changes(before: Any, after: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """Where two JSON trees (e.g. stored configs) differ: ``(dotted path, before, after)`` per differing leaf,
+    recursing into dicts only, keys sorted."""
+    if isinstance(before, dict) and isinstance(after, dict):
+        return [change for k in sorted(set(before) | set(after))
+                for change in json_changes(before.get(k), after.get(k), f"{prefix}{k}.")]
+    return [] if before == after else [(prefix[:-1], before, after)]
+
+
 def dumps(config: Any) -> str:
     return json.dumps(to_dict(config), indent=2, sort_keys=True)

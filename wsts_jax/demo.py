@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wsts_jax.configs import DataConfig, EvalConfig, ModelConfig, PlannerConfig, TrainConfig
+from wsts_jax.configs import DataConfig, EvalConfig, ModelConfig, PlannerConfig, TrainConfig, json_changes
 from wsts_jax.data import OfflineDataset, save_d4rl_hdf5
 from wsts_jax.envs import make_env
 from wsts_jax.errors import InputError
@@ -105,13 +105,6 @@ def reference_returns(env, key: jax.Array, steps: int, n: int = 64) -> tuple[flo
     return float(np.sum(rew_r, axis=1).mean()), float(np.sum(rew_e, axis=1).mean())
 
 
-def _differences(a, b, prefix: str = "") -> list[str]:
-    """Dotted paths where two JSON trees differ, e.g. ``["config.seeds: 5 -> 3"]``."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        return [d for k in sorted(set(a) | set(b)) for d in _differences(a.get(k), b.get(k), f"{prefix}{k}.")]
-    return [] if a == b else [f"{prefix[:-1]}: {a!r} -> {b!r}"]
-
-
 def run_demo(out_dir: str = "wsts-demo", preset: str = "small", log=print) -> dict:
     """Run the four stages; returns paths and the printed table. Every stage writes its artifact to out_dir."""
     from wsts_jax.evaluation.evaluate import evaluate
@@ -129,7 +122,7 @@ def run_demo(out_dir: str = "wsts-demo", preset: str = "small", log=print) -> di
         with open(config_path) as f:
             before = json.load(f)
         if before != settings:
-            changed = ", ".join(_differences(before, settings)[:5])
+            changed = ", ".join(f"{path}: {a!r} -> {b!r}" for path, a, b in json_changes(before, settings)[:5])
             raise InputError(f"{out_dir} holds a demo made with preset {before.get('preset')!r} and other settings "
                              f"({changed}); use another --out for preset {preset!r}, or delete {out_dir}")
     write_json_atomic(config_path, settings)

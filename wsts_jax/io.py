@@ -1,4 +1,5 @@
-"""Atomic file writes: nothing the project writes is ever seen half written.
+"""Atomic file writes: nothing the project writes is ever seen half written. Also :func:`content_digest`, which
+tells one run's inputs (a dataset, a model's parameters) from another's in the files a run writes.
 
 Every writer goes through :func:`atomic_path`: the content is written to a temporary file in the destination's
 directory (same filesystem) and renamed over the destination only once complete; on any error the temporary
@@ -8,11 +9,24 @@ file is removed and the destination is left as it was.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from typing import Any
+
+import numpy as np
+
+
+def content_digest(arrays: Iterable[Any]) -> str:
+    """A short sha256 of arrays' dtypes, shapes and bytes, in order (16 hex digits)."""
+    digest = hashlib.sha256()
+    for array in arrays:
+        array = np.ascontiguousarray(array)
+        digest.update(f"{array.dtype}{array.shape}".encode())
+        digest.update(array.tobytes())
+    return digest.hexdigest()[:16]
 
 
 @contextlib.contextmanager

@@ -28,7 +28,7 @@ from wsts_jax.envs.registry import check_dataset_matches_env
 from wsts_jax.errors import InputError
 from wsts_jax.evaluation.rollout import init_carry, make_rollout
 from wsts_jax.evaluation.stats import normalized_score
-from wsts_jax.io import write_bytes_atomic, write_json_atomic
+from wsts_jax.io import content_digest, write_bytes_atomic, write_json_atomic
 from wsts_jax.model.checkpoint import TrainedModel
 from wsts_jax.planning.planners import make_gpt_planner
 from wsts_jax.sharding import batch_mesh, padded_size, replicate, shard_batch
@@ -62,17 +62,6 @@ def load_carry(path: str, template: Any) -> Any:
                                  f"{np.asarray(want).dtype}{list(np.shape(want))}")
             restored.append(jnp.asarray(got))
     return jax.tree_util.tree_unflatten(treedef, restored)
-
-
-def params_digest(params: Any) -> str:
-    """A short content hash of a model's parameters: which model a result came from (``report`` merges the
-    seeds of one model's runs only if they are disjoint)."""
-    digest = hashlib.sha256()
-    for leaf in jax.tree_util.tree_leaves(params):
-        array = np.asarray(leaf)
-        digest.update(f"{array.dtype}{array.shape}".encode())
-        digest.update(np.ascontiguousarray(array).tobytes())
-    return digest.hexdigest()[:16]
 
 
 def result_paths(out: str, deltas: list[float] | None) -> list[str]:
@@ -148,10 +137,10 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     settings = {"planner": to_dict(planner_cfg), "eval": to_dict(eval_cfg), "deltas": deltas,
                 "model": to_dict(model.config), "temperature": model.temperature}
     fingerprint = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
-    model_digest = params_digest(model.params)
+    model_digest = content_digest(jax.tree_util.tree_leaves(model.params))  # report: which model
     state_path = out + ".state.npz"
     meta_path = out + ".state.json"
-    steps_done, timing = 0, {"compile_s": 0.0, "run_s": 0.0}
+    steps_done, timing = 0, {"compile_s": 0.0, "run_s": 0.0, "run_steps": 0}
     if os.path.exists(state_path) and os.path.exists(meta_path):
         with open(meta_path) as f:
             meta = json.load(f)
@@ -204,10 +193,10 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
         compiling = chunks == 0 and timing["run_s"] == 0.0
         timing["compile_s" if compiling else "run_s"] += seconds
         if not compiling:
-            timing["run_steps"] = timing.get("run_steps", 0) + eval_cfg.chunk_steps  # steps the scan computed
+            timing["run_steps"] += eval_cfg.chunk_steps  # steps the scan computed
         steps_done = min(steps_done + eval_cfg.chunk_steps, eval_cfg.max_steps)  # the env stops at max_steps
         chunks += 1
-        timing["env_steps_per_s"] = timing.get("run_steps", 0) * total / max(timing["run_s"], 1e-9)
+        timing["env_steps_per_s"] = timing["run_steps"] * total / max(timing["run_s"], 1e-9)
         save_carry(state_path, carry)
         write_json_atomic(meta_path, {"fingerprint": fingerprint, "settings": settings, "steps_done": steps_done,
                                       "timing": timing})

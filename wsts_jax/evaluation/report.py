@@ -17,7 +17,7 @@ from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from wsts_jax.configs import WSTS_DELTA
+from wsts_jax.configs import WSTS_DELTA, json_changes
 from wsts_jax.errors import InputError
 from wsts_jax.evaluation import plots, stats
 from wsts_jax.io import write_json_atomic, write_text_atomic
@@ -96,10 +96,10 @@ def _merge(into: dict, other: Mapping, key) -> dict:
     for section, free in _MERGE_FREE.items():
         x, y = into.get(section), other.get(section)
         if isinstance(x, Mapping) and isinstance(y, Mapping):
-            diff = sorted(k for k in set(x) | set(y) if k not in free and x.get(k) != y.get(k))
+            diff = [change for change in json_changes(dict(x), dict(y)) if change[0] not in free]
             if diff:
-                raise InputError(f"{key}: {a} and {b} differ in {section} {diff} "
-                                 f"({[x.get(k) for k in diff]} vs {[y.get(k) for k in diff]}); "
+                raise InputError(f"{key}: {a} and {b} differ in {section} {[k for k, _, _ in diff]} "
+                                 f"({[old for _, old, _ in diff]} vs {[new for _, _, new in diff]}); "
                                  "only results of the same settings are merged into one cell")
     if into.get("model_digest") == other.get("model_digest"):
         both = sorted({int(s["seed"]) for s in into["seeds"]} & {int(s["seed"]) for s in other["seeds"]})

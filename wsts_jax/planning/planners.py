@@ -42,8 +42,6 @@ def make_planner(config: PlannerConfig, layout: TokenLayout, centers: jax.Array,
       delta: WSTS risk aversion, overriding ``config.delta``; may be traced (vmap over deltas).
       unroll: ``lax.scan`` unroll of the per-token loops (fewer, larger kernels against a longer compile).
     """
-    if config.horizon < 1 or config.beam_width < 1 or config.n_expand < 1:
-        raise InputError(f"horizon, beam_width and n_expand must be >= 1, got {config}")
     if config.horizon > 1 and config.context_transitions < 2:
         raise InputError(f"context_transitions={config.context_transitions} with horizon {config.horizon}: TT's "
                          "crop would leave an empty window after the first planned transition; use >= 2")

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import json
 import os
 import time
@@ -25,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from wsts_jax.configs import DataConfig, ModelConfig, TrainConfig, to_dict
+from wsts_jax.configs import DataConfig, ModelConfig, TrainConfig, json_changes, to_dict
 from wsts_jax.data import (
     Discretizer,
     OfflineDataset,
@@ -36,8 +35,9 @@ from wsts_jax.data import (
     make_token_store,
     split_holdout,
 )
+from wsts_jax.data.dataset import D4RL_REQUIRED_KEYS
 from wsts_jax.errors import InputError
-from wsts_jax.io import write_json_atomic, write_text_atomic
+from wsts_jax.io import content_digest, write_json_atomic, write_text_atomic
 from wsts_jax.model.checkpoint import TrainedModel
 from wsts_jax.model.gpt import GPT, init_params
 from wsts_jax.sharding import batch_mesh, replicate
@@ -71,16 +71,6 @@ def _restore(manager, template: TrainState) -> TrainState:
     return manager.restore(manager.latest_step(), args=ocp.args.StandardRestore(template))
 
 
-def dataset_digest(dataset: OfflineDataset) -> str:
-    """A short content hash of a dataset's arrays (what a resumed run must train on again)."""
-    digest = hashlib.sha256()
-    for key in ("observations", "actions", "rewards", "terminals", "timeouts"):
-        array = np.ascontiguousarray(getattr(dataset, key))
-        digest.update(f"{key}{array.dtype}{array.shape}".encode())
-        digest.update(array.tobytes())
-    return digest.hexdigest()[:16]
-
-
 def _check_same_run(out_dir: str, record: dict) -> None:
     """A resumed run must use the same configs and the same data as the one that wrote the checkpoint."""
     path = os.path.join(out_dir, TRAIN_JSON)
@@ -93,11 +83,9 @@ def _check_same_run(out_dir: str, record: dict) -> None:
                          f"{old.get('dataset_digest')}) than {record['dataset']} (digest {record['dataset_digest']}); "
                          "use a new --out directory or the same dataset")
     for key in ("data", "model", "train"):
-        before, now = old.get(key) or {}, record[key]
-        changed = {k: (before.get(k), now.get(k)) for k in sorted(set(before) | set(now))
-                   if before.get(k) != now.get(k)}
+        changed = json_changes(old.get(key) or {}, record[key])
         if changed:
-            listed = ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changed.items())
+            listed = ", ".join(f"{k} {a!r} -> {b!r}" for k, a, b in changed)
             raise InputError(f"{path}: the {key} config differs from the checkpointed run's ({listed}); use a new "
                              "--out directory or the same settings")
 
@@ -157,7 +145,8 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
     if train_cfg.batch_size % mesh.devices.size:
         raise InputError(f"batch size {train_cfg.batch_size} does not split over {mesh.devices.size} devices")
     record = {"data": to_dict(data_cfg), "model": to_dict(model_cfg), "train": to_dict(train_cfg),
-              "dataset": dataset_path, "dataset_digest": dataset_digest(dataset), "env_name": dataset.env_name,
+              "dataset": dataset_path, "env_name": dataset.env_name,
+              "dataset_digest": content_digest(getattr(dataset, key) for key in D4RL_REQUIRED_KEYS),
               "n_windows": int(store.n_windows),
               "schedule": {"warmup_steps": warmup, "decay_end_steps": final, "total_steps": total}}
     record = json.loads(json.dumps(record))  # the JSON view (tuples -> lists), as it is stored
