@@ -116,7 +116,8 @@ def main():
                         block(fn(params, tokens, lengths, keys))
                 events, lines = kernel_events(trace_dir)
             case = {"config": name, "batch": batch, "method": args.method, "dtype": args.dtype,
-                    "share_prefix": share, "attention": args.attention, "tag": args.tag, "compile_s": compile_s,
+                    "share_prefix": share, "attention": args.attention, "tag": args.tag,
+                    "xla_flags": os.environ.get("XLA_FLAGS", ""), "compile_s": compile_s,
                     "wall_ms": wall_ms, "device_lines": sorted(set(lines)),
                     **summarise(events, args.calls, args.top)}
             results["cases"].append(case)
