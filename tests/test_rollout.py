@@ -1,5 +1,6 @@
 """MPC rollouts: context buffer, scan vs Python loop, early termination, resume, Brax halfcheetah end to end."""
 
+import dataclasses
 import json
 import os
 
@@ -132,10 +133,40 @@ def test_evaluate_resumes_after_interruption(tmp_path):
     np.testing.assert_allclose([s["score"] for s in full["seeds"]],
                                [100 * s["return"] / 12.0 for s in full["seeds"]], rtol=1e-6)
     evaluate(model, TINY_PLAN, cfg, out, ref_returns=ref, progress=False, log=lambda *_: None,
-             stop_after_chunks=1)
+             stop_after_chunks=1, force=True)  # a finished run starts again only when forced
     with pytest.raises(ValueError, match="other settings"):
         evaluate(model, PlannerConfig(method="embs", horizon=2, beam_width=2, n_expand=2), cfg, out,
                  ref_returns=ref, progress=False, log=lambda *_: None)
+
+
+def test_a_finished_evaluation_is_not_recomputed(tmp_path, monkeypatch):
+    import wsts_jax.evaluation.evaluate as ev
+
+    model = toy_model()
+    cfg = EvalConfig(env="toy", physics=None, n_seeds=2, max_steps=4, chunk_steps=4)
+    out = str(tmp_path / "r.json")
+    kw = dict(ref_returns=(0.0, 4.0), progress=False, log=lambda *_: None)
+    first = evaluate(model, TINY_PLAN, cfg, out, **kw)[0]
+    assert first["complete"]
+
+    def no_rollout(*args, **kwargs):
+        raise AssertionError("recomputed a finished evaluation")
+
+    monkeypatch.setattr(ev, "make_rollout", no_rollout)
+    logs = []
+    again = evaluate(model, TINY_PLAN, cfg, out, **{**kw, "log": logs.append})[0]
+    assert again == first and "already complete" in logs[0]
+    with pytest.raises(AssertionError, match="recomputed"):  # force, other settings, another model: recompute
+        evaluate(model, TINY_PLAN, cfg, out, force=True, **kw)
+    with pytest.raises(AssertionError, match="recomputed"):
+        evaluate(model, TINY_PLAN, dataclasses.replace(cfg, seed=1), out, **kw)
+    with pytest.raises(AssertionError, match="recomputed"):
+        evaluate(toy_model(seed=1), TINY_PLAN, cfg, out, **kw)
+    partial = json.load(open(out)) | {"complete": False}
+    with open(out, "w") as f:
+        json.dump(partial, f)
+    with pytest.raises(AssertionError, match="recomputed"):
+        evaluate(model, TINY_PLAN, cfg, out, **kw)
 
 
 def test_steps_done_stops_at_the_episode_limit(tmp_path):

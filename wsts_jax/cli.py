@@ -179,7 +179,7 @@ def cmd_evaluate(args) -> int:
     if ref is None and model.metadata.get("reference_returns"):
         ref = tuple(model.metadata["reference_returns"])
     results = evaluate(model, planner_cfg, eval_cfg, args.out, dataset=dataset, deltas=deltas, ref_returns=ref,
-                       progress=not args.no_progress, n_devices=args.devices)
+                       progress=not args.no_progress, n_devices=args.devices, force=args.force)
     for r in results:
         scores = [s["score"] for s in r["seeds"]]
         print(json.dumps({"dataset": r["dataset"], "planner": r["planner"], "delta": r["delta"],
@@ -336,6 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset-name", help="dataset name recorded in the results")
     p.add_argument("--out", required=True, help="result JSON (resumes from <out>.state.npz)")
     p.add_argument("--devices", type=int, help="spread seeds x deltas over this many devices (default: all)")
+    p.add_argument("--force", action="store_true",
+                   help="recompute even if --out already holds a complete result of these settings and model")
     p.add_argument("--no-progress", action="store_true")
     add_config_args(p, PlannerConfig, prefix="plan-", skip=("method",))
     p.set_defaults(fn=cmd_evaluate)

@@ -71,10 +71,26 @@ def result_paths(out: str, deltas: list[float] | None) -> list[str]:
     return [f"{stem}.delta-{d:g}.json" for d in deltas]
 
 
+def _finished_results(paths: list[str], fingerprint: str, model_digest: str) -> list[dict] | None:
+    """The contents of ``paths`` if every one is a complete result of the same settings and model, else None."""
+    found = []
+    for path in paths:
+        try:
+            with open(path) as f:
+                result = json.load(f)
+        except (OSError, ValueError):
+            return None
+        if not (isinstance(result, dict) and result.get("complete") is True
+                and result.get("settings_fingerprint") == fingerprint and result.get("model_digest") == model_digest):
+            return None
+        found.append(result)
+    return found
+
+
 def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConfig, out: str,
              dataset: str | None = None, deltas: list[float] | None = None,
              ref_returns: tuple[float, float] | None = None, progress: bool = True, log=print,
-             stop_after_chunks: int | None = None, n_devices: int | None = None) -> list[dict]:
+             stop_after_chunks: int | None = None, n_devices: int | None = None, force: bool = False) -> list[dict]:
     """Evaluate a planner by MPC for ``eval_cfg.n_seeds`` seeds (times ``deltas``) in one compiled batch.
 
     Args:
@@ -89,6 +105,8 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
       n_devices: spread the batch (seeds x deltas) over this many devices with ``jax.sharding`` (default: all
         visible devices). The batch is padded to a multiple of the device count; padded episodes are dropped.
         Results do not depend on the device count.
+      force: recompute even if every result file is already complete for these settings and this model
+        (otherwise such a run returns the files' contents without compiling anything).
 
     Returns:
       One result dict per delta (the contents of the result files).
@@ -119,6 +137,19 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
 
     make_plan(deltas[0])  # the planner's own checks (window vs block size, ...) before anything is compiled
 
+    settings = {"planner": to_dict(planner_cfg), "eval": to_dict(eval_cfg), "deltas": deltas,
+                "model": to_dict(model.config), "temperature": model.temperature}
+    fingerprint = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+    model_digest = content_digest(jax.tree_util.tree_leaves(model.params))  # report: which model
+    state_path = out + ".state.npz"
+    meta_path = out + ".state.json"
+    paths = result_paths(out, deltas if n_deltas > 1 else None)
+    if not force and not os.path.exists(state_path):
+        finished = _finished_results(paths, fingerprint, model_digest)
+        if finished is not None:
+            log(f"[evaluate] {', '.join(paths)}: already complete for these settings and this model; "
+                f"nothing to do (force=True, the CLI's --force, recomputes)")
+            return finished
     run_chunk = jax.jit(make_rollout(env, layout, model.discretizer, make_plan, planner_cfg.context_transitions,
                                      eval_cfg.chunk_steps))
     mesh = batch_mesh(n_devices)
@@ -134,12 +165,6 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     carry = shard_batch(carry, mesh)
     params = replicate(model.params, mesh)
 
-    settings = {"planner": to_dict(planner_cfg), "eval": to_dict(eval_cfg), "deltas": deltas,
-                "model": to_dict(model.config), "temperature": model.temperature}
-    fingerprint = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
-    model_digest = content_digest(jax.tree_util.tree_leaves(model.params))  # report: which model
-    state_path = out + ".state.npz"
-    meta_path = out + ".state.json"
     steps_done, timing = 0, {"compile_s": 0.0, "run_s": 0.0, "run_steps": 0}
     if os.path.exists(state_path) and os.path.exists(meta_path):
         with open(meta_path) as f:
@@ -154,7 +179,6 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
         log(f"[evaluate] resumed at step {steps_done}")
 
     os.makedirs(os.path.dirname(os.path.abspath(out)) or ".", exist_ok=True)
-    paths = result_paths(out, deltas if n_deltas > 1 else None)
 
     def results(complete: bool) -> list[dict]:
         host = jax.device_get(carry)
@@ -177,7 +201,7 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
                 "seeds": rows, "device": _device_name(), "complete": complete, "steps_done": steps_done,
                 "reference_returns": list(ref_returns), "planner_config": to_dict(planner_cfg),
                 "eval_config": to_dict(eval_cfg), "temperature": model.temperature, "model_digest": model_digest,
-                "timing": dict(timing),
+                "settings_fingerprint": fingerprint, "timing": dict(timing),
                 "n_devices": int(mesh.devices.size),
             })
         return out_list
