@@ -1,5 +1,7 @@
 """Planners: filters, TT's window rule, cached vs naive decode, a Python-loop TT reference, fake models."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -374,6 +376,25 @@ def test_bf16_cache_is_stored_in_bf16(params, attention):
         assert np.isfinite(float(info.predicted_return))
     with pytest.raises(ValueError, match="cache_dtype='bfloat16'"):
         gpt_decoder(MODEL, attention="fused", cache_dtype="bfloat16")
+
+
+def test_planner_config_cache_dtype_is_the_planners(params):
+    """PlannerConfig.cache_dtype (the CLI's --plan-cache-dtype) plans as the explicit argument does, and differs
+    from the float32 cache's plan only through the cache (same key)."""
+    tokens, length = _window(5)
+    config = PlannerConfig(method="embs", horizon=3, beam_width=4, n_expand=2)
+    key = jax.random.PRNGKey(3)
+    by_arg = jax.jit(make_gpt_planner(config, MODEL, CENTERS, cache_dtype="bfloat16"))(params, tokens, length, key)
+    bf16 = dataclasses.replace(config, cache_dtype="bfloat16")
+    by_cfg = jax.jit(make_gpt_planner(bf16, MODEL, CENTERS))(params, tokens, length, key)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, by_arg, by_cfg)
+    fp32 = jax.jit(make_gpt_planner(bf16, MODEL, CENTERS, cache_dtype="float32"))(params, tokens, length, key)
+    plain = jax.jit(make_gpt_planner(config, MODEL, CENTERS))(params, tokens, length, key)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, fp32, plain)  # the argument overrides the config
+    with pytest.raises(ValueError, match="keeps no KV cache"):
+        make_gpt_planner(bf16, MODEL, CENTERS, naive=True)
+    with pytest.raises(ValueError, match="cache_dtype"):
+        PlannerConfig(cache_dtype="float16")
 
 
 def test_share_prefix_resolution():

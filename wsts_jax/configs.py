@@ -165,6 +165,7 @@ class PlannerConfig:
     discount: float = 0.99
     delta: float = 1.0  # WSTS risk aversion; 0 = greedy argmax of the mean
     covariance: Literal["diagonal", "qp"] = "diagonal"  # closed form, or jaxopt's OSQP on the same problem
+    cache_dtype: Literal["float32", "bfloat16"] | None = None  # KV-cache storage (none: the model's dtype)
 
     def __post_init__(self):
         _check_fields(self, {"horizon": _POSITIVE_INT, "beam_width": _POSITIVE_INT, "n_expand": _POSITIVE_INT,

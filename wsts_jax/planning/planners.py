@@ -75,9 +75,10 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
       attention: decode attention kernel, ``"dot"`` / ``"reduce"`` / ``"fused"`` (one Pallas kernel for all
         blocks; implies ``share_prefix=False``); ``None``: the backend's default.
       unroll: see :func:`make_planner`.
-      cache_dtype: KV-cache storage type (``None``: the model's dtype; see
-        :func:`~wsts_jax.planning.decoder.gpt_decoder`). The naive planner has no cache and rejects it.
+      cache_dtype: KV-cache storage type, overriding ``config.cache_dtype`` (both ``None``: the model's dtype;
+        see :func:`~wsts_jax.planning.decoder.gpt_decoder`). The naive planner has no cache and rejects it.
     """
+    cache_dtype = config.cache_dtype if cache_dtype is None else cache_dtype
     if naive and cache_dtype is not None:
         raise InputError(f"naive=True keeps no KV cache: cache_dtype={cache_dtype!r} does not apply")
     layout = TokenLayout(model_config.obs_dim, model_config.act_dim, model_config.n_bins)
