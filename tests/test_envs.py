@@ -377,3 +377,13 @@ def test_normalized_score():
     np.testing.assert_allclose(normalized_score("hopper", 3234.3 / 2 - 20.272305 / 2), 50.0)
     with pytest.raises(ValueError):
         normalized_score("toy", 1.0)
+
+
+def test_importing_the_envs_prints_nothing():
+    """mujoco.mjx's "Failed to import warp" lines (Warp is an optional backend) stay off stdout."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", "import wsts_jax.envs, wsts_jax.behavior"], capture_output=True,
+                         text=True, check=True)
+    assert out.stdout == ""

@@ -8,6 +8,7 @@
 - ``brax_compat.brax_jax_compat``: the ``jax.device_put_replicated`` shim Brax 0.14.2 needs on jax >= 0.10.
 """
 
+import wsts_jax.quiet_mjx  # noqa: F401  (first: before brax imports mujoco.mjx)
 from wsts_jax.behavior.brax_compat import brax_jax_compat, device_put_replicated
 from wsts_jax.behavior.datasets import (
     KINDS,

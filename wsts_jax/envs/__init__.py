@@ -5,6 +5,7 @@
 the 1000-step limit), zero reward once done, and no auto-reset.
 """
 
+import wsts_jax.quiet_mjx  # noqa: F401  (first: before brax imports mujoco.mjx)
 from wsts_jax.envs.functional import EnvState, FunctionalEnv
 from wsts_jax.envs.gym_mjx import SPECS, GymMJXEnv, LocomotionSpec
 from wsts_jax.envs.registry import (
