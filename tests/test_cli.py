@@ -101,4 +101,4 @@ def test_generate_random_dataset_and_missing_policies(tmp_path, capsys):
         assert message in capsys.readouterr().err
     assert cli.main(["generate", "--env", "toy", "--dataset", "medium", "--out", str(tmp_path / "m.hdf5"),
                      "--policies", str(tmp_path)]) == 2
-    assert "no behaviour policies" in capsys.readouterr().err
+    assert "no behaviour policies" in (err := capsys.readouterr().err) and "wsts-jax demo" in err

@@ -221,7 +221,9 @@ def behaviour_policies(root: str, env: str, kind: str):
     base = os.path.join(root, env)
     if kind != "random" and not os.path.isdir(base):
         raise InputError(f"no behaviour policies for {env!r} under {root} (expected {base}/medium, "
-                         f"{base}/expert, {base}/replay/step_*); train them with benchmarks/gen_datasets.py")
+                         f"{base}/expert, {base}/replay/step_*); train them with benchmarks/gen_datasets.py"
+                         + ("; the toy's offline data comes from `wsts-jax demo` (PD controllers: "
+                            "<out>/toy-mixed.hdf5), and --dataset random works here" if env == "toy" else ""))
     refs_path = os.path.join(base, "reference_returns.json")
     record = json.load(open(refs_path)) if os.path.exists(refs_path) else {}
     refs, physics = record.get("reference_returns"), record.get("physics")
