@@ -17,8 +17,8 @@ from wsts_jax.planning.decoder import (
     make_window,
     resolve_share_prefix,
 )
-from wsts_jax.planning.filters import FILTERED_LOGIT, cdf_filter, top_k_filter
-from wsts_jax.planning.planners import make_gpt_planner, make_planner
+from wsts_jax.planning.filters import FILTERED_LOGIT, cdf_filter, sample_token, top_k_filter
+from wsts_jax.planning.planners import decode_tokens, make_gpt_planner, make_planner
 from wsts_jax.types import TokenLayout
 
 LAYOUT = TokenLayout(obs_dim=3, act_dim=2, n_bins=10)  # T = 7
@@ -111,17 +111,18 @@ def _window(n_past, key=1):
     return make_window(LAYOUT, 5, past, jnp.int32(n_past), jnp.array([1, 2, 3]))
 
 
-@pytest.mark.parametrize(("method", "n_past", "context"),
-                         [("embs", 5, 5), ("wsts", 0, 5), ("wsts", 5, 5), ("embs", 1, 2), ("wsts", 3, 3)])
-def test_cached_planner_equals_naive_planner(params, method, n_past, context):
+@pytest.mark.parametrize(("method", "n_past", "context", "temperature"),
+                         [("embs", 5, 5, 1.0), ("wsts", 0, 5, 1.0), ("wsts", 5, 5, 1.0), ("embs", 1, 2, 1.0),
+                          ("wsts", 3, 3, 1.0), ("wsts", 5, 5, 2.5)])
+def test_cached_planner_equals_naive_planner(params, method, n_past, context, temperature):
     """Same key, same plan: the KV cache (re-encoded at each crop, over the slots the crop can leave filled) is
-    exact, for TT's 5-transition window and shorter ones."""
+    exact, for TT's 5-transition window and shorter ones, and both apply the model's calibration temperature."""
     config = PlannerConfig(method=method, horizon=5, beam_width=4, n_expand=2, delta=0.5,
                            context_transitions=context)
     past = jax.random.randint(jax.random.PRNGKey(1), (5, LAYOUT.transition_dim), 0, 10)
     tokens, length = make_window(LAYOUT, context, past, jnp.int32(n_past), jnp.array([1, 2, 3]))
-    fast = jax.jit(make_gpt_planner(config, MODEL, CENTERS))
-    slow = jax.jit(make_gpt_planner(config, MODEL, CENTERS, naive=True))
+    fast = jax.jit(make_gpt_planner(config, MODEL, CENTERS, temperature))
+    slow = jax.jit(make_gpt_planner(config, MODEL, CENTERS, temperature, naive=True))
     a_fast, info_fast = fast(params, tokens, length, jax.random.PRNGKey(7))
     a_slow, info_slow = slow(params, tokens, length, jax.random.PRNGKey(7))
     np.testing.assert_array_equal(info_fast.plan, info_slow.plan)
@@ -264,6 +265,110 @@ def test_fake_model_exact_plan(method, covariance, delta):
     v0 = float(CENTERS[LAYOUT.value_col, 0])
     expected = sum(0.99**i * r2 for i in range(3)) + 0.99**3 * v0  # hand value: 3 rewards + terminal value
     np.testing.assert_allclose(float(info.predicted_return), expected, rtol=1e-5)
+
+
+# Per-column centres (each column its own offset), so that a moment taken over the wrong column's centres shows.
+OFFSET_CENTERS = CENTERS + 0.1 * jnp.arange(LAYOUT.transition_dim, dtype=jnp.float32)[:, None]
+
+
+def _risky_or_safe(tokens, position):
+    """a_0 in bins {1, 2} (equal odds), a_1 always bin 1. Reward: a_0 = 2 ("risky") puts 0.6 on bin 9 and 0.4 on
+    bin 0, a_0 = 1 ("safe") is one-hot on bin 5. Value: 0.5 on bins 3 and 6. Observations: bin 0."""
+    K, T = LAYOUT.n_classes, LAYOUT.transition_dim
+    col = (position + 1) % T
+    none = jnp.full((K,), -jnp.inf)
+    a0 = none.at[1].set(0.0).at[2].set(0.0)
+    a1 = none.at[1].set(0.0)
+    risky = none.at[9].set(jnp.log(0.6)).at[0].set(jnp.log(0.4))
+    safe = none.at[5].set(0.0)
+    reward = jnp.where(tokens[position - 1] == 2, risky, safe)  # position: the a_1 token; a_0 before it
+    value = none.at[3].set(jnp.log(0.5)).at[6].set(jnp.log(0.5))
+    obs = none.at[0].set(0.0)
+    a0_col = LAYOUT.obs_dim
+    return jnp.select([col == a0_col, col == a0_col + 1, col == LAYOUT.reward_col, col == LAYOUT.value_col],
+                      [a0, a1, reward, value], obs)
+
+
+def _risky_or_safe_moments():
+    """Hand-computed (E, Var) of the risky and safe rewards and of the value, over OFFSET_CENTERS."""
+    c = np.asarray(OFFSET_CENTERS, np.float64)
+    r, v = c[LAYOUT.reward_col], c[LAYOUT.value_col]
+    risky = (0.6 * r[9] + 0.4 * r[0], 0.6 * 0.4 * (r[9] - r[0]) ** 2)
+    safe = (r[5], 0.0)
+    value = (0.5 * (v[3] + v[6]), 0.25 * (v[6] - v[3]) ** 2)
+    return risky, safe, value
+
+
+def test_fake_model_moments_by_hand():
+    """EM-BS on the risky/safe model keeps the risky action (higher mean) at both steps. The executed plan's
+    mean and variance equal WSTS's asset formulas worked by hand: mu = E r_0 + g E r_1 + g^2 E V and
+    sigma^2 = Var r_0 + g^-2 Var r_1 + g^-4 Var V, each over its own column's bin centres; the action returned is
+    the executed plan's first action."""
+    g = 0.99
+    config = PlannerConfig(method="embs", horizon=2, beam_width=4, n_expand=4, cdf_act=None, discount=g)
+    plan = jax.jit(make_planner(config, LAYOUT, OFFSET_CENTERS, _fake_decoder(_risky_or_safe)))
+    action, info = plan(None, *_window(2), jax.random.PRNGKey(0))
+    (r_mean, r_var), _, (v_mean, v_var) = _risky_or_safe_moments()
+    np.testing.assert_array_equal(np.asarray(info.plan[:, LAYOUT.obs_dim]), 2)
+    best = int(np.argmax(np.asarray(info.mu)))
+    np.testing.assert_allclose(float(info.predicted_return), r_mean + g * r_mean + g**2 * v_mean, rtol=1e-5)
+    np.testing.assert_allclose(float(info.var[best]), r_var + g**-2 * r_var + g**-4 * v_var, rtol=1e-5)
+    np.testing.assert_allclose(action, decode_tokens(OFFSET_CENTERS, info.plan[0, LAYOUT.act_slice],
+                                                     LAYOUT.act_slice))
+    np.testing.assert_allclose(action, [OFFSET_CENTERS[LAYOUT.obs_dim, 2], OFFSET_CENTERS[LAYOUT.obs_dim + 1, 1]])
+
+
+def test_wsts_executes_the_top_weight_not_the_top_mean():
+    """One step, delta 10: the risky candidates have the higher mean, but the mean-variance weights favour the
+    safe ones, and the executed plan is the candidate of largest weight, so its first action is safe. The key is
+    one where candidate 0 is risky, so returning candidate 0's action instead of the executed one would show."""
+    g = 0.99
+    config = PlannerConfig(method="wsts", horizon=1, beam_width=2, n_expand=4, cdf_act=None, discount=g, delta=10.0)
+    plan = jax.jit(make_planner(config, LAYOUT, OFFSET_CENTERS, _fake_decoder(_risky_or_safe)))
+    (r_mean, r_var), (s_mean, _), (v_mean, v_var) = _risky_or_safe_moments()
+    mu_risky, mu_safe = r_mean + g * v_mean, s_mean + g * v_mean
+    for seed in range(50):
+        action, info = plan(None, *_window(2), jax.random.PRNGKey(seed))
+        mu = np.asarray(info.mu)
+        if np.isclose(mu[0], mu_risky) and np.isclose(mu, mu_safe).any():
+            break
+    else:
+        pytest.fail("no key gave a risky candidate 0 beside a safe one")
+    np.testing.assert_allclose(mu.max(), mu_risky, rtol=1e-5)
+    np.testing.assert_allclose(float(info.predicted_return), mu_safe, rtol=1e-5)
+    np.testing.assert_allclose(float(info.predicted_std), np.sqrt(g**-2 * v_var), rtol=1e-5)
+    assert int(info.plan[0, LAYOUT.obs_dim]) == 1
+    np.testing.assert_allclose(action, [OFFSET_CENTERS[LAYOUT.obs_dim, 1], OFFSET_CENTERS[LAYOUT.obs_dim + 1, 1]])
+    w = np.asarray(info.weights)
+    assert w[np.isclose(mu, mu_safe)].min() > w[np.isclose(mu, mu_risky)].max()
+
+
+@pytest.mark.parametrize("attention", ["dot", "reduce"])
+def test_every_decoder_callback_applies_the_temperature(params, attention):
+    """The calibration temperature divides the logits of every callback (encode, the prefix re-encode, decode,
+    branch decode): a plan can hide a missing one (the obs tokens are argmaxed), so each is checked alone."""
+    tokens, length = _window(3)
+    out = {}
+    for temperature in (1.0, 2.5):
+        dec = gpt_decoder(MODEL, temperature, branch_slots=3, attention=attention)
+        enc, cache = dec.encode(params, tokens, length)
+        pre, _ = dec.encode_within(params, tokens, length, tokens.shape[-1] - LAYOUT.transition_dim)
+        step, cache = dec.decode(params, jnp.int32(1), length, cache)
+        branch = dec.make_branch(cache, length + 1)
+        br, _ = dec.step_branch(params, jnp.int32(2), length + 1, cache, branch)
+        out[temperature] = (enc, pre, step, br)
+    for one, hot in zip(out[1.0], out[2.5], strict=True):
+        np.testing.assert_allclose(hot, one / 2.5, rtol=1e-5, atol=1e-6)
+
+
+def test_sample_token_divides_by_the_temperature():
+    logits = jnp.log(jnp.array([0.1, 0.2, 0.3, 0.4]))
+    keys = jax.random.split(jax.random.PRNGKey(0), 200)
+    hot = jax.vmap(lambda k: sample_token(k, logits, None, None, 3.0))(keys)
+    want = jax.vmap(lambda k: jax.random.categorical(k, logits / 3.0))(keys)
+    plain = jax.vmap(lambda k: sample_token(k, logits, None, None, 1.0))(keys)
+    np.testing.assert_array_equal(hot, want)
+    assert (np.asarray(hot) != np.asarray(plain)).any()
 
 
 def test_one_step_plan_is_brute_force_argmax(params):
