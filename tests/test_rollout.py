@@ -162,6 +162,10 @@ def test_a_finished_evaluation_is_not_recomputed(tmp_path, monkeypatch):
         evaluate(model, TINY_PLAN, dataclasses.replace(cfg, seed=1), out, **kw)
     with pytest.raises(AssertionError, match="recomputed"):
         evaluate(toy_model(seed=1), TINY_PLAN, cfg, out, **kw)
+    with pytest.raises(AssertionError, match="recomputed"):  # scores against other reference returns
+        evaluate(model, TINY_PLAN, cfg, out, **{**kw, "ref_returns": (0.0, 8.0)})
+    with pytest.raises(AssertionError, match="recomputed"):
+        evaluate(model, TINY_PLAN, cfg, out, dataset="renamed", **kw)
     partial = json.load(open(out)) | {"complete": False}
     with open(out, "w") as f:
         json.dump(partial, f)

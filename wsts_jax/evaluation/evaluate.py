@@ -71,8 +71,10 @@ def result_paths(out: str, deltas: list[float] | None) -> list[str]:
     return [f"{stem}.delta-{d:g}.json" for d in deltas]
 
 
-def _finished_results(paths: list[str], fingerprint: str, model_digest: str) -> list[dict] | None:
-    """The contents of ``paths`` if every one is a complete result of the same settings and model, else None."""
+def _finished_results(paths: list[str], expected: dict[str, Any]) -> list[dict] | None:
+    """The contents of ``paths`` if every one is a complete result whose ``expected`` keys (settings fingerprint,
+    model digest, and what is recorded outside the fingerprint: dataset name, reference returns) all match,
+    else None."""
     found = []
     for path in paths:
         try:
@@ -81,7 +83,7 @@ def _finished_results(paths: list[str], fingerprint: str, model_digest: str) -> 
         except (OSError, ValueError):
             return None
         if not (isinstance(result, dict) and result.get("complete") is True
-                and result.get("settings_fingerprint") == fingerprint and result.get("model_digest") == model_digest):
+                and all(result.get(key) == value for key, value in expected.items())):
             return None
         found.append(result)
     return found
@@ -145,7 +147,8 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     meta_path = out + ".state.json"
     paths = result_paths(out, deltas if n_deltas > 1 else None)
     if not force and not os.path.exists(state_path):
-        finished = _finished_results(paths, fingerprint, model_digest)
+        finished = _finished_results(paths, {"settings_fingerprint": fingerprint, "model_digest": model_digest,
+                                             "dataset": dataset, "reference_returns": list(ref_returns)})
         if finished is not None:
             log(f"[evaluate] {', '.join(paths)}: already complete for these settings and this model; "
                 f"nothing to do (force=True, the CLI's --force, recomputes)")
