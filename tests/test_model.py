@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from wsts_jax.configs import ModelConfig
-from wsts_jax.model.gpt import GPT, DecodeCache, attention_mask, init_params, layout_of, new_branch
+from wsts_jax.model.gpt import GPT, DecodeCache, attention_mask, fuse_qkv, init_params, layout_of, new_branch
 
 # Tiny layout: obs 2, act 1 -> T = 5; window of 4 transitions.
 CFG = ModelConfig(obs_dim=2, act_dim=1, n_bins=7, seq_transitions=4, n_layer=2, n_head=2, n_embd=16, dropout=0.1)
@@ -62,6 +62,29 @@ def test_cached_decode_matches_full_forward(params):
 
     _, decoded = jax.lax.scan(step, cache, jnp.arange(prefix, length))
     np.testing.assert_allclose(decoded, full[prefix:], atol=2e-5)
+
+
+def test_fused_qkv_params_give_the_same_model(params):
+    """With :func:`fuse_qkv`'s one QKV matmul per block, the full forward and the cached decode equal the
+    three-projection model's full forward; and the blocks really read the fused weights."""
+    model = GPT(CFG)
+    fused = fuse_qkv(params, CFG.n_layer)
+    assert fused["block_0"]["qkv_kernel"].shape == (CFG.n_embd, 3 * CFG.n_embd)
+    assert "qkv_kernel" not in params["block_0"]  # the input is not modified
+    length, prefix = 19, 7
+    tokens = _random_tokens(jax.random.PRNGKey(12), (length,))
+    full = model.apply({"params": params}, tokens)
+    np.testing.assert_allclose(model.apply({"params": fused}, tokens), full, atol=2e-5)
+    padded = jnp.zeros((length,), jnp.int32).at[:prefix].set(tokens[:prefix])
+    _, cache = model.apply({"params": fused}, padded, method=GPT.forward)
+    decoded = []
+    for pos in range(prefix, length):
+        out, cache = model.apply({"params": fused}, tokens[pos], jnp.int32(pos), cache, "reduce",
+                                 method=GPT.decode)
+        decoded.append(out)
+    np.testing.assert_allclose(jnp.stack(decoded), full[prefix:], atol=2e-5)
+    broken = {**fused, "block_1": {**fused["block_1"], "qkv_kernel": 0.0 * fused["block_1"]["qkv_kernel"]}}
+    assert not np.allclose(model.apply({"params": broken}, tokens), full, atol=1e-3)
 
 
 @pytest.mark.parametrize("length", [1, 4, 5, 9, 12])

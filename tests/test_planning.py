@@ -457,6 +457,23 @@ def test_encode_within_equals_encode(params):
     np.testing.assert_allclose(plain.k[:, :, :length], got.k[:, :, :length], atol=2e-5)
 
 
+@pytest.mark.parametrize("branch_slots", [0, 3])
+def test_xla_decoder_fuses_the_qkv_weights_once_per_plan(params, branch_slots):
+    """gpt_decoder's prepare hands the callbacks one QKV weight per block (so the token loop does not
+    concatenate three), and the prepared parameters decode like the raw ones."""
+    decoder = gpt_decoder(MODEL, branch_slots=branch_slots)
+    prepared = decoder.prepared(params)
+    for i in range(MODEL.n_layer):
+        assert prepared[f"block_{i}"]["qkv_kernel"].shape == (MODEL.n_embd, 3 * MODEL.n_embd)
+    tokens, length = _window(3, key=5)
+    want_logits, want = decoder.encode(params, tokens, length)
+    got_logits, got = decoder.encode(prepared, tokens, length)
+    np.testing.assert_allclose(got_logits, want_logits, atol=2e-5)
+    want_logits, _ = decoder.decode(params, tokens[length], length, want)
+    got_logits, _ = decoder.decode(prepared, tokens[length], length, got)
+    np.testing.assert_allclose(got_logits, want_logits, atol=2e-5)
+
+
 @pytest.mark.parametrize("attention", ["dot", "reduce"])
 def test_bf16_cache_is_stored_in_bf16(params, attention):
     """cache_dtype="bfloat16" stores the KV cache in bf16 (encode, decode writes, branches); decoded logits stay

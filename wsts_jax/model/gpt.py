@@ -133,17 +133,25 @@ class Block(nn.Module):
         h = self.fc_out(nn.gelu(self.fc(self.ln2(x)), approximate=False))
         return x + self.resid_drop(h, deterministic=deterministic)
 
+    def _project(self, h: jax.Array):
+        """h ``[..., D]`` -> q, k, v ``[..., H, Dh]``. With the fused ``qkv_kernel [D, 3D]`` / ``qkv_bias [3D]``
+        that :func:`fuse_qkv` adds to the parameters, one matmul; else the three projections (the same values:
+        a fused matmul only concatenates their columns)."""
+        if self.has_variable("params", "qkv_kernel"):
+            w = self.get_variable("params", "qkv_kernel").astype(h.dtype)
+            qkv = h @ w + self.get_variable("params", "qkv_bias").astype(h.dtype)
+            return tuple(self._heads(t) for t in jnp.split(qkv, 3, axis=-1))
+        return tuple(self._heads(f(h)) for f in (self.query, self.key, self.value))
+
     def __call__(self, x: jax.Array, mask: jax.Array, deterministic: bool = True):
         """Full forward. x ``[..., L, D]``, mask ``[L, L]`` -> (x ``[..., L, D]``, k, v ``[..., L, H, Dh]``)."""
-        h = self.ln1(x)
-        q, k, v = (self._heads(f(h)) for f in (self.query, self.key, self.value))
+        q, k, v = self._project(self.ln1(x))
         attn = self.proj(self._attend(q, k, v, mask, deterministic))
         x = x + self.resid_drop(attn, deterministic=deterministic)
         return self._mlp(x, deterministic), k, v
 
     def _qkv(self, x: jax.Array):
-        h = self.ln1(x)
-        return tuple(self._heads(f(h)) for f in (self.query, self.key, self.value))  # [H, Dh] each
+        return self._project(self.ln1(x))  # [H, Dh] each
 
     def _finish(self, x: jax.Array, attn: jax.Array) -> jax.Array:
         x = x + self.proj(attn.astype(x.dtype))
@@ -371,3 +379,20 @@ def init_params(config: ModelConfig, key: jax.Array):
     model = GPT(config)
     tokens = jnp.zeros((1, config.block_size), jnp.int32)
     return model.init({"params": key}, tokens)["params"]
+
+
+def fuse_qkv(params, n_layer: int):
+    """``params`` with every block's query, key and value projections also as one ``qkv_kernel [D, 3D]`` and
+    ``qkv_bias [3D]`` (their columns side by side), which the blocks then use: one matmul per token and block.
+
+    For decoding: run it once per plan, outside the planner's loops. XLA would otherwise merge the three
+    matmuls itself by concatenating their weights inside the loop, one extra kernel per block and token.
+    """
+    out = dict(params)
+    for i in range(n_layer):
+        block = dict(params[f"block_{i}"])
+        parts = [block[name] for name in ("query", "key", "value")]
+        block["qkv_kernel"] = jnp.concatenate([p["kernel"] for p in parts], axis=-1)
+        block["qkv_bias"] = jnp.concatenate([p["bias"] for p in parts], axis=-1)
+        out[f"block_{i}"] = block
+    return out

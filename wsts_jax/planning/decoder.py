@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 
 from wsts_jax.configs import ModelConfig
-from wsts_jax.model.gpt import GPT, new_branch
+from wsts_jax.model.gpt import GPT, fuse_qkv, new_branch
 from wsts_jax.types import TokenLayout
 
 
@@ -156,8 +156,12 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
 
     if attention == "fused":
         return Decoder(encode=encode_fused, decode=decode_fused, prepare=prepare, encode_prefix=encode_prefix_fused)
+
+    def fuse(params):  # one QKV weight per block, concatenated once per plan, not once per token
+        return fuse_qkv(params, config.n_layer)
+
     if branch_slots <= 0:
-        return Decoder(encode=encode, decode=decode, encode_prefix=encode_prefix)
+        return Decoder(encode=encode, decode=decode, encode_prefix=encode_prefix, prepare=fuse)
 
     def branch(cache, start):
         return new_branch(cache, start, branch_slots)
@@ -168,7 +172,7 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
         return logits / temperature, branch_cache
 
     return Decoder(encode=encode, decode=decode, branch=branch, decode_branch=decode_branch,
-                   encode_prefix=encode_prefix)
+                   encode_prefix=encode_prefix, prepare=fuse)
 
 
 def naive_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0) -> Decoder:

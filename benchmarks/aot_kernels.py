@@ -1,0 +1,232 @@
+"""Kernels per planning call on a GPU, counted without a GPU (issue 3).
+
+XLA compiles for a CUDA target it is only described (a ``GpuTargetConfigProto``: H100 or H200) through jax's
+compile-only runtime, on a machine with jax's CUDA plugin installed but no GPU (``pip install "jax[cuda12]"``).
+The optimized HLO it returns is what the GPU would run, less autotuning (none can run without a device, so XLA
+takes its default GEMM configurations). Every top-level instruction of that HLO that launches work (a fusion, a
+library call, a copy, ...) is one kernel; the loops' known trip counts multiply them out to kernels per call.
+
+At one context the planner is bound by how many kernels it launches per decoded token (RESULTS.md), so this
+count is the quantity to cut there, and it can be iterated on here on the CPU. Wall time still needs the GPU.
+
+    JAX_PLATFORMS=cpu python -m benchmarks.aot_kernels --configs hopper --batches 1,15 --out results/aot.json
+
+XLA flags apply as usual (``XLA_FLAGS=--xla_gpu_triton_gemm_any=true``); the flags are recorded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import json
+import os
+import re
+import time
+
+import jax
+import jax.numpy as jnp
+
+# A GPU's description, as XLA's GpuTargetConfigProto text. The figures are the cards' published specifications
+# (SM count, shared memory, L2, bandwidth); the CUDA and cuDNN versions are those of jax's CUDA 12 wheels.
+_H100 = dict(name="NVIDIA H100 80GB HBM3", cores=132, bw=3352320000000, l2=52428800, clock=1.98,
+             mem=84929347584)
+_H200 = dict(name="NVIDIA H200", cores=132, bw=4800000000000, l2=62914560, clock=1.98, mem=150754820096)
+TARGETS = {"h100": _H100, "h200": _H200}
+
+
+def target_config(card: dict) -> str:
+    """The ``GpuTargetConfigProto`` text of a Hopper (sm_90) card described by ``card``."""
+    return f"""
+gpu_device_info {{
+  threads_per_block_limit: 1024
+  threads_per_warp: 32
+  shared_memory_per_block: 49152
+  shared_memory_per_core: 233472
+  threads_per_core_limit: 2048
+  core_count: {card['cores']}
+  fpus_per_core: 128
+  block_dim_limit_x: 2147483647
+  block_dim_limit_y: 65535
+  block_dim_limit_z: 65535
+  memory_bandwidth: {card['bw']}
+  l2_cache_size: {card['l2']}
+  clock_rate_ghz: {card['clock']}
+  device_memory_size: {card['mem']}
+  shared_memory_per_block_optin: 232448
+  cuda_compute_capability {{ major: 9 }}
+  registers_per_core_limit: 65536
+  registers_per_block_limit: 65536
+}}
+platform_name: "CUDA"
+dnn_version_info {{ major: 9 minor: 8 }}
+runtime_version {{ major: 12 minor: 9 }}
+device_description_str: "{card['name']}"
+"""
+
+
+# Top-level HLO instructions that launch nothing: plumbing, control flow (counted through its computations).
+_FREE = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "while", "conditional", "call",
+         "after-all", "opt-barrier", "add-dependency", "partition-id", "replica-id", "async-done",
+         "async-update", "copy-done"}
+_COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%(\S+)\s.*\{\s*$")
+_INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%(\S+)\s*=\s*.*?\s([a-z][a-z0-9\-]*)\((.*)$")
+_ATTR = re.compile(r"\b(body|condition|to_apply|calls|branch_computations)=(\{[^}]*\}|%[^\s,]+)")
+_TRIP = re.compile(r'"known_trip_count":\{"n":"(\d+)"')
+
+
+@dataclasses.dataclass
+class Computation:
+    name: str
+    kernels: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    # (kind, [callee names], trip count or None): while loops, calls, conditionals, async wrappers
+    children: list = dataclasses.field(default_factory=list)
+    entry: bool = False
+
+
+def parse_hlo(text: str) -> dict[str, Computation]:
+    """The computations of an optimized HLO module: each one's kernel-launching instructions by opcode and
+    the computations it runs (loops with their known trip counts, calls, conditional branches)."""
+    comps: dict[str, Computation] = {}
+    current = None
+    for line in text.splitlines():
+        if current is None:
+            m = _COMPUTATION.match(line)
+            if m and "->" in line:
+                current = Computation(m.group(1), entry=line.startswith("ENTRY"))
+                comps[current.name] = current
+            continue
+        if line.strip() == "}":
+            current = None
+            continue
+        m = _INSTRUCTION.match(line)
+        if not m:
+            continue
+        opcode, rest = m.group(2), m.group(3)
+        attrs = {k: [c.strip().lstrip("%") for c in v.strip("{}").split(",") if c.strip()]
+                 for k, v in _ATTR.findall(rest)}
+        if opcode == "while":
+            trip = _TRIP.search(rest)
+            n = int(trip.group(1)) if trip else None
+            current.children.append(("while", attrs.get("body", []), n))
+            current.children.append(("cond", attrs.get("condition", []), None if n is None else n + 1))
+        elif opcode == "call" or opcode == "async-start":
+            current.children.append(("call", attrs.get("to_apply", []) + attrs.get("calls", []), 1))
+        elif opcode == "conditional":
+            current.children.append(("branches", attrs.get("branch_computations", []), 1))
+        elif opcode not in _FREE:
+            current.kernels[opcode] += 1
+    return comps
+
+
+def count_launches(comps: dict[str, Computation]) -> dict:
+    """Kernels per call of the entry computation, and each loop's share: ``loops`` lists every while body
+    reached, with its trip count, the kernels one iteration launches directly (``per_iter``, by opcode) and
+    the kernels it accounts for per call (``per_call``, nested loops included). Conditionals count their
+    largest branch; a loop of unknown trip count counts once (flagged)."""
+    loops = []
+
+    def total(name: str, depth: int) -> int:
+        comp = comps[name]
+        n = sum(comp.kernels.values())
+        for kind, callees, trip in comp.children:
+            sub = [total(c, depth + 1) for c in callees if c in comps]
+            if not sub:
+                continue
+            if kind == "branches":
+                n += max(sub)
+            elif kind in ("while", "cond"):
+                reps = 1 if trip is None else trip
+                n += reps * sum(sub)
+                if kind == "while":
+                    body = comps[callees[0]]
+                    loops.append({"body": body.name, "depth": depth + 1, "trip_count": trip,
+                                  "per_iter": sum(body.kernels.values()), "per_iter_by_op": dict(body.kernels),
+                                  "per_iter_nested": sum(sub), "per_call": reps * sum(sub)})
+            else:
+                n += sum(sub)
+        return n
+
+    entry = next(c.name for c in comps.values() if c.entry)
+    return {"kernels_per_call": total(entry, 0), "entry_kernels": sum(comps[entry].kernels.values()),
+            "loops": sorted(loops, key=lambda r: -r["per_call"])}
+
+
+def compile_only_mesh(target: str):
+    from jax.experimental import topologies
+
+    topo = topologies.get_topology_desc(platform="cuda", target_config=target_config(TARGETS[target]),
+                                        topology="1x1x1")
+    return topologies.make_mesh(topo=topo, mesh_shape=(1,), axis_names=("x",))
+
+
+def abstract(tree, sharding):
+    return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x),
+                                                                  sharding=sharding), tree)
+
+
+def main():
+    from benchmarks.bench_planning import CONFIGS, contexts
+    from benchmarks.common import random_model, write_json_atomic
+    from wsts_jax.configs import planner_preset
+    from wsts_jax.planning.planners import make_gpt_planner
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--configs", default="hopper")
+    parser.add_argument("--batches", default="1,15")
+    parser.add_argument("--method", default="embs")
+    parser.add_argument("--dtype", default="float32")
+    parser.add_argument("--attention", default="reduce", choices=("dot", "reduce"),
+                        help="the GPU default is reduce (the CPU's default is not what a GPU runs)")
+    parser.add_argument("--share-prefix", type=lambda s: bool(int(s)), default=False,
+                        help="0 (the GPU default): a cache copy per candidate")
+    parser.add_argument("--cache-dtype", default=None)
+    parser.add_argument("--target", default="h100", choices=sorted(TARGETS))
+    parser.add_argument("--tag", default="")
+    parser.add_argument("--hlo-dir", default="", help="write each case's optimized HLO text here")
+    parser.add_argument("--out", default="benchmarks/results/aot_kernels.json")
+    args = parser.parse_args()
+
+    mesh = compile_only_mesh(args.target)
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    results = {"target": TARGETS[args.target]["name"], "compile_only": True, "jax": jax.__version__,
+               "xla_flags": os.environ.get("XLA_FLAGS", ""), "cases": []}
+    if os.path.exists(args.out):
+        with open(args.out) as f:
+            results["cases"] = json.load(f).get("cases", [])
+    for name in args.configs.split(","):
+        preset = CONFIGS[name]
+        model_cfg, layout, params, centers = random_model(preset, args.dtype)
+        plan_cfg = planner_preset(preset, args.method)
+        plan = make_gpt_planner(plan_cfg, model_cfg, centers, share_prefix=args.share_prefix,
+                                attention=args.attention, cache_dtype=args.cache_dtype)
+        tokens_per_call = plan_cfg.horizon * layout.transition_dim
+        for batch in [int(b) for b in args.batches.split(",") if b]:
+            tokens, lengths = contexts(layout, batch, jax.random.PRNGKey(batch))
+            keys = jax.random.split(jax.random.PRNGKey(1), batch)
+            inputs = abstract((params, tokens, lengths, keys), sharding)
+            t0 = time.perf_counter()
+            compiled = jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0))).lower(*inputs).compile()
+            compile_s = time.perf_counter() - t0
+            text = compiled.as_text()
+            if args.hlo_dir:
+                os.makedirs(args.hlo_dir, exist_ok=True)
+                with open(os.path.join(args.hlo_dir, f"{name}_b{batch}_{args.method}{args.tag}.hlo.txt"), "w") as f:
+                    f.write(text)
+            counts = count_launches(parse_hlo(text))
+            case = {"config": name, "batch": batch, "method": args.method, "dtype": args.dtype,
+                    "attention": args.attention, "share_prefix": args.share_prefix,
+                    "cache_dtype": args.cache_dtype, "tag": args.tag, "xla_flags": results["xla_flags"],
+                    "compile_s": compile_s, "tokens_per_call": tokens_per_call,
+                    "kernels_per_token": counts["kernels_per_call"] / tokens_per_call, **counts}
+            results["cases"].append(case)
+            write_json_atomic(args.out, results)
+            print(f"{name} batch {batch} {args.method} {args.tag}: {counts['kernels_per_call']} kernels/call, "
+                  f"{case['kernels_per_token']:.1f} per token, compiled in {compile_s:.1f} s", flush=True)
+            for row in counts["loops"][:8]:
+                print(f"    {row['per_call']:7d}  = {row['trip_count']} x {row['per_iter_nested']:5d}  "
+                      f"(own {row['per_iter']:3d})  {row['body'][:60]}")
+
+
+if __name__ == "__main__":
+    main()
