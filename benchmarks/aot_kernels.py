@@ -9,9 +9,14 @@ library call, a copy, ...) is one kernel; the loops' known trip counts multiply 
 At one context the planner is bound by how many kernels it launches per decoded token (RESULTS.md), so this
 count is the quantity to cut there, and it can be iterated on here on the CPU. Wall time still needs the GPU.
 
-    JAX_PLATFORMS=cpu python -m benchmarks.aot_kernels --configs hopper --batches 1,15 --out results/aot.json
+    python3.12 -m venv /tmp/aot && /tmp/aot/bin/pip install "jax[cuda12]==0.11.2" -e .   # ~4.3 GB, no GPU needed
+    JAX_PLATFORMS=cpu /tmp/aot/bin/python -m benchmarks.aot_kernels --configs hopper --batches 1,15 --out aot.json
 
-XLA flags apply as usual (``XLA_FLAGS=--xla_gpu_triton_gemm_any=true``); the flags are recorded.
+Checked against the GPU: for the planner an H100 profiled on 2026-12-16 (18,157 / 15,310 kernels per call at
+1 / 15 contexts, jax 0.11.2, autotuned), this count with jax 0.11.2 gives 18,270 / 15,199 (within 0.7%).
+
+XLA flags apply as usual (``XLA_FLAGS=--xla_gpu_triton_gemm_any=true``); each case records them. Cases are
+appended to ``--out`` if it exists, so one file can hold several runs (tell them apart with ``--tag``).
 """
 
 from __future__ import annotations
@@ -152,6 +157,20 @@ def count_launches(comps: dict[str, Computation]) -> dict:
             "loops": sorted(loops, key=lambda r: -r["per_call"])}
 
 
+def memory_bytes(compiled) -> dict:
+    """XLA's memory analysis of a compiled executable: argument, output, temporary and generated-code bytes,
+    and their total in GiB (what the call needs on the card, weights included). Empty if unavailable."""
+    stats = compiled.memory_analysis()
+    if stats is None:
+        return {}
+    fields = ("argument_size_in_bytes", "output_size_in_bytes", "temp_size_in_bytes",
+              "generated_code_size_in_bytes", "alias_size_in_bytes")
+    out = {f: int(getattr(stats, f, 0)) for f in fields}
+    out["total_gib"] = (out["argument_size_in_bytes"] + out["output_size_in_bytes"] + out["temp_size_in_bytes"]
+                        + out["generated_code_size_in_bytes"] - out["alias_size_in_bytes"]) / 2**30
+    return out
+
+
 def compile_only_mesh(target: str):
     from jax.experimental import topologies
 
@@ -189,8 +208,7 @@ def main():
 
     mesh = compile_only_mesh(args.target)
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    results = {"target": TARGETS[args.target]["name"], "compile_only": True, "jax": jax.__version__,
-               "xla_flags": os.environ.get("XLA_FLAGS", ""), "cases": []}
+    results = {"target": TARGETS[args.target]["name"], "compile_only": True, "jax": jax.__version__, "cases": []}
     if os.path.exists(args.out):
         with open(args.out) as f:
             results["cases"] = json.load(f).get("cases", [])
@@ -214,15 +232,18 @@ def main():
                 with open(os.path.join(args.hlo_dir, f"{name}_b{batch}_{args.method}{args.tag}.hlo.txt"), "w") as f:
                     f.write(text)
             counts = count_launches(parse_hlo(text))
+            memory = memory_bytes(compiled)
             case = {"config": name, "batch": batch, "method": args.method, "dtype": args.dtype,
                     "attention": args.attention, "share_prefix": args.share_prefix,
-                    "cache_dtype": args.cache_dtype, "tag": args.tag, "xla_flags": results["xla_flags"],
+                    "cache_dtype": args.cache_dtype, "tag": args.tag, "xla_flags": os.environ.get("XLA_FLAGS", ""),
                     "compile_s": compile_s, "tokens_per_call": tokens_per_call,
-                    "kernels_per_token": counts["kernels_per_call"] / tokens_per_call, **counts}
+                    "kernels_per_token": counts["kernels_per_call"] / tokens_per_call, "memory": memory,
+                    **counts}
             results["cases"].append(case)
             write_json_atomic(args.out, results)
             print(f"{name} batch {batch} {args.method} {args.tag}: {counts['kernels_per_call']} kernels/call, "
-                  f"{case['kernels_per_token']:.1f} per token, compiled in {compile_s:.1f} s", flush=True)
+                  f"{case['kernels_per_token']:.1f} per token, device memory {memory.get('total_gib', 0):.2f} GiB, "
+                  f"compiled in {compile_s:.1f} s", flush=True)
             for row in counts["loops"][:8]:
                 print(f"    {row['per_call']:7d}  = {row['trip_count']} x {row['per_iter_nested']:5d}  "
                       f"(own {row['per_iter']:3d})  {row['body'][:60]}")

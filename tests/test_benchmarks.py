@@ -1,0 +1,103 @@
+"""The benchmark scripts' own logic that needs no GPU: counting the kernels of an optimized HLO module."""
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks.aot_kernels import count_launches, parse_hlo
+
+# A hand-made module in the optimized-HLO text form: the entry runs 1 kernel, then a 3-trip loop whose body
+# launches 2 kernels, a 5-trip inner loop (body: 1 fusion inside a command-buffer call, 1 custom call) and a
+# conditional (branches of 2 and 4 kernels); loop conditions launch 1 kernel per test.
+HLO = """HloModule m, is_scheduled=true
+
+%fused_a (p: f32[4]) -> f32[4] {
+  %p = f32[4]{0} parameter(0)
+  ROOT %n = f32[4]{0} negate(%p)
+}
+
+%command_buffer (p: f32[4]) -> f32[4] {
+  %p = f32[4]{0} parameter(0)
+  ROOT %f = f32[4]{0} fusion(%p), kind=kLoop, calls=%fused_a
+}
+
+%inner_body (t: (s32[], f32[4])) -> (s32[], f32[4]) {
+  %t = (s32[], f32[4]{0}) parameter(0)
+  %i = s32[] get-tuple-element(%t), index=0
+  %x = f32[4]{0} get-tuple-element(%t), index=1
+  %c = f32[4]{0} call(%x), to_apply=%command_buffer
+  %g = f32[4]{0} custom-call(%c), custom_call_target="__cublas$gemm"
+  ROOT %r = (s32[], f32[4]{0}) tuple(%i, %g)
+}
+
+%cond (t: (s32[], f32[4])) -> pred[] {
+  %t = (s32[], f32[4]{0}) parameter(0)
+  %i = s32[] get-tuple-element(%t), index=0
+  %k = s32[] constant(5)
+  ROOT %lt = pred[] compare(%i, %k), direction=LT
+}
+
+%small (p: f32[4]) -> f32[4] {
+  %p = f32[4]{0} parameter(0)
+  %a = f32[4]{0} fusion(%p), kind=kLoop, calls=%fused_a
+  ROOT %b = f32[4]{0} fusion(%a), kind=kLoop, calls=%fused_a
+}
+
+%big (p: f32[4]) -> f32[4] {
+  %p = f32[4]{0} parameter(0)
+  %a = f32[4]{0} fusion(%p), kind=kLoop, calls=%fused_a
+  %b = f32[4]{0} fusion(%a), kind=kLoop, calls=%fused_a
+  %c = f32[4]{0} copy(%b)
+  ROOT %d = f32[4]{0} fusion(%c), kind=kLoop, calls=%fused_a
+}
+
+%outer_body (t: (s32[], f32[4])) -> (s32[], f32[4]) {
+  %t = (s32[], f32[4]{0}) parameter(0)
+  %i = s32[] get-tuple-element(%t), index=0
+  %x = f32[4]{0} get-tuple-element(%t), index=1
+  %y = f32[4]{0} fusion(%x), kind=kLoop, calls=%fused_a
+  %s = f32[4]{0} sort(%y), dimensions={0}, to_apply=%fused_a
+  %w = (s32[], f32[4]{0}) while(%t), condition=%cond, body=%inner_body, backend_config={"known_trip_count":{"n":"5"}}
+  %b = s32[] get-tuple-element(%w), index=0
+  %z = f32[4]{0} conditional(%b, %s, %s), branch_computations={%small, %big}
+  ROOT %r = (s32[], f32[4]{0}) tuple(%i, %z)
+}
+
+ENTRY %main (x: f32[4]) -> f32[4] {
+  %x = f32[4]{0} parameter(0)
+  %e = f32[4]{0} fusion(%x), kind=kLoop, calls=%fused_a
+  %z = s32[] constant(0)
+  %t = (s32[], f32[4]{0}) tuple(%z, %e)
+  %w = (s32[], f32[4]{0}) while(%t), condition=%cond, body=%outer_body, backend_config={"known_trip_count":{"n":"3"}}
+  ROOT %o = f32[4]{0} get-tuple-element(%w), index=1
+}
+"""
+
+
+def test_kernel_count_of_a_hand_made_module():
+    comps = parse_hlo(HLO)
+    assert sum(comps["outer_body"].kernels.values()) == 2  # the fusion and the sort; while/conditional are free
+    assert dict(comps["cond"].kernels) == {"compare": 1}
+    counts = count_launches(comps)
+    inner = 5 * (1 + 1) + 6 * 1  # 5 trips of (command buffer's fusion + custom call), 6 condition tests
+    outer_iter = 2 + inner + 4  # own kernels, the inner loop, the conditional's larger branch
+    assert counts["kernels_per_call"] == 1 + 3 * outer_iter + 4 * 1
+    assert counts["entry_kernels"] == 1
+    loops = {row["body"]: row for row in counts["loops"]}
+    assert loops["outer_body"]["trip_count"] == 3 and loops["outer_body"]["per_iter_nested"] == outer_iter
+    assert loops["inner_body"]["trip_count"] == 5 and loops["inner_body"]["per_iter"] == 1
+
+
+def test_kernel_count_finds_a_compiled_scan():
+    """On XLA's own output (CPU here): a 7-step scan is found with its trip count and multiplies out."""
+
+    def f(x):
+        def body(c, _):
+            c = jnp.tanh(c @ c) + 1.0
+            return c, c.sum()
+
+        return jax.lax.scan(body, x, None, length=7)
+
+    counts = count_launches(parse_hlo(jax.jit(f).lower(jnp.ones((8, 8))).compile().as_text()))
+    (loop,) = counts["loops"]
+    assert loop["trip_count"] == 7 and loop["per_iter"] >= 1
+    assert counts["kernels_per_call"] >= 7 * loop["per_iter"] + counts["entry_kernels"]
