@@ -45,8 +45,10 @@ def test_value_token_changes_no_other_logit(params):
     np.testing.assert_allclose(np.delete(diff, 4), 0.0, atol=1e-6)
 
 
-def test_cached_decode_matches_full_forward(params):
-    """Encode a prefix, then decode token by token: every logit equals the full forward's."""
+@pytest.mark.parametrize("attention", ["dot", "reduce"])
+def test_cached_decode_matches_full_forward(params, attention):
+    """Encode a prefix, then decode token by token: every logit equals the full forward's (value columns
+    included: a value token attends to nothing of its own, whichever way the attention folds it in)."""
     model = GPT(CFG)
     length, prefix = 19, 7
     tokens = _random_tokens(jax.random.PRNGKey(2), (length,))
@@ -57,7 +59,7 @@ def test_cached_decode_matches_full_forward(params):
     np.testing.assert_allclose(logits[:prefix], full[:prefix], atol=2e-5)
 
     def step(cache, pos):
-        out, cache = model.apply({"params": params}, tokens[pos], pos, cache, method=GPT.decode)
+        out, cache = model.apply({"params": params}, tokens[pos], pos, cache, attention, method=GPT.decode)
         return cache, out
 
     _, decoded = jax.lax.scan(step, cache, jnp.arange(prefix, length))
@@ -143,7 +145,7 @@ def test_branch_decode_matches_full_forward(params, attention):
     np.testing.assert_allclose(decoded, full[prefix:], atol=2e-5)
 
     def plain(cache, pos):
-        out, cache = model.apply({"params": params}, tokens[pos], pos, cache, attention, method=GPT.decode)
+        out, cache = model.apply({"params": params}, tokens[pos], pos, cache, method=GPT.decode)
         return cache, out
 
     _, plain_out = jax.lax.scan(plain, base, jnp.arange(prefix, length))

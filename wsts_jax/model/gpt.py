@@ -12,6 +12,8 @@ Shapes: ``L`` window length (<= block size), ``D`` width, ``H`` heads, ``Dh = D 
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 from flax import linen as nn
@@ -68,17 +70,45 @@ class BranchCache:
     start: jax.Array
 
 
-def _attend_one(q: jax.Array, segments, attention: str) -> jax.Array:
+class OwnKey(NamedTuple):
+    """The decoded token's own key and value, and where it attends to them.
+
+    Attributes:
+      k, v: ``[H, Dh]`` this token's key and value (not yet in any cache).
+      segment: which segment's slot ``slot`` the token will be written to.
+      slot: ``[]`` int, that slot (its stale contents are never read).
+      visible: ``[]`` bool, whether the token attends to itself (not for a value column).
+    """
+
+    k: jax.Array
+    v: jax.Array
+    segment: int
+    slot: jax.Array
+    visible: jax.Array
+
+
+def _attend_one(q: jax.Array, segments, attention: str, own: OwnKey | None = None) -> jax.Array:
     """Attention of one query over key/value segments that share one softmax.
 
-    q ``[H, Dh]``; segments: ``(k [H, S_i, Dh], v [H, S_i, Dh], mask [S_i])`` tuples. ``attention="dot"`` uses
-    batched matmuls (float32 accumulation), ``"reduce"`` multiply-reduce passes in float32; a one-slot segment
-    (a token's own key) always takes the multiply-reduce form. Returns float32 ``[H * Dh]``.
+    q ``[H, Dh]``; segments: ``(k [H, S_i, Dh], v [H, S_i, Dh], mask [S_i])`` tuples; ``own``: the token's own
+    key and value, attended to as if already written to its slot. ``attention="dot"`` uses batched matmuls
+    (float32 accumulation) and a one-slot segment of its own for ``own``; ``"reduce"`` multiply-reduce passes in
+    float32, with ``own`` selected into its slot on the fly (no extra segment: XLA keeps the whole attention in
+    one fusion). Returns float32 ``[H * Dh]``.
     """
     if attention not in ("dot", "reduce"):
         raise ValueError(f"unknown decode attention {attention!r}: expected 'dot' or 'reduce'")
     f32 = jnp.float32
     q = q.astype(f32) / jnp.sqrt(jnp.asarray(q.shape[-1], f32))
+    segments = list(segments)
+    if own is not None and attention == "dot":
+        segments.append((own.k[:, None], own.v[:, None], own.visible[None]))
+    elif own is not None:
+        k, v, mask = segments[own.segment]
+        here = jnp.arange(k.shape[-2]) == own.slot  # [S]
+        k = jnp.where(here[None, :, None], own.k[:, None, :].astype(f32), k.astype(f32))
+        v = jnp.where(here[None, :, None], own.v[:, None, :].astype(f32), v.astype(f32))
+        segments[own.segment] = (k, v, jnp.where(here, own.visible, mask))
     scores = []
     for k, _, mask in segments:
         if attention == "dot" and k.shape[-2] > 1:
@@ -157,31 +187,32 @@ class Block(nn.Module):
         x = x + self.proj(attn.astype(x.dtype))
         return self._mlp(x, deterministic=True)
 
-    def decode(self, x: jax.Array, cache: DecodeCache, layer: int, key_mask: jax.Array, self_visible: jax.Array,
-               attention: str = "dot"):
+    def decode(self, x: jax.Array, cache: DecodeCache, layer: int, key_mask: jax.Array, position: jax.Array,
+               self_visible: jax.Array, attention: str = "dot"):
         """One token. x ``[D]``; ``cache`` holds every layer, ``[n_layer, H, C, Dh]``, and is only read.
 
         Attends over the slots of ``layer`` in key_mask ``[C]`` (the earlier tokens) and over this token's own
-        key when ``self_visible`` (``[]`` bool) under one softmax (:func:`_attend_one`). The caller writes the
-        returned key/value into the cache, all layers at once. Returns (x ``[D]``, k, v ``[H, Dh]``).
+        key when ``self_visible`` (``[]`` bool), as if it were already in slot ``position``, under one softmax
+        (:func:`_attend_one`). The caller writes the returned key/value into that slot, all layers at once.
+        Returns (x ``[D]``, k, v ``[H, Dh]``).
         """
         q, k, v = self._qkv(x)
-        segments = [(cache.k[layer], cache.v[layer], key_mask), (k[:, None], v[:, None], self_visible[None])]
-        return self._finish(x, _attend_one(q, segments, attention)), k, v
+        own = OwnKey(k, v, 0, position, self_visible)
+        return self._finish(x, _attend_one(q, [(cache.k[layer], cache.v[layer], key_mask)], attention, own)), k, v
 
     def decode_branch(self, x: jax.Array, base: DecodeCache, branch: BranchCache, layer: int,
-                      base_mask: jax.Array, branch_mask: jax.Array, self_visible: jax.Array,
-                      attention: str = "dot"):
+                      base_mask: jax.Array, branch_mask: jax.Array, branch_slot: jax.Array,
+                      self_visible: jax.Array, attention: str = "dot"):
         """One token of a candidate over its beam's read-only ``base`` cache plus its own ``branch``.
 
         Attention spans the base slots in ``base_mask [C]``, the branch slots in ``branch_mask [S]`` and, when
-        ``self_visible``, this token's own key, under one softmax. Returns (x ``[D]``, k, v ``[H, Dh]``), which
-        the caller writes into the branch.
+        ``self_visible``, this token's own key (as if already in branch slot ``branch_slot``), under one softmax.
+        Returns (x ``[D]``, k, v ``[H, Dh]``), which the caller writes into that branch slot.
         """
         q, k, v = self._qkv(x)
-        segments = [(base.k[layer], base.v[layer], base_mask), (branch.k[layer], branch.v[layer], branch_mask),
-                    (k[:, None], v[:, None], self_visible[None])]
-        return self._finish(x, _attend_one(q, segments, attention)), k, v
+        own = OwnKey(k, v, 1, branch_slot, self_visible)
+        segments = [(base.k[layer], base.v[layer], base_mask), (branch.k[layer], branch.v[layer], branch_mask)]
+        return self._finish(x, _attend_one(q, segments, attention, own)), k, v
 
     def last_query(self, x: jax.Array, index: jax.Array, mask: jax.Array):
         """The full forward's keys and values, but the block's output only at row ``index``.
@@ -316,7 +347,7 @@ class GPT(nn.Module):
         x = self._embed(token[None], position[None])[0]
         ks, vs = [], []
         for i, block in enumerate(self.blocks):
-            x, k, v = block.decode(x, cache, i, key_mask, self_visible, attention)
+            x, k, v = block.decode(x, cache, i, key_mask, position, self_visible, attention)
             ks.append(k)
             vs.append(v)
         cache = _write_token(cache, jnp.stack(ks), jnp.stack(vs), position)
@@ -359,7 +390,8 @@ class GPT(nn.Module):
         x = self._embed(token[None], position[None])[0]
         ks, vs = [], []
         for i, block in enumerate(self.blocks):
-            x, k, v = block.decode_branch(x, base, branch, i, base_mask, branch_mask, self_visible, attention)
+            x, k, v = block.decode_branch(x, base, branch, i, base_mask, branch_mask, position - branch.start,
+                                          self_visible, attention)
             ks.append(k)
             vs.append(v)
         branch = _write_token(branch, jnp.stack(ks), jnp.stack(vs), position - branch.start)
