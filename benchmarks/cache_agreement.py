@@ -5,7 +5,9 @@ boundary) with random contexts, or a trained model (``--model DIR``, from ``wsts
 from a dataset (``--dataset FILE``: the last real transitions and the next observation, as MPC builds them); TT's
 planning config of ``--config``. Reports, per method, the share of contexts whose executed plan and whose
 first action tokens are identical, and the relative difference of the predicted return. As a yardstick, the same
-for two float32 planners that differ only in rounding (the ``dot`` and ``reduce`` decode attention kernels).
+for two float32 planners that differ only in rounding (the ``dot`` and ``reduce`` decode attention kernels), and
+the planner with the model's own weights against the default one with its fused QKV and folded LayerNorm weights
+(``fold_weights=False``; the same function up to rounding).
 
     python -m benchmarks.cache_agreement --batch 64 --out benchmarks/results/cache_agreement.json
     python -m benchmarks.cache_agreement --model runs/hopper --dataset hopper-medium.hdf5 --out ...
@@ -105,7 +107,8 @@ def main():
 
         ref = run(attention="reduce")
         for name, low in ((f"cache {args.cache_dtype}", run(attention="reduce", cache_dtype=args.cache_dtype)),
-                          ("float32, dot attention", run(attention="dot"))):
+                          ("float32, dot attention", run(attention="dot")),
+                          ("float32, unfolded weights", run(attention="reduce", fold_weights=False))):
             results["cases"].append(compare(layout, method, name, ref, low))
             write_json_atomic(args.out, results)
             print(results["cases"][-1], flush=True)

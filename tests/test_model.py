@@ -8,7 +8,16 @@ import numpy as np
 import pytest
 
 from wsts_jax.configs import ModelConfig
-from wsts_jax.model.gpt import GPT, DecodeCache, attention_mask, fuse_qkv, init_params, layout_of, new_branch
+from wsts_jax.model.gpt import (
+    GPT,
+    Block,
+    DecodeCache,
+    attention_mask,
+    init_params,
+    layout_of,
+    new_branch,
+    prepare_decode,
+)
 
 # Tiny layout: obs 2, act 1 -> T = 5; window of 4 transitions.
 CFG = ModelConfig(obs_dim=2, act_dim=1, n_bins=7, seq_transitions=4, n_layer=2, n_head=2, n_embd=16, dropout=0.1)
@@ -66,27 +75,52 @@ def test_cached_decode_matches_full_forward(params, attention):
     np.testing.assert_allclose(decoded, full[prefix:], atol=2e-5)
 
 
-def test_fused_qkv_params_give_the_same_model(params):
-    """With :func:`fuse_qkv`'s one QKV matmul per block, the full forward and the cached decode equal the
-    three-projection model's full forward; and the blocks really read the fused weights."""
+@pytest.mark.parametrize("attention", ["dot", "reduce"])
+def test_prepared_decode_params_give_the_same_model(params, attention):
+    """With :func:`prepare_decode`'s fused QKV and folded LayerNorms, the full forward and the cached decode
+    equal the plain model's full forward; and the blocks really read each prepared weight."""
     model = GPT(CFG)
-    fused = fuse_qkv(params, CFG.n_layer)
-    assert fused["block_0"]["qkv_kernel"].shape == (CFG.n_embd, 3 * CFG.n_embd)
+    prepared = prepare_decode(params, CFG.n_layer)
+    assert prepared["block_0"]["qkv_kernel"].shape == (CFG.n_embd, 3 * CFG.n_embd)
+    assert prepared["block_0"]["ln2_fc_kernel"].shape == (CFG.n_embd, 4 * CFG.n_embd)
     assert "qkv_kernel" not in params["block_0"]  # the input is not modified
     length, prefix = 19, 7
     tokens = _random_tokens(jax.random.PRNGKey(12), (length,))
     full = model.apply({"params": params}, tokens)
-    np.testing.assert_allclose(model.apply({"params": fused}, tokens), full, atol=2e-5)
-    padded = jnp.zeros((length,), jnp.int32).at[:prefix].set(tokens[:prefix])
-    _, cache = model.apply({"params": fused}, padded, method=GPT.forward)
-    decoded = []
-    for pos in range(prefix, length):
-        out, cache = model.apply({"params": fused}, tokens[pos], jnp.int32(pos), cache, "reduce",
-                                 method=GPT.decode)
-        decoded.append(out)
-    np.testing.assert_allclose(jnp.stack(decoded), full[prefix:], atol=2e-5)
-    broken = {**fused, "block_1": {**fused["block_1"], "qkv_kernel": 0.0 * fused["block_1"]["qkv_kernel"]}}
-    assert not np.allclose(model.apply({"params": broken}, tokens), full, atol=1e-3)
+
+    def decode_all(p):
+        padded = jnp.zeros((length,), jnp.int32).at[:prefix].set(tokens[:prefix])
+        _, cache = model.apply({"params": p}, padded, method=GPT.forward)
+        out = []
+        for pos in range(prefix, length):
+            logits, cache = model.apply({"params": p}, tokens[pos], jnp.int32(pos), cache, attention,
+                                        method=GPT.decode)
+            out.append(logits)
+        return jnp.stack(out)
+
+    np.testing.assert_allclose(model.apply({"params": prepared}, tokens), full, atol=2e-5)
+    np.testing.assert_allclose(decode_all(prepared), full[prefix:], atol=2e-5)
+    for name in ("qkv_kernel", "ln1_qkv_kernel", "ln1_qkv_colsum", "ln2_fc_kernel", "ln2_fc_bias"):
+        block = prepared["block_1"]
+        noise = 0.5 * jax.random.normal(jax.random.PRNGKey(7), block[name].shape)  # a constant would not show
+        broken = {**prepared, "block_1": {**block, name: block[name] + noise}}
+        moved = decode_all(broken) if name.startswith("ln1") else model.apply({"params": broken}, tokens)
+        reference = full[prefix:] if name.startswith("ln1") else full
+        assert not np.allclose(moved, reference, atol=1e-3), name
+
+
+def test_folded_layernorm_matmul_with_a_large_mean(params):
+    """The folded LayerNorm matmul is the plain one up to rounding, also for inputs whose mean is far from 0
+    (the case where the fold's subtraction after the matmul loses precision): within 1e-4 at mean 30 std."""
+    block = Block(CFG)
+    prepared = prepare_decode(params, CFG.n_layer)["block_0"]
+    key = jax.random.PRNGKey(3)
+    for mean in (0.0, 3.0, 30.0):
+        x = mean + jax.random.normal(key, (64, CFG.n_embd))
+        want = block.apply({"params": params["block_0"]}, x, method=lambda m, x: m.fc(m.ln2(x)))
+        got = block.apply({"params": prepared}, x, method=lambda m, x: m._ln_matmul(x, "ln2_fc"))
+        scale = float(jnp.abs(want).max())
+        np.testing.assert_allclose(got, want, atol=1e-4 * scale, err_msg=f"mean {mean}")
 
 
 @pytest.mark.parametrize("length", [1, 4, 5, 9, 12])

@@ -130,17 +130,19 @@ def test_cached_planner_equals_naive_planner(params, method, n_past, context, te
     np.testing.assert_allclose(a_fast, a_slow)
 
 
-@pytest.mark.parametrize(("share_prefix", "attention", "unroll"),
-                         [(False, "dot", 1), (True, "reduce", 1), (True, "dot", True),
-                          (True, "fused", 1)])  # fused overrides share_prefix=True (no shared prefix)
-def test_planner_variants_give_the_same_plan(params, share_prefix, attention, unroll):
+@pytest.mark.parametrize(("share_prefix", "attention", "unroll", "fold"),
+                         [(False, "dot", 1, True), (True, "reduce", 1, True), (True, "dot", True, True),
+                          (True, "fused", 1, True),  # fused overrides share_prefix=True (no shared prefix)
+                          (False, "reduce", 1, False), (True, "dot", 1, False)])
+def test_planner_variants_give_the_same_plan(params, share_prefix, attention, unroll, fold):
     """The speed options (shared beam cache vs a copy per candidate, dot vs reduce attention, the fused Pallas
-    decode, unrolled token loops) change no plan: same key, same tokens, same moments as the default planner."""
+    decode, unrolled token loops, the model's own weights instead of the fused QKV / folded LayerNorm ones)
+    change no plan: same key, same tokens, same moments as the default planner."""
     config = PlannerConfig(method="wsts", horizon=4, beam_width=4, n_expand=3, delta=0.5)
     tokens, length = _window(5)
     default = jax.jit(make_gpt_planner(config, MODEL, CENTERS))
     variant = jax.jit(make_gpt_planner(config, MODEL, CENTERS, share_prefix=share_prefix, attention=attention,
-                                       unroll=unroll))
+                                       unroll=unroll, fold_weights=fold))
     a_ref, info_ref = default(params, tokens, length, jax.random.PRNGKey(3))
     a_var, info_var = variant(params, tokens, length, jax.random.PRNGKey(3))
     np.testing.assert_array_equal(info_var.plan, info_ref.plan)
@@ -460,11 +462,13 @@ def test_encode_within_equals_encode(params):
 @pytest.mark.parametrize("branch_slots", [0, 3])
 def test_xla_decoder_fuses_the_qkv_weights_once_per_plan(params, branch_slots):
     """gpt_decoder's prepare hands the callbacks one QKV weight per block (so the token loop does not
-    concatenate three), and the prepared parameters decode like the raw ones."""
+    concatenate three) and the folded LayerNorm weights, and the prepared parameters decode like the raw ones."""
     decoder = gpt_decoder(MODEL, branch_slots=branch_slots)
     prepared = decoder.prepared(params)
     for i in range(MODEL.n_layer):
         assert prepared[f"block_{i}"]["qkv_kernel"].shape == (MODEL.n_embd, 3 * MODEL.n_embd)
+        assert prepared[f"block_{i}"]["ln1_qkv_kernel"].shape == (MODEL.n_embd, 3 * MODEL.n_embd)
+        assert prepared[f"block_{i}"]["ln2_fc_kernel"].shape == (MODEL.n_embd, 4 * MODEL.n_embd)
     tokens, length = _window(3, key=5)
     want_logits, want = decoder.encode(params, tokens, length)
     got_logits, got = decoder.encode(prepared, tokens, length)

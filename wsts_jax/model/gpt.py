@@ -159,13 +159,33 @@ class Block(nn.Module):
         out = jnp.einsum("...hqk,...khd->...qhd", probs, v)
         return out.reshape(*out.shape[:-2], -1)
 
+    def _ln_matmul(self, x: jax.Array, name: str) -> jax.Array:
+        """``LayerNorm(x) @ W + b`` with the LayerNorm folded into the matmul (``name``: ``"ln1_qkv"`` or
+        ``"ln2_fc"``, weights from :func:`prepare_decode`).
+
+        With ``W' = diag(scale) W``, ``c = 1ᵀW'`` and ``b' = bias_ln W + b``:
+        ``LN(x) W + b = rsqrt(var + eps) * (x W' - mean * c) + b'``. The normalisation becomes an epilogue of
+        the matmul that XLA fuses with it, instead of a kernel of its own before it. The same function up to
+        rounding: the subtraction after the matmul loses ``~|mean| / std`` times more relative precision.
+        x ``[..., D]`` -> ``[..., N]``.
+        """
+        w = self.get_variable("params", f"{name}_kernel")
+        mean = jnp.mean(x, axis=-1, keepdims=True)
+        var = jnp.maximum(jnp.mean(jnp.square(x), axis=-1, keepdims=True) - jnp.square(mean), 0.0)
+        y = x @ w.astype(x.dtype) - mean * self.get_variable("params", f"{name}_colsum").astype(x.dtype)
+        return jax.lax.rsqrt(var + 1e-5) * y + self.get_variable("params", f"{name}_bias").astype(x.dtype)
+
     def _mlp(self, x: jax.Array, deterministic: bool) -> jax.Array:
-        h = self.fc_out(nn.gelu(self.fc(self.ln2(x)), approximate=False))
+        if self.has_variable("params", "ln2_fc_kernel"):
+            hidden = self._ln_matmul(x, "ln2_fc")
+        else:
+            hidden = self.fc(self.ln2(x))
+        h = self.fc_out(nn.gelu(hidden, approximate=False))
         return x + self.resid_drop(h, deterministic=deterministic)
 
     def _project(self, h: jax.Array):
         """h ``[..., D]`` -> q, k, v ``[..., H, Dh]``. With the fused ``qkv_kernel [D, 3D]`` / ``qkv_bias [3D]``
-        that :func:`fuse_qkv` adds to the parameters, one matmul; else the three projections (the same values:
+        that :func:`prepare_decode` adds to the parameters, one matmul; else the three projections (the same values:
         a fused matmul only concatenates their columns)."""
         if self.has_variable("params", "qkv_kernel"):
             w = self.get_variable("params", "qkv_kernel").astype(h.dtype)
@@ -181,6 +201,8 @@ class Block(nn.Module):
         return self._mlp(x, deterministic), k, v
 
     def _qkv(self, x: jax.Array):
+        if self.has_variable("params", "ln1_qkv_kernel"):
+            return tuple(self._heads(t) for t in jnp.split(self._ln_matmul(x, "ln1_qkv"), 3, axis=-1))
         return self._project(self.ln1(x))  # [H, Dh] each
 
     def _finish(self, x: jax.Array, attn: jax.Array) -> jax.Array:
@@ -413,12 +435,17 @@ def init_params(config: ModelConfig, key: jax.Array):
     return model.init({"params": key}, tokens)["params"]
 
 
-def fuse_qkv(params, n_layer: int):
-    """``params`` with every block's query, key and value projections also as one ``qkv_kernel [D, 3D]`` and
-    ``qkv_bias [3D]`` (their columns side by side), which the blocks then use: one matmul per token and block.
 
-    For decoding: run it once per plan, outside the planner's loops. XLA would otherwise merge the three
-    matmuls itself by concatenating their weights inside the loop, one extra kernel per block and token.
+def prepare_decode(params, n_layer: int):
+    """``params`` with what the decode fast path uses added to every block (the input is not modified):
+
+    - ``qkv_kernel [D, 3D]``, ``qkv_bias [3D]``: the query, key and value projections side by side, one matmul
+      (XLA would otherwise merge the three itself by concatenating their weights inside the token loop);
+    - ``ln1_qkv_*`` and ``ln2_fc_*``: each LayerNorm folded into the matmul after it (see
+      :meth:`Block._ln_matmul`), so that a decoded token's normalisation costs no kernel of its own.
+
+    Run it once per plan, outside the planner's loops (the decoder's ``prepare``). The blocks then compute the
+    same function up to rounding.
     """
     out = dict(params)
     for i in range(n_layer):
@@ -426,5 +453,11 @@ def fuse_qkv(params, n_layer: int):
         parts = [block[name] for name in ("query", "key", "value")]
         block["qkv_kernel"] = jnp.concatenate([p["kernel"] for p in parts], axis=-1)
         block["qkv_bias"] = jnp.concatenate([p["bias"] for p in parts], axis=-1)
+        for name, ln, w, b in (("ln1_qkv", "ln1", block["qkv_kernel"], block["qkv_bias"]),
+                               ("ln2_fc", "ln2", block["fc"]["kernel"], block["fc"]["bias"])):
+            folded = block[ln]["scale"][:, None] * w
+            block[f"{name}_kernel"] = folded
+            block[f"{name}_colsum"] = folded.sum(axis=0)
+            block[f"{name}_bias"] = block[ln]["bias"] @ w + b
         out[f"block_{i}"] = block
     return out

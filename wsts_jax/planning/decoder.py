@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 
 from wsts_jax.configs import ModelConfig
-from wsts_jax.model.gpt import GPT, fuse_qkv, new_branch
+from wsts_jax.model.gpt import GPT, new_branch, prepare_decode
 from wsts_jax.types import TokenLayout
 
 
@@ -99,7 +99,7 @@ def resolve_share_prefix(share_prefix: bool | None, attention: str | None) -> bo
 
 
 def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branch_slots: int = 0,
-                attention: str | None = None, cache_dtype: str | None = None) -> Decoder:
+                attention: str | None = None, cache_dtype: str | None = None, fold_weights: bool = True) -> Decoder:
     """KV-cached decoding with the GPT: ``encode`` is one forward of the window, ``decode`` one token.
 
     Args:
@@ -113,6 +113,9 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
         the model computes in its own dtype. ``"reduce"`` attention computes in float32 over the stored keys
         and values; ``"dot"`` multiplies in the cache's dtype (the query and the attention weights rounded to
         it) and accumulates in float32. ``None``: the model's dtype.
+      fold_weights: decode with :func:`~wsts_jax.model.gpt.prepare_decode`'s weights (one QKV matmul per
+        block, LayerNorms folded into the matmuls after them: fewer kernels per token, the same function up to
+        rounding), made once per plan. ``False``: the model's own weights, the reference to check them against.
     """
     model = GPT(config)
     attention = default_attention() if attention is None else attention
@@ -157,8 +160,10 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
     if attention == "fused":
         return Decoder(encode=encode_fused, decode=decode_fused, prepare=prepare, encode_prefix=encode_prefix_fused)
 
-    def fuse(params):  # one QKV weight per block, concatenated once per plan, not once per token
-        return fuse_qkv(params, config.n_layer)
+    def fuse(params):  # fused QKV and folded LayerNorm weights, made once per plan, not once per token
+        return prepare_decode(params, config.n_layer)
+
+    fuse = fuse if fold_weights else None
 
     if branch_slots <= 0:
         return Decoder(encode=encode, decode=decode, encode_prefix=encode_prefix, prepare=fuse)

@@ -65,7 +65,7 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
                      temperature: float | jax.Array = 1.0, naive: bool = False,
                      delta: float | jax.Array | None = None, share_prefix: bool | None = None,
                      attention: str | None = None, unroll: int | bool = 1,
-                     cache_dtype: str | None = None) -> PlanFn:
+                     cache_dtype: str | None = None, fold_weights: bool = True) -> PlanFn:
     """A planner over the GPT, KV-cached (default) or with a full forward per token (``naive=True``).
 
     Args:
@@ -77,6 +77,8 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
       unroll: see :func:`make_planner`.
       cache_dtype: KV-cache storage type, overriding ``config.cache_dtype`` (both ``None``: the model's dtype;
         see :func:`~wsts_jax.planning.decoder.gpt_decoder`). The naive planner has no cache and rejects it.
+      fold_weights: see :func:`~wsts_jax.planning.decoder.gpt_decoder` (the naive planner always uses the
+        model's own weights).
     """
     cache_dtype = config.cache_dtype if cache_dtype is None else cache_dtype
     if naive and cache_dtype is not None:
@@ -93,5 +95,5 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
         decoder = naive_decoder(model_config, temperature)
     else:
         decoder = gpt_decoder(model_config, temperature, branch_slots=layout.act_dim + 1 if share_prefix else 0,
-                              attention=attention, cache_dtype=cache_dtype)
+                              attention=attention, cache_dtype=cache_dtype, fold_weights=fold_weights)
     return make_planner(config, layout, centers, decoder, delta=delta, unroll=unroll)
