@@ -75,11 +75,27 @@ def test_cached_decode_matches_full_forward(params, attention):
     np.testing.assert_allclose(decoded, full[prefix:], atol=2e-5)
 
 
+def _with_random_layernorms(params, key):
+    """``params`` with every block's LayerNorm scale and bias random (freshly initialised ones are exactly 1 and
+    0, under which a fold that forgot either would go unnoticed)."""
+    out = dict(params)
+    for i, k in enumerate(jax.random.split(key, CFG.n_layer)):
+        block = dict(params[f"block_{i}"])
+        for ln, kk in zip(("ln1", "ln2"), jax.random.split(k), strict=True):
+            ks, kb = jax.random.split(kk)
+            block[ln] = {"scale": 1.0 + 0.5 * jax.random.normal(ks, (CFG.n_embd,)),
+                         "bias": 0.5 * jax.random.normal(kb, (CFG.n_embd,))}
+        out[f"block_{i}"] = block
+    return out
+
+
 @pytest.mark.parametrize("attention", ["dot", "reduce"])
 def test_prepared_decode_params_give_the_same_model(params, attention):
     """With :func:`prepare_decode`'s fused QKV and folded LayerNorms, the full forward and the cached decode
-    equal the plain model's full forward; and the blocks really read each prepared weight."""
+    equal the plain model's full forward (with non-trivial LayerNorm weights); and the blocks really read each
+    prepared weight."""
     model = GPT(CFG)
+    params = _with_random_layernorms(params, jax.random.PRNGKey(21))
     prepared = prepare_decode(params, CFG.n_layer)
     assert prepared["block_0"]["qkv_kernel"].shape == (CFG.n_embd, 3 * CFG.n_embd)
     assert prepared["block_0"]["ln2_fc_kernel"].shape == (CFG.n_embd, 4 * CFG.n_embd)
@@ -113,14 +129,33 @@ def test_folded_layernorm_matmul_with_a_large_mean(params):
     """The folded LayerNorm matmul is the plain one up to rounding, also for inputs whose mean is far from 0
     (the case where the fold's subtraction after the matmul loses precision): within 1e-4 at mean 30 std."""
     block = Block(CFG)
+    params = _with_random_layernorms(params, jax.random.PRNGKey(22))
     prepared = prepare_decode(params, CFG.n_layer)["block_0"]
     key = jax.random.PRNGKey(3)
     for mean in (0.0, 3.0, 30.0):
         x = mean + jax.random.normal(key, (64, CFG.n_embd))
-        want = block.apply({"params": params["block_0"]}, x, method=lambda m, x: m.fc(m.ln2(x)))
-        got = block.apply({"params": prepared}, x, method=lambda m, x: m._ln_matmul(x, "ln2_fc"))
-        scale = float(jnp.abs(want).max())
-        np.testing.assert_allclose(got, want, atol=1e-4 * scale, err_msg=f"mean {mean}")
+        for name, plain in (("ln2_fc", lambda m, x: m.fc(m.ln2(x))),
+                            ("ln1_qkv", lambda m, x: jnp.concatenate([f(m.ln1(x)) for f in (m.query, m.key, m.value)],
+                                                                     axis=-1))):
+            want = block.apply({"params": params["block_0"]}, x, method=plain)
+            got = block.apply({"params": prepared}, x, method=lambda m, x, name=name: m._ln_matmul(x, name))
+            scale = float(jnp.abs(want).max())
+            np.testing.assert_allclose(got, want, atol=1e-4 * scale, err_msg=f"{name}, mean {mean}")
+
+
+def test_bfloat16_models_fuse_qkv_but_keep_their_layernorms(params):
+    """A bf16 model's matmul of the uncentred input would lose too much to the fold's subtraction, so its
+    decoder prepares the fused QKV weights only; with them it decodes like the plain bf16 model."""
+    from wsts_jax.planning.decoder import gpt_decoder
+
+    cfg = dataclasses.replace(CFG, dtype="bfloat16")
+    prepared = gpt_decoder(cfg).prepared(params)
+    assert "qkv_kernel" in prepared["block_0"] and "ln2_fc_kernel" not in prepared["block_0"]
+    assert "ln1_qkv_kernel" in gpt_decoder(CFG).prepared(params)["block_0"]
+    tokens = _random_tokens(jax.random.PRNGKey(23), (12,))
+    model = GPT(cfg)
+    np.testing.assert_allclose(model.apply({"params": prepared}, tokens), model.apply({"params": params}, tokens),
+                               atol=2e-2)
 
 
 @pytest.mark.parametrize("length", [1, 4, 5, 9, 12])

@@ -169,11 +169,14 @@ class Block(nn.Module):
         rounding: the subtraction after the matmul loses ``~|mean| / std`` times more relative precision.
         x ``[..., D]`` -> ``[..., N]``.
         """
-        w = self.get_variable("params", f"{name}_kernel")
-        mean = jnp.mean(x, axis=-1, keepdims=True)
-        var = jnp.maximum(jnp.mean(jnp.square(x), axis=-1, keepdims=True) - jnp.square(mean), 0.0)
-        y = x @ w.astype(x.dtype) - mean * self.get_variable("params", f"{name}_colsum").astype(x.dtype)
-        return jax.lax.rsqrt(var + 1e-5) * y + self.get_variable("params", f"{name}_bias").astype(x.dtype)
+        f32 = jnp.float32
+        w = self.get_variable("params", f"{name}_kernel").astype(x.dtype)
+        xf = x.astype(f32)  # statistics and epilogue in float32, as flax's LayerNorm computes its statistics
+        mean = jnp.mean(xf, axis=-1, keepdims=True)
+        var = jnp.maximum(jnp.mean(jnp.square(xf), axis=-1, keepdims=True) - jnp.square(mean), 0.0)
+        y = jnp.matmul(x, w, preferred_element_type=f32) - mean * self.get_variable("params", f"{name}_colsum")
+        out = jax.lax.rsqrt(var + 1e-5) * y + self.get_variable("params", f"{name}_bias")
+        return out.astype(x.dtype)
 
     def _mlp(self, x: jax.Array, deterministic: bool) -> jax.Array:
         if self.has_variable("params", "ln2_fc_kernel"):
@@ -436,7 +439,7 @@ def init_params(config: ModelConfig, key: jax.Array):
 
 
 
-def prepare_decode(params, n_layer: int):
+def prepare_decode(params, n_layer: int, fold_layernorm: bool = True):
     """``params`` with what the decode fast path uses added to every block (the input is not modified):
 
     - ``qkv_kernel [D, 3D]``, ``qkv_bias [3D]``: the query, key and value projections side by side, one matmul
@@ -445,7 +448,8 @@ def prepare_decode(params, n_layer: int):
       :meth:`Block._ln_matmul`), so that a decoded token's normalisation costs no kernel of its own.
 
     Run it once per plan, outside the planner's loops (the decoder's ``prepare``). The blocks then compute the
-    same function up to rounding.
+    same function up to rounding. ``fold_layernorm=False`` adds the fused QKV weights only (the decoder's choice
+    for bfloat16 models, whose matmul of the uncentred input would lose too much to the fold's subtraction).
     """
     out = dict(params)
     for i in range(n_layer):
@@ -453,8 +457,9 @@ def prepare_decode(params, n_layer: int):
         parts = [block[name] for name in ("query", "key", "value")]
         block["qkv_kernel"] = jnp.concatenate([p["kernel"] for p in parts], axis=-1)
         block["qkv_bias"] = jnp.concatenate([p["bias"] for p in parts], axis=-1)
-        for name, ln, w, b in (("ln1_qkv", "ln1", block["qkv_kernel"], block["qkv_bias"]),
-                               ("ln2_fc", "ln2", block["fc"]["kernel"], block["fc"]["bias"])):
+        folds = (("ln1_qkv", "ln1", block["qkv_kernel"], block["qkv_bias"]),
+                 ("ln2_fc", "ln2", block["fc"]["kernel"], block["fc"]["bias"])) if fold_layernorm else ()
+        for name, ln, w, b in folds:
             folded = block[ln]["scale"][:, None] * w
             block[f"{name}_kernel"] = folded
             block[f"{name}_colsum"] = folded.sum(axis=0)

@@ -114,8 +114,9 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
         and values; ``"dot"`` multiplies in the cache's dtype (the query and the attention weights rounded to
         it) and accumulates in float32. ``None``: the model's dtype.
       fold_weights: decode with :func:`~wsts_jax.model.gpt.prepare_decode`'s weights (one QKV matmul per
-        block, LayerNorms folded into the matmuls after them: fewer kernels per token, the same function up to
-        rounding), made once per plan. ``False``: the model's own weights, the reference to check them against.
+        block, and for float32 models LayerNorms folded into the matmuls after them: fewer kernels per token,
+        the same function up to rounding), made once per plan. ``False``: the model's own weights, the
+        reference to check them against.
     """
     model = GPT(config)
     attention = default_attention() if attention is None else attention
@@ -160,8 +161,10 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
     if attention == "fused":
         return Decoder(encode=encode_fused, decode=decode_fused, prepare=prepare, encode_prefix=encode_prefix_fused)
 
+    fold_layernorm = jnp.dtype(config.dtype) == jnp.float32  # see prepare_decode
+
     def fuse(params):  # fused QKV and folded LayerNorm weights, made once per plan, not once per token
-        return prepare_decode(params, config.n_layer)
+        return prepare_decode(params, config.n_layer, fold_layernorm)
 
     fuse = fuse if fold_weights else None
 
