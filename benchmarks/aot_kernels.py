@@ -171,6 +171,12 @@ def memory_bytes(compiled) -> dict:
     return out
 
 
+def compile_only_device(target: str) -> dict:
+    """The ``device`` record of the other benchmark files, saying that no device ran: a compile-only target."""
+    return {"device_kind": f"{TARGETS[target]['name']} (compile-only target, no GPU)",
+            "platform": "cuda, compile-only", "jax": jax.__version__}
+
+
 def compile_only_mesh(target: str):
     from jax.experimental import topologies
 
@@ -208,7 +214,8 @@ def main():
 
     mesh = compile_only_mesh(args.target)
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    results = {"target": TARGETS[args.target]["name"], "compile_only": True, "jax": jax.__version__, "cases": []}
+    results = {"device": compile_only_device(args.target), "target": TARGETS[args.target]["name"],
+               "compile_only": True, "jax": jax.__version__, "cases": []}
     if os.path.exists(args.out):
         with open(args.out) as f:
             results["cases"] = json.load(f).get("cases", [])
