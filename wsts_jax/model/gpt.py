@@ -70,6 +70,9 @@ class BranchCache:
     start: jax.Array
 
 
+LN_EPS = 1e-5  # every LayerNorm's epsilon, TT's (also in the folded LayerNorm of Block._ln_matmul)
+
+
 class OwnKey(NamedTuple):
     """The decoded token's own key and value, and where it attends to them.
 
@@ -137,8 +140,8 @@ class Block(nn.Module):
         cfg = self.config
         dtype = jnp.dtype(cfg.dtype)
         dense = lambda n: nn.Dense(n, kernel_init=_INIT, dtype=dtype)  # noqa: E731
-        self.ln1 = nn.LayerNorm(epsilon=1e-5, dtype=dtype)
-        self.ln2 = nn.LayerNorm(epsilon=1e-5, dtype=dtype)
+        self.ln1 = nn.LayerNorm(epsilon=LN_EPS, dtype=dtype)
+        self.ln2 = nn.LayerNorm(epsilon=LN_EPS, dtype=dtype)
         self.query, self.key, self.value, self.proj = (dense(cfg.n_embd) for _ in range(4))
         self.fc = dense(4 * cfg.n_embd)
         self.fc_out = dense(cfg.n_embd)
@@ -175,7 +178,7 @@ class Block(nn.Module):
         mean = jnp.mean(xf, axis=-1, keepdims=True)
         var = jnp.maximum(jnp.mean(jnp.square(xf), axis=-1, keepdims=True) - jnp.square(mean), 0.0)
         y = jnp.matmul(x, w, preferred_element_type=f32) - mean * self.get_variable("params", f"{name}_colsum")
-        out = jax.lax.rsqrt(var + 1e-5) * y + self.get_variable("params", f"{name}_bias")
+        out = jax.lax.rsqrt(var + LN_EPS) * y + self.get_variable("params", f"{name}_bias")
         return out.astype(x.dtype)
 
     def _mlp(self, x: jax.Array, deterministic: bool) -> jax.Array:
@@ -285,7 +288,7 @@ class GPT(nn.Module):
         self.pos_emb = self.param("pos_emb", _INIT, (cfg.block_size, cfg.n_embd))
         self.drop = nn.Dropout(cfg.dropout)
         self.blocks = [Block(cfg, name=f"block_{i}") for i in range(cfg.n_layer)]
-        self.ln_f = nn.LayerNorm(epsilon=1e-5, dtype=jnp.dtype(cfg.dtype))
+        self.ln_f = nn.LayerNorm(epsilon=LN_EPS, dtype=jnp.dtype(cfg.dtype))
         self.head = self.param(
             "head", _INIT, (self.layout.transition_dim, cfg.n_embd, self.layout.n_classes)
         )
@@ -414,12 +417,12 @@ class GPT(nn.Module):
         self_visible = ~self.layout.is_value_position(position)
         x = self._embed(token[None], position[None])[0]
         ks, vs = [], []
+        slot = position - branch.start  # this token's branch slot
         for i, block in enumerate(self.blocks):
-            x, k, v = block.decode_branch(x, base, branch, i, base_mask, branch_mask, position - branch.start,
-                                          self_visible, attention)
+            x, k, v = block.decode_branch(x, base, branch, i, base_mask, branch_mask, slot, self_visible, attention)
             ks.append(k)
             vs.append(v)
-        branch = _write_token(branch, jnp.stack(ks), jnp.stack(vs), position - branch.start)
+        branch = _write_token(branch, jnp.stack(ks), jnp.stack(vs), slot)
         return self._logits(x[None], position[None])[0], branch
 
 
@@ -436,7 +439,6 @@ def init_params(config: ModelConfig, key: jax.Array):
     model = GPT(config)
     tokens = jnp.zeros((1, config.block_size), jnp.int32)
     return model.init({"params": key}, tokens)["params"]
-
 
 
 def prepare_decode(params, n_layer: int, fold_layernorm: bool = True):

@@ -166,10 +166,10 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
     def fuse(params):  # fused QKV and folded LayerNorm weights, made once per plan, not once per token
         return prepare_decode(params, config.n_layer, fold_layernorm)
 
-    fuse = fuse if fold_weights else None
+    prepare_weights = fuse if fold_weights else None
 
     if branch_slots <= 0:
-        return Decoder(encode=encode, decode=decode, encode_prefix=encode_prefix, prepare=fuse)
+        return Decoder(encode=encode, decode=decode, encode_prefix=encode_prefix, prepare=prepare_weights)
 
     def branch(cache, start):
         return new_branch(cache, start, branch_slots)
@@ -180,7 +180,7 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
         return logits / temperature, branch_cache
 
     return Decoder(encode=encode, decode=decode, branch=branch, decode_branch=decode_branch,
-                   encode_prefix=encode_prefix, prepare=fuse)
+                   encode_prefix=encode_prefix, prepare=prepare_weights)
 
 
 def naive_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0) -> Decoder:
