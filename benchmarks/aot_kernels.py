@@ -71,9 +71,10 @@ device_description_str: "{card['name']}"
 
 
 # Top-level HLO instructions that launch nothing: plumbing, control flow (counted through its computations).
+# An async pair (``fusion-start`` / ``fusion-done``, ``copy-start`` / ``copy-done``, ...) is one launch: its
+# ``-start``; the ``-done`` (and any ``-update``) only waits for it.
 _FREE = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "while", "conditional", "call",
-         "after-all", "opt-barrier", "add-dependency", "partition-id", "replica-id", "async-done",
-         "async-update", "copy-done"}
+         "after-all", "opt-barrier", "add-dependency", "partition-id", "replica-id"}
 _COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%(\S+)\s.*\{\s*$")
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%(\S+)\s*=\s*.*?\s([a-z][a-z0-9\-]*)\((.*)$")
 _ATTR = re.compile(r"\b(body|condition|to_apply|calls|branch_computations)=(\{[^}]*\}|%[^\s,]+)")
@@ -119,7 +120,7 @@ def parse_hlo(text: str) -> dict[str, Computation]:
             current.children.append(("call", attrs.get("to_apply", []) + attrs.get("calls", []), 1))
         elif opcode == "conditional":
             current.children.append(("branches", attrs.get("branch_computations", []), 1))
-        elif opcode not in _FREE:
+        elif opcode not in _FREE and not opcode.endswith(("-done", "-update")):  # an async op's second half
             current.kernels[opcode] += 1
     return comps
 

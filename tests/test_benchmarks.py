@@ -65,6 +65,8 @@ HLO = """HloModule m, is_scheduled=true
 ENTRY %main (x: f32[4]) -> f32[4] {
   %x = f32[4]{0} parameter(0)
   %e = f32[4]{0} fusion(%x), kind=kLoop, calls=%fused_a
+  %fs = ((f32[4]{0}), f32[4]{0}, u32[]) fusion-start(%x), kind=kLoop, calls=%fused_a
+  %fd = f32[4]{0} fusion-done(%fs)
   %z = s32[] constant(0)
   %t = (s32[], f32[4]{0}) tuple(%z, %e)
   %w = (s32[], f32[4]{0}) while(%t), condition=%cond, body=%outer_body, backend_config={"known_trip_count":{"n":"3"}}
@@ -80,8 +82,8 @@ def test_kernel_count_of_a_hand_made_module():
     counts = count_launches(comps)
     inner = 5 * (1 + 1) + 6 * 1  # 5 trips of (command buffer's fusion + custom call), 6 condition tests
     outer_iter = 2 + inner + 4  # own kernels, the inner loop, the conditional's larger branch
-    assert counts["kernels_per_call"] == 1 + 3 * outer_iter + 4 * 1
-    assert counts["entry_kernels"] == 1
+    assert counts["kernels_per_call"] == 2 + 3 * outer_iter + 4 * 1
+    assert counts["entry_kernels"] == 2  # the fusion and the async fusion (its -start; the -done only waits)
     loops = {row["body"]: row for row in counts["loops"]}
     assert loops["outer_body"]["trip_count"] == 3 and loops["outer_body"]["per_iter_nested"] == outer_iter
     assert loops["inner_body"]["trip_count"] == 5 and loops["inner_body"]["per_iter"] == 1
