@@ -192,7 +192,7 @@ def abstract(tree, sharding):
 
 
 def main():
-    from benchmarks.bench_planning import CONFIGS, contexts
+    from benchmarks.bench_planning import CONFIGS, batched, planner_inputs
     from benchmarks.common import random_model, write_json_atomic
     from wsts_jax.configs import planner_preset
     from wsts_jax.planning.planners import make_gpt_planner
@@ -228,11 +228,9 @@ def main():
                                 attention=args.attention, cache_dtype=args.cache_dtype)
         tokens_per_call = plan_cfg.horizon * layout.transition_dim
         for batch in [int(b) for b in args.batches.split(",") if b]:
-            tokens, lengths = contexts(layout, batch, jax.random.PRNGKey(batch))
-            keys = jax.random.split(jax.random.PRNGKey(1), batch)
-            inputs = abstract((params, tokens, lengths, keys), sharding)
+            inputs = abstract((params, *planner_inputs(layout, batch)), sharding)
             t0 = time.perf_counter()
-            compiled = jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0))).lower(*inputs).compile()
+            compiled = jax.jit(batched(plan)).lower(*inputs).compile()
             compile_s = time.perf_counter() - t0
             text = compiled.as_text()
             if args.hlo_dir:

@@ -33,6 +33,19 @@ def contexts(layout: TokenLayout, batch: int, key: jax.Array):
     return jax.vmap(lambda p, n, o: make_window(layout, 5, p, n, o))(past, n_past, obs)
 
 
+def planner_inputs(layout: TokenLayout, batch: int):
+    """What every planning benchmark feeds a :func:`batched` planner for ``batch`` contexts: random full
+    contexts from ``PRNGKey(batch)`` and one key per context from ``PRNGKey(1)``. Returns (tokens
+    ``[batch, C + 1]``, lengths ``[batch]``, keys ``[batch, 2]``)."""
+    tokens, lengths = contexts(layout, batch, jax.random.PRNGKey(batch))
+    return tokens, lengths, jax.random.split(jax.random.PRNGKey(1), batch)
+
+
+def batched(plan):
+    """A single-context ``plan(params, tokens, length, key)`` vmapped over contexts (params shared)."""
+    return jax.vmap(plan, in_axes=(None, 0, 0, 0))
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--configs", default="hopper,walker2d-medium,halfcheetah-medium")
@@ -72,10 +85,8 @@ def main():
                     plan = make_gpt_planner(plan_cfg, model_cfg, centers, naive=naive,
                                             share_prefix=share, attention=args.attention,
                                             unroll=unroll, cache_dtype=args.cache_dtype)
-                    tokens, lengths = contexts(layout, batch, jax.random.PRNGKey(batch))
-                    keys = jax.random.split(jax.random.PRNGKey(1), batch)
-                    fn = jax.vmap(plan, in_axes=(None, 0, 0, 0))
-                    timing = time_compiled(fn, params, tokens, lengths, keys, repeats=args.repeats)
+                    timing = time_compiled(batched(plan), params, *planner_inputs(layout, batch),
+                                           repeats=args.repeats)
                     case = {"config": name, "method": method, "naive": naive, "batch": batch,
                             "horizon": plan_cfg.horizon, "beam_width": plan_cfg.beam_width,
                             "n_expand": plan_cfg.n_expand, "dtype": args.dtype,

@@ -17,7 +17,7 @@ import tempfile
 
 import jax
 
-from benchmarks.bench_planning import CONFIGS, contexts
+from benchmarks.bench_planning import CONFIGS, batched, planner_inputs
 from benchmarks.common import block, compile_timed, device_info, random_model, time_runs, write_json_atomic
 from wsts_jax.configs import planner_preset
 from wsts_jax.planning.decoder import resolve_share_prefix
@@ -101,10 +101,8 @@ def main():
         share = resolve_share_prefix(args.share_prefix, args.attention)
         plan = make_gpt_planner(plan_cfg, model_cfg, centers, share_prefix=share, attention=args.attention)
         for batch in [int(b) for b in args.batches.split(",") if b]:
-            tokens, lengths = contexts(layout, batch, jax.random.PRNGKey(batch))
-            keys = jax.random.split(jax.random.PRNGKey(1), batch)
-            inputs = (params, tokens, lengths, keys)
-            fn, compile_s = compile_timed(jax.vmap(plan, in_axes=(None, 0, 0, 0)), *inputs)
+            inputs = (params, *planner_inputs(layout, batch))
+            fn, compile_s = compile_timed(batched(plan), *inputs)
             wall_ms = time_runs(fn, *inputs, warmup=3, repeats=5)["median_s"] * 1e3
             if args.hlo_dir:
                 os.makedirs(args.hlo_dir, exist_ok=True)
@@ -113,7 +111,7 @@ def main():
             with tempfile.TemporaryDirectory() as trace_dir:
                 with jax.profiler.trace(trace_dir):
                     for _ in range(args.calls):
-                        block(fn(params, tokens, lengths, keys))
+                        block(fn(*inputs))
                 events, lines = kernel_events(trace_dir)
             case = {"config": name, "batch": batch, "method": args.method, "dtype": args.dtype,
                     "share_prefix": share, "attention": args.attention, "tag": args.tag,
