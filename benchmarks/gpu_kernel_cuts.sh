@@ -5,7 +5,8 @@
 # EM-BS, fp32, random weights, GPU defaults; the planner before them (6fb540d, exported to .bench_prev/ with
 # `git archive 6fb540d wsts_jax benchmarks | tar -x -C .bench_prev`, carried) timed in the same call, then a
 # kernel profile of the new planner (its kernels per call, against the compile-only count).
-# Results: $OUT/kernel_cuts.json, one entry per case, merged after each. PROFILE=0 skips the profile.
+# Results: $OUT/kernel_cuts.json, one entry per case, merged after each. PROFILE=0 skips the profile, CUBLAS=0
+# the current planner with cuBLAS GEMMs.
 set -u
 source benchmarks/gpu_env.sh
 B="python3 -m benchmarks.bench_planning --naive-batches= --repeats 5 --configs hopper --methods embs --batches ${BATCHES:-1,15}"
@@ -13,5 +14,7 @@ CASES_DIR=/tmp/kc CASES_OUT=$OUT/kernel_cuts.json CASE_DEFAULT_S=120
 source benchmarks/gpu_cases.sh
 (cd .bench_prev && PYTHONPATH=/tmp/site:$PWD run prev $B)
 run new $B
+# cuBLAS GEMMs instead of XLA's Triton ones: counted without a GPU at 48 instead of 53 kernels per obs token.
+[ "${CUBLAS:-1}" = 1 ] && XLA_FLAGS=--xla_gpu_enable_triton_gemm=false run new_cublas $B --tag cublas
 [ "${PROFILE:-1}" = 1 ] && run profile python3 -m benchmarks.profile_planning --configs hopper --batches ${BATCHES:-1,15} --attention reduce --top 25
 echo "done ($(( $(date +%s) - t0 )) s)"
