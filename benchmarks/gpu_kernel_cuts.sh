@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# One device call: what this session's two kernel cuts bought (one QKV matmul per block and token, its weights
-# concatenated once per plan; the token's own key selected into its slot inside the attention fusion), which
-# benchmarks/aot_kernels.py counts at -10% / -21% kernels per hopper call at 1 / 15 contexts. Hopper config,
-# EM-BS, fp32, random weights, GPU defaults; the planner before them (6fb540d, exported to .bench_prev/ with
-# `git archive 6fb540d wsts_jax benchmarks | tar -x -C .bench_prev`, carried) timed in the same call, then a
-# kernel profile of the new planner (its kernels per call, against the compile-only count).
+# One device call: what the sixth session's three kernel cuts bought (one QKV matmul per block and token, its
+# weights concatenated once per plan; the token's own key selected into its slot inside the attention fusion; each
+# LayerNorm folded into the matmul after it), which benchmarks/aot_kernels.py counts at -24% / -27% kernels per
+# hopper call at 1 / 15 contexts. Hopper config, EM-BS, fp32, random weights, GPU defaults; the planner before them
+# (6fb540d, exported to .bench_prev/ with `git archive 6fb540d wsts_jax benchmarks | tar -x -C .bench_prev`,
+# carried) timed in the same call, then a kernel profile of the new planner (against the compile-only count).
 # Results: $OUT/kernel_cuts.json, one entry per case, merged after each. PROFILE=0 skips the profile, CUBLAS=0
 # the current planner with cuBLAS GEMMs, MEMORY=0 the bf16-cache and shared-prefix cases at 15 contexts.
 set -u
