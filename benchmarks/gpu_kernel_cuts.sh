@@ -15,7 +15,7 @@ source benchmarks/gpu_cases.sh
 (cd .bench_prev && PYTHONPATH=/tmp/site:$PWD run prev $B)
 run new $B
 # cuBLAS GEMMs instead of XLA's Triton ones: counted without a GPU at 48 instead of 53 kernels per obs token.
-[ "${CUBLAS:-1}" = 1 ] && XLA_FLAGS=--xla_gpu_enable_triton_gemm=false run new_cublas $B --tag cublas
+[ "${CUBLAS:-1}" = 1 ] && XLA_FLAGS=--xla_gpu_enable_triton_gemm=false run new_cublas $B --batches ${CUBLAS_BATCHES:-${BATCHES:-1,15}} --tag cublas
 # At 15 contexts the time is memory: a bf16 KV cache (half the bytes each decoded token reads) and candidates
 # sharing their beam's cache (no copy per candidate), each alone.
 if [ "${MEMORY:-1}" = 1 ]; then
