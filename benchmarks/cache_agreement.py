@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.bench_planning import CONFIGS, contexts
+from benchmarks.bench_planning import CONFIGS, batched, contexts
 from benchmarks.common import device_info, random_model, write_json_atomic
 from wsts_jax.configs import DataConfig, planner_preset
 from wsts_jax.data import load_dataset
@@ -103,7 +103,7 @@ def main():
 
         def run(plan_cfg=plan_cfg, **options):
             plan = make_gpt_planner(plan_cfg, model_cfg, centers, temperature, **options)
-            return jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0)))(params, tokens, lengths, keys)[1]
+            return jax.jit(batched(plan))(params, tokens, lengths, keys)[1]
 
         ref = run(attention="reduce")
         for name, low in ((f"cache {args.cache_dtype}", run(attention="reduce", cache_dtype=args.cache_dtype)),

@@ -14,7 +14,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from benchmarks.bench_planning import CONFIGS, contexts
+from benchmarks.bench_planning import CONFIGS, batched, contexts
 from benchmarks.common import device_info, write_json_atomic
 from wsts_jax.configs import model_preset, planner_preset
 from wsts_jax.model.gpt import GPT, init_params
@@ -54,7 +54,7 @@ def check_case(name: str, dtype: str, batch: int) -> dict:
     acts = {}
     for attention in ("reduce", "fused"):
         plan = make_gpt_planner(plan_cfg, cfg, centers, share_prefix=False, attention=attention)
-        action, info = jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0)))(params, ctx, lengths, keys)
+        action, info = jax.jit(batched(plan))(params, ctx, lengths, keys)
         acts[attention] = (action, info.predicted_return)
     case["same_first_action"] = float(jnp.mean(jnp.all(acts["reduce"][0] == acts["fused"][0], axis=-1)))
     case["max_predicted_return_err"] = float(jnp.max(jnp.abs(acts["reduce"][1] - acts["fused"][1])))
