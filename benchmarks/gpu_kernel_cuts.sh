@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One device call: what the sixth session's three kernel cuts bought (one QKV matmul per block and token, its
 # weights concatenated once per plan; the token's own key selected into its slot inside the attention fusion; each
-# LayerNorm folded into the matmul after it), which benchmarks/aot_kernels.py counts at -24% / -27% kernels per
+# LayerNorm folded into the matmul after it), which benchmarks/aot_kernels.py counts at -23% / -27% kernels per
 # hopper call at 1 / 15 contexts. Hopper config, EM-BS, fp32, random weights, GPU defaults; the planner before them
 # (6fb540d, exported to .bench_prev/ with `git archive 6fb540d wsts_jax benchmarks | tar -x -C .bench_prev`,
 # carried) timed in the same call, then a kernel profile of the new planner (against the compile-only count).
