@@ -202,17 +202,22 @@ def main():
     parser.add_argument("--batches", default="1,15")
     parser.add_argument("--method", default="embs")
     parser.add_argument("--dtype", default="float32")
-    parser.add_argument("--attention", default="reduce", choices=("dot", "reduce"),
+    parser.add_argument("--attention", default="reduce", choices=("dot", "reduce", "fused", "fused_layers"),
                         help="the GPU default is reduce (the CPU's default is not what a GPU runs)")
     parser.add_argument("--share-prefix", type=lambda s: bool(int(s)), default=False,
                         help="0 (the GPU default): a cache copy per candidate")
     parser.add_argument("--cache-dtype", default=None)
+    parser.add_argument("--unroll", type=int, default=1, help="lax.scan unroll of the per-token loops (0: full)")
     parser.add_argument("--target", default="h100", choices=sorted(TARGETS))
     parser.add_argument("--tag", default="")
     parser.add_argument("--hlo-dir", default="", help="write each case's optimized HLO text here")
     parser.add_argument("--out", default="benchmarks/results/aot_kernels.json")
     args = parser.parse_args()
 
+    if args.attention.startswith("fused"):  # lower the Pallas kernels for the GPU target, not the interpreter
+        from wsts_jax.model import fused_decode
+
+        fused_decode.default_interpret = lambda: False
     mesh = compile_only_mesh(args.target)
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
     results = {"device": compile_only_device(args.target), "target": TARGETS[args.target]["name"],
@@ -225,12 +230,14 @@ def main():
         model_cfg, layout, params, centers = random_model(preset, args.dtype)
         plan_cfg = planner_preset(preset, args.method)
         plan = make_gpt_planner(plan_cfg, model_cfg, centers, share_prefix=args.share_prefix,
-                                attention=args.attention, cache_dtype=args.cache_dtype)
+                                attention=args.attention, cache_dtype=args.cache_dtype,
+                                unroll=True if args.unroll == 0 else args.unroll)
         tokens_per_call = plan_cfg.horizon * layout.transition_dim
         for batch in [int(b) for b in args.batches.split(",") if b]:
             inputs = abstract((params, *planner_inputs(layout, batch)), sharding)
             t0 = time.perf_counter()
-            compiled = jax.jit(batched(plan)).lower(*inputs).compile()
+            with jax.sharding.use_abstract_mesh(mesh.abstract_mesh):  # Pallas' Triton lowering asks it the GPU
+                compiled = jax.jit(batched(plan)).lower(*inputs).compile()
             compile_s = time.perf_counter() - t0
             text = compiled.as_text()
             if args.hlo_dir:
@@ -241,7 +248,8 @@ def main():
             memory = memory_bytes(compiled)
             case = {"config": name, "batch": batch, "method": args.method, "dtype": args.dtype,
                     "attention": args.attention, "share_prefix": args.share_prefix,
-                    "cache_dtype": args.cache_dtype, "tag": args.tag, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                    "cache_dtype": args.cache_dtype, "unroll": args.unroll, "tag": args.tag,
+                    "xla_flags": os.environ.get("XLA_FLAGS", ""),
                     "compile_s": compile_s, "tokens_per_call": tokens_per_call,
                     "kernels_per_token": counts["kernels_per_call"] / tokens_per_call, "memory": memory,
                     **counts}

@@ -39,7 +39,7 @@ def main():
     parser.add_argument("--chunk-steps", type=int, default=100, help="steps per compiled call (partial results)")
     parser.add_argument("--deadline-s", type=float, default=400.0)
     parser.add_argument("--dtype", default="float32", help="model compute dtype (float32 / bfloat16)")
-    parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused"),
+    parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused", "fused_layers"),
                         help="decode attention (default: the backend's)")
     parser.add_argument("--cache-dtype", default=None, help="KV-cache storage type (default: the model's)")
     parser.add_argument("--share-prefix", type=lambda v: bool(int(v)), default=None,

@@ -55,7 +55,7 @@ def main():
     parser.add_argument("--dtype", default="float32")
     parser.add_argument("--share-prefix", type=lambda s: bool(int(s)), default=None,
                         help="1: candidates share their beam's KV cache, 0: a copy each (default: the backend's)")
-    parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused"),
+    parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused", "fused_layers"),
                         help="decode attention (default: the backend's)")
     parser.add_argument("--cache-dtype", default=None, help="KV-cache storage type (default: the model's)")
     parser.add_argument("--unroll", type=int, default=1, help="lax.scan unroll of the per-token loops (0: full)")

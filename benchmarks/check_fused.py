@@ -1,4 +1,4 @@
-"""On the device: does the fused Pallas decode (``attention="fused"``) agree with the XLA decode?
+"""On the device: do the fused Pallas decodes (``attention="fused"`` / ``"fused_layers"``) agree with XLA's?
 
 TT-size random weights. Reports the largest logit and cache differences of one decoded token for 256 streams,
 and how often EM-BS plans with the two decoders pick the same first action (same key, same contexts).
@@ -18,12 +18,15 @@ from benchmarks.bench_planning import CONFIGS, batched, contexts
 from benchmarks.common import device_info, write_json_atomic
 from wsts_jax.configs import model_preset, planner_preset
 from wsts_jax.model.gpt import GPT, init_params
+from wsts_jax.planning.decoder import FUSED_KERNELS
 from wsts_jax.planning.planners import make_gpt_planner
 from wsts_jax.types import TokenLayout
 
 
-def check_case(name: str, dtype: str, batch: int) -> dict:
-    """Agreement of the two decoders for one config and compute dtype."""
+def check_case(name: str, dtype: str, batch: int, kernel: str = "blocks") -> dict:
+    """Agreement of the XLA decode and a fused one (``kernel``: ``fused_decode.fused_blocks``') for one config
+    and compute dtype."""
+    attention = {kernel: name for name, kernel in FUSED_KERNELS.items()}[kernel]
     cfg = dataclasses.replace(model_preset(CONFIGS[name]), dtype=dtype)
     layout = TokenLayout(cfg.obs_dim, cfg.act_dim, cfg.n_bins)
     model = GPT(cfg)
@@ -40,9 +43,9 @@ def check_case(name: str, dtype: str, batch: int) -> dict:
         return jax.jit(jax.vmap(one))(tok, pos, cache)
 
     ref_logits, ref_cache = step(GPT.decode, "reduce")
-    fus_logits, fus_cache = step(GPT.decode_fused)
+    fus_logits, fus_cache = step(GPT.decode_fused, None, kernel)
     f32 = lambda a: a.astype(jnp.float32)  # noqa: E731
-    case = {"config": name, "dtype": dtype,
+    case = {"config": name, "dtype": dtype, "attention": attention,
             "max_logit_err": float(jnp.max(jnp.abs(ref_logits - fus_logits))),
             "max_logit": float(jnp.max(jnp.abs(ref_logits))),
             "max_k_err": float(jnp.max(jnp.abs(f32(ref_cache.k) - f32(fus_cache.k)))),
@@ -52,12 +55,12 @@ def check_case(name: str, dtype: str, batch: int) -> dict:
     ctx, lengths = contexts(layout, batch, jax.random.PRNGKey(3))
     keys = jax.random.split(jax.random.PRNGKey(4), batch)
     acts = {}
-    for attention in ("reduce", "fused"):
-        plan = make_gpt_planner(plan_cfg, cfg, centers, share_prefix=False, attention=attention)
+    for kind in ("reduce", attention):
+        plan = make_gpt_planner(plan_cfg, cfg, centers, share_prefix=False, attention=kind)
         action, info = jax.jit(batched(plan))(params, ctx, lengths, keys)
-        acts[attention] = (action, info.predicted_return)
-    case["same_first_action"] = float(jnp.mean(jnp.all(acts["reduce"][0] == acts["fused"][0], axis=-1)))
-    case["max_predicted_return_err"] = float(jnp.max(jnp.abs(acts["reduce"][1] - acts["fused"][1])))
+        acts[kind] = (action, info.predicted_return)
+    case["same_first_action"] = float(jnp.mean(jnp.all(acts["reduce"][0] == acts[attention][0], axis=-1)))
+    case["max_predicted_return_err"] = float(jnp.max(jnp.abs(acts["reduce"][1] - acts[attention][1])))
     return case
 
 
@@ -66,16 +69,18 @@ def main():
     parser.add_argument("--configs", default="hopper,walker2d-medium")
     parser.add_argument("--dtypes", default="float32,bfloat16")
     parser.add_argument("--batch", type=int, default=15)
+    parser.add_argument("--kernels", default="blocks,layers", help="fused kernels to check (fused_blocks' kernel)")
     parser.add_argument("--out", default="benchmarks/results/check_fused.json")
     args = parser.parse_args()
     results = {"device": device_info(), "cases": []}
     print(results["device"], flush=True)
     for name in args.configs.split(","):
         for dtype in args.dtypes.split(","):
-            case = check_case(name, dtype, args.batch)
-            results["cases"].append(case)
-            write_json_atomic(args.out, results)
-            print(case, flush=True)
+            for kernel in args.kernels.split(","):
+                case = check_case(name, dtype, args.batch, kernel)
+                results["cases"].append(case)
+                write_json_atomic(args.out, results)
+                print(case, flush=True)
 
 if __name__ == "__main__":
     main()

@@ -84,7 +84,7 @@ def main():
     parser.add_argument("--method", default="embs")
     parser.add_argument("--dtype", default="float32")
     parser.add_argument("--share-prefix", type=lambda s: bool(int(s)), default=None)
-    parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused"))
+    parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused", "fused_layers"))
     parser.add_argument("--calls", type=int, default=2)
     parser.add_argument("--top", type=int, default=30)
     parser.add_argument("--tag", default="")

@@ -258,9 +258,13 @@ def test_window_longer_than_block_is_an_error(params):
         model.apply({"params": params}, jnp.zeros((1, CFG.block_size + 1), jnp.int32))
 
 
-def test_fused_decode_matches_full_forward(params):
-    """The fused Pallas decode (Pallas' interpreter on CPU), token by token over value columns and crops of the
-    visible slots, gives the full forward's logits and the XLA decode's cache."""
+FUSED_KERNELS = ("blocks", "layers")  # fused_decode's kernels: all blocks in one, two per block
+
+
+@pytest.mark.parametrize("kernel", FUSED_KERNELS)
+def test_fused_decode_matches_full_forward(params, kernel):
+    """The fused Pallas decodes (Pallas' interpreter on CPU), token by token over value columns and crops of the
+    visible slots, give the full forward's logits and the XLA decode's cache."""
     model = GPT(CFG)
     length, prefix = 19, 4
     tokens = _random_tokens(jax.random.PRNGKey(7), (length,))
@@ -268,21 +272,22 @@ def test_fused_decode_matches_full_forward(params):
     padded = jnp.zeros((length,), jnp.int32).at[:prefix].set(tokens[:prefix])
     _, cache = model.apply({"params": params}, padded, method=GPT.forward)
 
-    def step(method):
+    def step(method, *extra):
         def body(cache, pos):
-            out, cache = model.apply({"params": params}, tokens[pos], pos, cache, method=method)
+            out, cache = model.apply({"params": params}, tokens[pos], pos, cache, *extra, method=method)
             return cache, out
         return body
 
-    fused_cache, fused = jax.lax.scan(step(GPT.decode_fused), cache, jnp.arange(prefix, length))
+    fused_cache, fused = jax.lax.scan(step(GPT.decode_fused, None, kernel), cache, jnp.arange(prefix, length))
     xla_cache, _ = jax.lax.scan(step(GPT.decode), cache, jnp.arange(prefix, length))
     np.testing.assert_allclose(fused, full[prefix:], atol=2e-5)
     np.testing.assert_allclose(fused_cache.k, xla_cache.k, atol=2e-5)
     np.testing.assert_allclose(fused_cache.v, xla_cache.v, atol=2e-5)
 
 
+@pytest.mark.parametrize("kernel", FUSED_KERNELS)
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
-def test_fused_decode_under_nested_vmap(params, dtype):
+def test_fused_decode_under_nested_vmap(params, dtype, kernel):
     """vmap over vmap (contexts x candidates) with a different position per stream: one kernel launch over the
     flattened rows, equal to the XLA decode (bf16: to bf16 rounding)."""
     cfg = dataclasses.replace(CFG, dtype=dtype)
@@ -292,32 +297,55 @@ def test_fused_decode_under_nested_vmap(params, dtype):
     pos = jnp.array([[5, 9, 12], [14, 4, 18]])  # 9 and 14 are value columns (T = 5)
     tok = jnp.take_along_axis(tokens, pos[..., None], axis=-1)[..., 0]
 
-    def run(method):
-        one = lambda t, p, c: model.apply({"params": params}, t, p, c, method=method)  # noqa: E731
+    def run(method, *extra):
+        one = lambda t, p, c: model.apply({"params": params}, t, p, c, *extra, method=method)  # noqa: E731
         return jax.jit(jax.vmap(jax.vmap(one)))(tok, pos, cache)
 
-    (ref, ref_cache), (got, got_cache) = run(GPT.decode), run(GPT.decode_fused)
+    (ref, ref_cache), (got, got_cache) = run(GPT.decode), run(GPT.decode_fused, None, kernel)
     atol = 2e-5 if dtype == "float32" else 5e-2
     np.testing.assert_allclose(got, ref, atol=atol)
     for got_buf, ref_buf in ((got_cache.k, ref_cache.k), (got_cache.v, ref_cache.v)):
         np.testing.assert_allclose(np.asarray(got_buf, np.float32), np.asarray(ref_buf, np.float32), atol=atol)
 
 
-def test_fused_decode_with_unbatched_arguments(params):
+@pytest.mark.parametrize("kernel", FUSED_KERNELS)
+def test_fused_decode_with_unbatched_arguments(params, kernel):
     """vmap with a shared (unbatched) position in the inner vmap and a shared cache in the outer one."""
     model = GPT(CFG)
     tokens = _random_tokens(jax.random.PRNGKey(9), (3, CFG.block_size))
     _, cache = jax.vmap(lambda t: model.apply({"params": params}, t, method=GPT.forward))(tokens)
     tok = tokens[:, 11]
 
-    def run(method):
-        one = lambda t, p, c: model.apply({"params": params}, t, p, c, method=method)  # noqa: E731
+    def run(method, *extra):
+        one = lambda t, p, c: model.apply({"params": params}, t, p, c, *extra, method=method)  # noqa: E731
         inner = jax.vmap(one, in_axes=(0, None, 0))  # streams share the position
         return jax.jit(jax.vmap(inner, in_axes=(None, 0, None)))(tok, jnp.array([11, 12]), cache)
 
-    (ref, ref_cache), (got, got_cache) = run(GPT.decode), run(GPT.decode_fused)
+    (ref, ref_cache), (got, got_cache) = run(GPT.decode), run(GPT.decode_fused, None, kernel)
     np.testing.assert_allclose(got, ref, atol=2e-5)
     np.testing.assert_allclose(got_cache.v, ref_cache.v, atol=2e-5)
+
+
+def test_layered_kernels_sum_their_partials(params, monkeypatch):
+    """The two-kernels-per-block decode over several MLP chunks and a padded last row block (37 rows): each
+    program's partial sums add up to the one-kernel decode's residual stream."""
+    from wsts_jax.model import fused_decode
+
+    monkeypatch.setattr(fused_decode, "MLP_CHUNK", CFG.n_embd)  # 4 chunks of the 4 D hidden units
+    weights = fused_decode.stack_weights(params, CFG.n_layer, jnp.float32)
+    T, head, n = CFG.transition_dim, CFG.n_embd // CFG.n_head, 37
+    keys = jax.random.split(jax.random.PRNGKey(11), 4)
+    x = jax.random.normal(keys[0], (n, CFG.n_embd))
+    pos = jax.random.randint(keys[1], (n,), 0, 20)
+    ck, cv = (jax.random.normal(k, (n, CFG.n_layer, CFG.n_head, 20, head)) for k in keys[2:])
+    ref = fused_decode.fused_rows(x, pos, ck, cv, weights, transition_dim=T, value_col=T - 1, interpret=True)
+    got = fused_decode.layered_rows(x, pos, ck, cv, weights, transition_dim=T, value_col=T - 1, interpret=True)
+    for a, b in zip(got, ref, strict=True):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(a, b, atol=2e-5)
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        fused_decode.fused_blocks(x[0], pos[0], ck[0], cv[0], weights, transition_dim=T, value_col=T - 1,
+                                  kernel="rows")
 
 
 def test_fused_decode_rejects_what_it_cannot_build():

@@ -133,6 +133,7 @@ def test_cached_planner_equals_naive_planner(params, method, n_past, context, te
 @pytest.mark.parametrize(("share_prefix", "attention", "unroll", "fold"),
                          [(False, "dot", 1, True), (True, "reduce", 1, True), (True, "dot", True, True),
                           (True, "fused", 1, True),  # fused overrides share_prefix=True (no shared prefix)
+                          (False, "fused_layers", 1, True),
                           (False, "reduce", 1, False), (True, "dot", 1, False)])
 def test_planner_variants_give_the_same_plan(params, share_prefix, attention, unroll, fold):
     """The speed options (shared beam cache vs a copy per candidate, dot vs reduce attention, the fused Pallas
@@ -527,6 +528,7 @@ def test_share_prefix_resolution():
     assert resolve_share_prefix(None, "dot") == default_share_prefix()  # the backend's default when not given
     assert resolve_share_prefix(True, "reduce") and not resolve_share_prefix(False, None)
     assert not resolve_share_prefix(True, "fused") and not resolve_share_prefix(None, "fused")
+    assert not resolve_share_prefix(True, "fused_layers")
 
 
 def test_fused_weights_are_stacked_once_per_plan(params, monkeypatch):

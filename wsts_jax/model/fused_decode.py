@@ -20,7 +20,15 @@ the planner (101.6 against 49.2 ms for one hopper context). Each program runs it
 ~100 small matmuls and ~160 cache-tile loads one after another, and a context has only 256 / ``ROWS``
 programs, so the kernel is latency-bound at planning sizes. It is therefore an option, not the default.
 
-Shapes: ``D`` width, ``L`` layers, ``H`` heads, ``Dh = D / H``, ``C`` cache slots, ``N`` rows (streams).
+:func:`layered_rows` (``kernel="layers"``) is the other split: two kernels per block, each over many more
+programs. The attention kernel's program owns ``ROWS`` streams and one head (their q/k/v, the attention over
+their cache rows, and the head's share of the output projection); the MLP kernel's owns ``ROWS`` streams and one
+chunk of ``MLP_CHUNK`` hidden units. Each writes partial sums (per head, per chunk) that the next kernel adds to
+the residual stream, so no program waits on another: ``2 L`` launches a token, ``H`` (or ``4 D / MLP_CHUNK``)
+times the programs of :func:`fused_rows`, each with a few matmuls instead of ~100.
+
+Shapes: ``D`` width, ``L`` layers, ``H`` heads, ``Dh = D / H``, ``C`` cache slots, ``N`` rows (streams),
+``P`` partial sums.
 """
 
 from __future__ import annotations
@@ -103,6 +111,12 @@ def check_supported(n_embd: int, n_head: int, n_slots: int, hidden: int | None =
         raise ValueError("the fused decode kernel needs " + "; ".join(problems))
 
 
+def default_interpret() -> bool:
+    """Whether the kernels run in Pallas' interpreter when not told: everywhere but on a GPU backend. (The
+    compile-only kernel count, ``benchmarks/aot_kernels.py``, replaces this to lower them for a GPU target.)"""
+    return jax.default_backend() != "gpu"
+
+
 def _layer_norm(x, scale, bias):
     mean = jnp.mean(x, axis=-1, keepdims=True)
     centred = x - mean
@@ -128,6 +142,38 @@ def _dot(a, b):
     return jnp.dot(a.astype(b.dtype), b, preferred_element_type=jnp.float32)
 
 
+def _attend(ck_ref, cv_ref, layer, hd, pos, q, k, v, *, transition_dim, value_col):
+    """One head's attention for a program's ``R`` rows: an online softmax over the cache slots before ``pos``
+    (``ck_ref``/``cv_ref [R, L, H, C, Dh]``, layer ``layer``, head ``hd``) plus the token's own key (not in the
+    cache yet); value columns are hidden from every query. pos ``[R]``, q, k, v ``[R, Dh]`` -> ``[R, Dh]``."""
+    n_slots = ck_ref.shape[3]
+    self_visible = (pos % transition_dim) != value_col  # [R]
+
+    def chunk(c, carry):
+        m_i, l_i, acc = carry
+        # Chunk c covers slots [c * S, (c + 1) * S); the last one is shifted back to end at C and its overlap
+        # with the previous chunk is masked, so no load leaves the cache.
+        start = jnp.minimum(c * SLOT_CHUNK, n_slots - SLOT_CHUNK)
+        slots = start + jax.lax.broadcasted_iota(jnp.int32, (1, SLOT_CHUNK), 1)  # [1, S]
+        visible = ((slots < pos[:, None]) & (slots % transition_dim != value_col)
+                   & (slots >= c * SLOT_CHUNK))  # [R, S]
+        idx = (slice(None), layer, hd, pl.ds(start, SLOT_CHUNK), slice(None))
+        kc = plgpu.load(ck_ref.at[idx], mask=visible[:, :, None], other=0.0).astype(jnp.float32)
+        s = jnp.where(visible, jnp.sum(q[:, None, :] * kc, axis=-1), _NEG)  # [R, S]
+        m_new = jnp.maximum(m_i, jnp.max(s, axis=-1))
+        alpha = jnp.exp(m_i - m_new)
+        p = jnp.where(visible, jnp.exp(s - m_new[:, None]), 0.0)
+        vc = plgpu.load(cv_ref.at[idx], mask=visible[:, :, None], other=0.0).astype(jnp.float32)
+        acc = acc * alpha[:, None] + jnp.sum(p[:, :, None] * vc, axis=1)
+        return m_new, l_i * alpha + jnp.sum(p, axis=-1), acc
+
+    init = (jnp.where(self_visible, jnp.sum(q * k, axis=-1), _NEG),  # running max [R]
+            jnp.where(self_visible, 1.0, 0.0),  # running normaliser [R]
+            jnp.where(self_visible[:, None], v, 0.0))  # running numerator [R, Dh]
+    _, l_i, acc = jax.lax.fori_loop(0, -(-n_slots // SLOT_CHUNK), chunk, init)
+    return acc / jnp.maximum(l_i, 1e-30)[:, None]
+
+
 def _kernel(x_ref, pos_ref, ck_ref, cv_ref, ln1s, ln1b, wq, bq, wk, bk, wv, bv, wo, bo, ln2s, ln2b, w1, b1, w2,
             b2, out_x_ref, out_k_ref, out_v_ref, *, transition_dim, value_col):
     """One program: ``R = ROWS`` rows through every block.
@@ -141,35 +187,9 @@ def _kernel(x_ref, pos_ref, ck_ref, cv_ref, ln1s, ln1b, wq, bq, wk, bk, wv, bv, 
     mlp_step = min(MLP_CHUNK, hidden)
     scale = 1.0 / math.sqrt(head)
     pos = pos_ref[...]  # [R]
-    self_visible = (pos % transition_dim) != value_col  # [R]
 
     def attend(layer, hd, q, k, v):
-        """Online softmax over the cache slots before ``pos`` plus the token's own key (not in the cache yet);
-        value columns are hidden from every query. q, k, v ``[R, Dh]`` -> ``[R, Dh]``."""
-
-        def chunk(c, carry):
-            m_i, l_i, acc = carry
-            # Chunk c covers slots [c * S, (c + 1) * S); the last one is shifted back to end at C and its overlap
-            # with the previous chunk is masked, so no load leaves the cache.
-            start = jnp.minimum(c * SLOT_CHUNK, n_slots - SLOT_CHUNK)
-            slots = start + jax.lax.broadcasted_iota(jnp.int32, (1, SLOT_CHUNK), 1)  # [1, S]
-            visible = ((slots < pos[:, None]) & (slots % transition_dim != value_col)
-                       & (slots >= c * SLOT_CHUNK))  # [R, S]
-            idx = (slice(None), layer, hd, pl.ds(start, SLOT_CHUNK), slice(None))
-            kc = plgpu.load(ck_ref.at[idx], mask=visible[:, :, None], other=0.0).astype(jnp.float32)
-            s = jnp.where(visible, jnp.sum(q[:, None, :] * kc, axis=-1), _NEG)  # [R, S]
-            m_new = jnp.maximum(m_i, jnp.max(s, axis=-1))
-            alpha = jnp.exp(m_i - m_new)
-            p = jnp.where(visible, jnp.exp(s - m_new[:, None]), 0.0)
-            vc = plgpu.load(cv_ref.at[idx], mask=visible[:, :, None], other=0.0).astype(jnp.float32)
-            acc = acc * alpha[:, None] + jnp.sum(p[:, :, None] * vc, axis=1)
-            return m_new, l_i * alpha + jnp.sum(p, axis=-1), acc
-
-        init = (jnp.where(self_visible, jnp.sum(q * k, axis=-1), _NEG),  # running max [R]
-                jnp.where(self_visible, 1.0, 0.0),  # running normaliser [R]
-                jnp.where(self_visible[:, None], v, 0.0))  # running numerator [R, Dh]
-        _, l_i, acc = jax.lax.fori_loop(0, -(-n_slots // SLOT_CHUNK), chunk, init)
-        return acc / jnp.maximum(l_i, 1e-30)[:, None]
+        return _attend(ck_ref, cv_ref, layer, hd, pos, q, k, v, transition_dim=transition_dim, value_col=value_col)
 
     def block(layer, x):
         h = _layer_norm(x, ln1s[layer, :], ln1b[layer, :])
@@ -218,7 +238,7 @@ def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transiti
     n, width = x.shape
     _, n_layer, n_head, n_slots, head = cache_k.shape
     if interpret is None:
-        interpret = jax.default_backend() != "gpu"
+        interpret = default_interpret()
     check_supported(width, n_head, n_slots, hidden=weights.w1.shape[-1], gpu=not interpret)
     if n == 0:  # an empty vmap: nothing to launch
         return x, cache_k[:, :, :, 0], cache_v[:, :, :, 0]
@@ -250,6 +270,131 @@ def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transiti
     return out_x[:n], out_k[:n], out_v[:n]
 
 
+def _residual(x_ref, part_ref, bias_ref, layer):
+    """A program's rows of the residual stream: ``x_ref [R, D]`` plus the previous kernel's partial sums
+    ``part_ref [P, R, D]`` and their bias ``bias_ref[layer]`` (``part_ref`` None: ``x_ref`` alone)."""
+    x = x_ref[...].astype(jnp.float32)
+    if part_ref is None:
+        return x
+    return x + jnp.sum(part_ref[...], axis=0) + bias_ref[layer, :]
+
+
+def _attention_kernel(*refs, layer, has_partials, transition_dim, value_col):
+    """Program ``(i, h)`` of block ``layer``'s attention: rows ``i``, head ``h``.
+
+    Refs: ``x_ref [R, D]``, (``part_ref [P, R, D]``, ``bias_ref [L, D]``: the previous MLP's partial sums and its
+    output bias, when ``has_partials``), ``pos_ref [R]``, ``ck_ref``/``cv_ref [R, L, H, C, Dh]``, the layer
+    norm and q/k/v/proj weights (``[L, ...]``, whole); outputs ``out_x_ref [R, D]`` (the residual stream before
+    the block, written by head 0), ``out_k_ref``/``out_v_ref [R, H, Dh]`` (this head's slice) and
+    ``out_part_ref [H, R, D]`` (this head's share of the output projection, in its slice)."""
+    if has_partials:
+        x_ref, part_ref, bias_ref, *refs = refs
+    else:
+        (x_ref, *refs), part_ref, bias_ref = refs, None, None
+    pos_ref, ck_ref, cv_ref, ln1s, ln1b, wq, bq, wk, bk, wv, bv, wo, out_x_ref, out_k_ref, out_v_ref, out_part_ref \
+        = refs
+    head = ck_ref.shape[-1]
+    hd = pl.program_id(1)
+    x = _residual(x_ref, part_ref, bias_ref, layer - 1)
+
+    @pl.when(hd == 0)
+    def _():
+        out_x_ref[...] = x
+
+    h = _layer_norm(x, ln1s[layer, :], ln1b[layer, :])
+    cols = pl.ds(hd * head, head)
+    q = (_dot(h, wq[layer, :, cols]) + bq[layer, cols]) * (1.0 / math.sqrt(head))  # [R, Dh]
+    k = _dot(h, wk[layer, :, cols]) + bk[layer, cols]
+    v = _dot(h, wv[layer, :, cols]) + bv[layer, cols]
+    out_k_ref[:, hd, :] = k.astype(out_k_ref.dtype)
+    out_v_ref[:, hd, :] = v.astype(out_v_ref.dtype)
+    a = _attend(ck_ref, cv_ref, jnp.int32(layer), hd, pos_ref[...], q, k, v,  # (Pallas' interpreter wants an array)
+                transition_dim=transition_dim, value_col=value_col)
+    out_part_ref[hd, :, :] = _dot(a, wo[layer, cols, :])
+
+
+def _mlp_kernel(x_ref, part_ref, bo, ln2s, ln2b, w1, b1, w2, out_x_ref, out_part_ref, *, layer):
+    """Program ``(i, c)`` of block ``layer``'s MLP: rows ``i``, hidden units ``[c * U, (c + 1) * U)``.
+
+    Refs: ``x_ref [R, D]`` and ``part_ref [H, R, D]`` (the attention kernel's outputs), the output projection's
+    bias, the layer norm and MLP weights (``[L, ...]``, whole); outputs ``out_x_ref [R, D]`` (the residual
+    stream after attention, written by chunk 0) and ``out_part_ref [P, R, D]`` (this chunk's share of the
+    MLP's output, in its slice)."""
+    c = pl.program_id(1)
+    step = w1.shape[-1] // out_part_ref.shape[0]  # hidden units per chunk
+    x = _residual(x_ref, part_ref, bo, layer)
+
+    @pl.when(c == 0)
+    def _():
+        out_x_ref[...] = x
+
+    h = _layer_norm(x, ln2s[layer, :], ln2b[layer, :])
+    cols = pl.ds(c * step, step)
+    out_part_ref[c, :, :] = _dot(_gelu(_dot(h, w1[layer, :, cols]) + b1[layer, cols]), w2[layer, cols, :])
+
+
+def layered_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transition_dim: int, value_col: int,
+                 interpret: bool | None = None, num_warps: int = 4):
+    """:func:`fused_rows` as two kernels per block over ``N / ROWS x H`` and ``N / ROWS x 4D / MLP_CHUNK``
+    programs (see the module docstring); same arguments and results. ``num_warps``: Triton warps per
+    program of both kernels (not tuned on a GPU yet)."""
+    n, width = x.shape
+    _, n_layer, n_head, n_slots, head = cache_k.shape
+    hidden = weights.w1.shape[-1]
+    if interpret is None:
+        interpret = default_interpret()
+    check_supported(width, n_head, n_slots, hidden=hidden, gpu=not interpret)
+    if n == 0:
+        return x, cache_k[:, :, :, 0], cache_v[:, :, :, 0]
+    pad = (-n) % ROWS
+    if pad:
+        grow = lambda a: jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1))  # noqa: E731
+        x, position, cache_k, cache_v = map(grow, (x, position, cache_k, cache_v))
+    rows = n + pad
+    n_chunks = hidden // min(MLP_CHUNK, hidden)
+    f32 = jnp.float32
+    rows_of = lambda *shape: pl.BlockSpec((ROWS,) + shape, lambda i, j: (i,) + (0,) * len(shape))  # noqa: E731
+    parts_of = lambda p: pl.BlockSpec((p, ROWS, width), lambda i, j: (0, i, 0))  # noqa: E731
+    whole = lambda a: pl.BlockSpec(a.shape, lambda i, j: (0,) * a.ndim)  # noqa: E731
+    w = weights
+    params = None if interpret else plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
+    call = functools.partial(pl.pallas_call, interpret=interpret, compiler_params=params)
+    position = position.astype(jnp.int32)
+    in_dtype, x = x.dtype, x.astype(f32)
+    part, ks, vs = None, [], []
+    for layer in range(n_layer):
+        att_in = [x] + ([part, w.b2] if part is not None else []) + [position, cache_k, cache_v, w.ln1_scale,
+                                                                     w.ln1_bias, w.wq, w.bq, w.wk, w.bk, w.wv, w.bv,
+                                                                     w.wo]
+        att_specs = [rows_of(width)] + ([parts_of(n_chunks), whole(w.b2)] if part is not None else []) + [
+            rows_of(), rows_of(n_layer, n_head, n_slots, head), rows_of(n_layer, n_head, n_slots, head)] + [
+            whole(a) for a in att_in[-9:]]
+        kernel = functools.partial(_attention_kernel, layer=layer, has_partials=part is not None,
+                                   transition_dim=transition_dim, value_col=value_col)
+        x, k, v, part = call(
+            kernel, grid=(rows // ROWS, n_head), in_specs=att_specs,
+            out_specs=(rows_of(width), rows_of(n_head, head), rows_of(n_head, head), parts_of(n_head)),
+            out_shape=(jax.ShapeDtypeStruct((rows, width), f32),
+                       jax.ShapeDtypeStruct((rows, n_head, head), cache_k.dtype),
+                       jax.ShapeDtypeStruct((rows, n_head, head), cache_v.dtype),
+                       jax.ShapeDtypeStruct((n_head, rows, width), f32)),
+            name=f"wsts_decode_attention_{layer}")(*att_in)
+        ks.append(k)
+        vs.append(v)
+        mlp_in = [x, part, w.bo, w.ln2_scale, w.ln2_bias, w.w1, w.b1, w.w2]
+        x, part = call(
+            functools.partial(_mlp_kernel, layer=layer), grid=(rows // ROWS, n_chunks),
+            in_specs=[rows_of(width), parts_of(n_head)] + [whole(a) for a in mlp_in[2:]],
+            out_specs=(rows_of(width), parts_of(n_chunks)),
+            out_shape=(jax.ShapeDtypeStruct((rows, width), f32), jax.ShapeDtypeStruct((n_chunks, rows, width), f32)),
+            name=f"wsts_decode_mlp_{layer}")(*mlp_in)
+    x = x + jnp.sum(part, axis=0) + w.b2[n_layer - 1]
+    return x[:n].astype(in_dtype), jnp.stack(ks, 1)[:n], jnp.stack(vs, 1)[:n]
+
+
+KERNELS = {"blocks": fused_rows, "layers": layered_rows}  # fused_blocks' kernel -> its multi-row launch
+
+
 def _broadcast_batched(axis_size, in_batched, args):
     """Give every unbatched array a leading ``axis_size`` axis (the batched ones have it already)."""
     return [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape) for a, b in zip(args, in_batched, strict=True)]
@@ -272,13 +417,14 @@ def _no_derivatives(fn):
 
 
 @functools.cache
-def _single_stream(transition_dim: int, value_col: int, interpret: bool | None):
+def _single_stream(transition_dim: int, value_col: int, interpret: bool | None, kernel: str):
     """The single-stream function and its vmap rules, for one set of static arguments."""
+    impl = KERNELS[kernel]
 
     @custom_vmap
     def rows(x, position, cache_k, cache_v, weights):
-        return fused_rows(x, position, cache_k, cache_v, weights, transition_dim=transition_dim,
-                          value_col=value_col, interpret=interpret)
+        return impl(x, position, cache_k, cache_v, weights, transition_dim=transition_dim, value_col=value_col,
+                    interpret=interpret)
 
     @rows.def_vmap
     def rows_vmap(axis_size, in_batched, x, position, cache_k, cache_v, weights):
@@ -307,16 +453,20 @@ def _single_stream(transition_dim: int, value_col: int, interpret: bool | None):
 
 
 def fused_blocks(x, position, cache_k, cache_v, weights: BlockWeights, *, transition_dim: int, value_col: int,
-                 interpret: bool | None = None):
+                 interpret: bool | None = None, kernel: str = "blocks"):
     """One stream: x ``[D]``, position ``[]``, caches ``[L, H, C, Dh]`` -> (x ``[D]``, k, v ``[L, H, Dh]``).
 
-    vmap it over any of x, position and the caches, nested as deep as needed: every vmap becomes rows of one
-    :func:`fused_rows` launch. The weights must not be vmapped (``NotImplementedError``). No derivatives.
+    vmap it over any of x, position and the caches, nested as deep as needed: every vmap becomes rows of the
+    kernel's launch: of :func:`fused_rows` (``kernel="blocks"``, one kernel for all blocks) or
+    of :func:`layered_rows` (``"layers"``, two kernels per block). The weights must not be vmapped
+    (``NotImplementedError``). No derivatives.
     """
     position = jnp.asarray(position, jnp.int32)
     if x.ndim != 1 or position.ndim != 0 or cache_k.ndim != 4 or cache_v.shape != cache_k.shape:
         raise ValueError(
             f"fused_blocks works on one stream (vmap it for more): expected x [D], position [], caches "
             f"[L, H, C, Dh]; got x {x.shape}, position {position.shape}, caches {cache_k.shape} / {cache_v.shape}")
-    return _single_stream(transition_dim, value_col, interpret)(x, position, cache_k, cache_v, weights)
+    if kernel not in KERNELS:
+        raise ValueError(f"fused_blocks: kernel must be one of {sorted(KERNELS)}, got {kernel!r}")
+    return _single_stream(transition_dim, value_col, interpret, kernel)(x, position, cache_k, cache_v, weights)
 

@@ -381,8 +381,10 @@ class GPT(nn.Module):
         cache = _write_token(cache, jnp.stack(ks), jnp.stack(vs), position)
         return self._logits(x[None], position[None])[0], cache
 
-    def decode_fused(self, token: jax.Array, position: jax.Array, cache: DecodeCache, weights=None):
-        """:meth:`decode` with every block in one Pallas kernel (:mod:`wsts_jax.model.fused_decode`).
+    def decode_fused(self, token: jax.Array, position: jax.Array, cache: DecodeCache, weights=None,
+                     kernel: str = "blocks"):
+        """:meth:`decode` with the blocks in Pallas kernels (:mod:`wsts_jax.model.fused_decode`): all of them
+        in one (``kernel="blocks"``) or two per block over more programs (``"layers"``).
 
         Same arguments and results as :meth:`decode`; the token's keys and values of all layers are written into
         slot ``position`` with one in-place update. ``weights``: the blocks' parameters as
@@ -397,7 +399,7 @@ class GPT(nn.Module):
         x = self._embed(token[None], position[None])[0]
         x, k, v = fused_decode.fused_blocks(x, position, cache.k, cache.v, weights,
                                             transition_dim=self.layout.transition_dim,
-                                            value_col=self.layout.value_col)
+                                            value_col=self.layout.value_col, kernel=kernel)
         return self._logits(x[None], position[None])[0], _write_token(cache, k, v, position)
 
     def decode_branch(self, token: jax.Array, position: jax.Array, base: DecodeCache, branch: BranchCache,

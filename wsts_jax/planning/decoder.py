@@ -76,6 +76,10 @@ class Decoder(NamedTuple):
         return self.decode_branch(params, token, position, state, branch_state)
 
 
+# The decoder's Pallas attentions -> fused_decode's kernel: every block in one launch, or two launches per block.
+FUSED_KERNELS = {"fused": "blocks", "fused_layers": "layers"}
+
+
 def default_attention() -> str:
     """The decode attention kernel for the default backend: ``"reduce"`` on GPU, ``"dot"`` elsewhere
     (measured in ``benchmarks/RESULTS.md``)."""
@@ -91,9 +95,9 @@ def default_share_prefix() -> bool:
 
 def resolve_share_prefix(share_prefix: bool | None, attention: str | None) -> bool:
     """Whether candidates will share their beam's cache: ``share_prefix``, or the backend's default
-    (:func:`default_share_prefix`) when ``None``; never with ``attention="fused"``, whose kernel decodes over
-    a full cache per candidate."""
-    if attention == "fused":
+    (:func:`default_share_prefix`) when ``None``; never with the fused attentions (``"fused"``,
+    ``"fused_layers"``), whose kernels decode over a full cache per candidate."""
+    if attention in FUSED_KERNELS:
         return False
     return default_share_prefix() if share_prefix is None else share_prefix
 
@@ -106,9 +110,10 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
       branch_slots: with ``> 0``, candidates branch off their beam's cache with a
         :class:`~wsts_jax.model.gpt.BranchCache` of this many slots (the tokens a candidate adds before
         selection) instead of a full copy of it.
-      attention: ``"dot"`` or ``"reduce"`` decode attention in XLA, or ``"fused"``: every block of a decoded
-        token in one Pallas kernel (:mod:`wsts_jax.model.fused_decode`; candidates then copy their beam's
-        cache, ``branch_slots`` must be 0). ``None`` picks :func:`default_attention`.
+      attention: ``"dot"`` or ``"reduce"`` decode attention in XLA, or a decoded token's blocks in Pallas
+        kernels (:mod:`wsts_jax.model.fused_decode`): ``"fused"`` (all in one kernel) or ``"fused_layers"``
+        (two kernels per block, over more programs). With either, candidates copy their beam's cache
+        (``branch_slots`` must be 0). ``None`` picks :func:`default_attention`.
       cache_dtype: storage type of the KV cache (e.g. ``"bfloat16"``: half the bytes every decoded token reads);
         the model computes in its own dtype. ``"reduce"`` attention computes in float32 over the stored keys
         and values; ``"dot"`` multiplies in the cache's dtype (the query and the attention weights rounded to
@@ -120,13 +125,13 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
     """
     model = GPT(config)
     attention = default_attention() if attention is None else attention
-    if attention == "fused":
+    if attention in FUSED_KERNELS:
         if cache_dtype is not None and jnp.dtype(cache_dtype) != jnp.dtype(config.dtype):
-            raise ValueError(f"attention='fused' keeps the cache in the model's dtype {config.dtype}, got "
+            raise ValueError(f"attention={attention!r} keeps the cache in the model's dtype {config.dtype}, got "
                              f"cache_dtype={cache_dtype!r}")
         if branch_slots > 0:
-            raise ValueError("attention='fused' decodes over a full cache per candidate: use branch_slots=0 "
-                             "(share_prefix=False)")
+            raise ValueError(f"attention={attention!r} decodes over a full cache per candidate: use "
+                             "branch_slots=0 (share_prefix=False)")
 
         from wsts_jax.model import fused_decode
 
@@ -142,7 +147,7 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
         def decode_fused(prepared, token, position, cache):
             params, weights = prepared
             logits, cache = model.apply({"params": params}, token, position, cache, weights,
-                                        method=GPT.decode_fused)
+                                        FUSED_KERNELS[attention], method=GPT.decode_fused)
             return logits / temperature, cache
 
     store = (lambda x: x) if cache_dtype is None else (lambda x: x.astype(jnp.dtype(cache_dtype)))  # noqa: E731
@@ -158,7 +163,7 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
         logits, cache = model.apply({"params": params}, token, position, cache, attention, method=GPT.decode)
         return logits / temperature, cache
 
-    if attention == "fused":
+    if attention in FUSED_KERNELS:
         return Decoder(encode=encode_fused, decode=decode_fused, prepare=prepare, encode_prefix=encode_prefix_fused)
 
     fold_layernorm = jnp.dtype(config.dtype) == jnp.float32  # see prepare_decode

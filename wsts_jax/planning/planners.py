@@ -73,7 +73,8 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
         new keys/values (:class:`~wsts_jax.model.gpt.BranchCache`) instead of a full copy each; same plans.
         ``None``: the backend's default (:func:`~wsts_jax.planning.decoder.default_share_prefix`).
       attention: decode attention kernel, ``"dot"`` / ``"reduce"`` / ``"fused"`` (one Pallas kernel for all
-        blocks; implies ``share_prefix=False``); ``None``: the backend's default.
+        blocks) / ``"fused_layers"`` (two per block); the fused ones imply ``share_prefix=False``. ``None``: the
+        backend's default.
       unroll: see :func:`make_planner`.
       cache_dtype: KV-cache storage type, overriding ``config.cache_dtype`` (both ``None``: the model's dtype;
         see :func:`~wsts_jax.planning.decoder.gpt_decoder`). The naive planner has no cache and rejects it.
