@@ -8,7 +8,8 @@
 # cuts (6fb540d, exported to .bench_prev/ with `git archive 6fb540d wsts_jax benchmarks | tar -x -C .bench_prev`,
 # carried) timed in the same call.
 # Results: $OUT/kernel_cuts.json, one entry per case, merged after each, most wanted first. Switches (1 = run):
-# LAYERS, UNROLL, PREV (default 1); CUBLAS (the current planner with cuBLAS GEMMs), MEMORY (the bf16 cache and
+# STEP (one decode step alone, XLA against the Pallas kernels and a sweep of their settings), LAYERS, UNROLL,
+# PREV (default 1); CUBLAS (the current planner with cuBLAS GEMMs), MEMORY (the bf16 cache and
 # the shared prefix at 15 contexts), CHECK (the fused kernels' agreement with XLA), PROFILE (default 0).
 set -u
 source benchmarks/gpu_env.sh
@@ -16,6 +17,9 @@ BATCHES=${BATCHES:-1,15}
 B="python3 -m benchmarks.bench_planning --naive-batches= --repeats 5 --configs hopper --methods embs --batches $BATCHES"
 CASES_DIR=/tmp/kc CASES_OUT=$OUT/kernel_cuts.json CASE_DEFAULT_S=120
 source benchmarks/gpu_cases.sh
+# First the decode step alone (seconds): XLA against the Pallas kernels, with a small tuning sweep of the new one.
+[ "${STEP:-1}" = 1 ] && CASE_S=90 run step python3 -m benchmarks.time_fused_step --rows 128,256,1920,3840 \
+  --variants ${STEP_VARIANTS:-xla,loop8,layers4,layers2,layers8,layers4c64,layers4r32,layers2c64}
 run new $B
 [ "${LAYERS:-1}" = 1 ] && CASE_S=150 run new_layers $B --attention fused_layers --tag layers
 [ "${UNROLL:-1}" = 1 ] && CASE_S=200 run new_unroll $B --unroll 0 --tag unroll

@@ -1,14 +1,19 @@
-"""One decoded token through every block: the fused Pallas kernel against XLA's decode (compile and run apart).
+"""One decoded token through every block: the fused Pallas kernels against XLA's decode (compile and run apart).
 
-TT's hopper model size, random weights, ``N`` streams with a full 5-transition cache each.
+TT's hopper model size, random weights, ``N`` streams with a full 5-transition cache each. Variants: ``xla``;
+``loopW``: :func:`~wsts_jax.model.fused_decode.fused_rows` (one kernel for all blocks) with ``W`` warps;
+``layersW``: :func:`~wsts_jax.model.fused_decode.layered_rows` (two kernels per block) with ``W`` warps. Either
+takes ``rR`` (``R`` streams per program instead of ``ROWS``) and ``cC`` (``C`` hidden units per MLP chunk
+instead of ``MLP_CHUNK``), e.g. ``layers2r32c64``: the tuning sweep for a GPU.
 
-    python -m benchmarks.time_fused_step --rows 256,3840 --out fused_step.json
+    python -m benchmarks.time_fused_step --rows 256,3840 --variants xla,layers4,layers8,layers4c64 --out fused_step.json
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +29,20 @@ def timed(fn, *args) -> dict[str, float]:
     return {"compile_s": timing["compile_s"], "median_us": timing["median_s"] * 1e6}
 
 
+VARIANT = re.compile(r"^(loop|layers)(\d+)(?:r(\d+))?(?:c(\d+))?$")
+
+
+def kernel_variant(name: str):
+    """``(fused_decode's rows function, warps, rows per program, MLP chunk)`` of a variant name."""
+    m = VARIANT.match(name)
+    if m is None:
+        raise ValueError(f"unknown variant {name!r}: expected xla, loopW or layersW, optionally with rR and cC")
+    rows_fn = fused_decode.fused_rows if m.group(1) == "loop" else fused_decode.layered_rows
+    rows = int(m.group(3) or fused_decode.ROWS)
+    chunk = int(m.group(4) or fused_decode.MLP_CHUNK)
+    return rows_fn, int(m.group(2)), rows, chunk
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--preset", default="hopper-medium")
@@ -32,6 +51,9 @@ def main():
     parser.add_argument("--variants", default="xla,loop4,loop8", help="xla, or loopN: the fused kernel, N warps")
     parser.add_argument("--out", default="benchmarks/results/fused_step.json")
     args = parser.parse_args()
+    for variant in args.variants.split(","):  # every name checked before anything runs
+        if variant != "xla":
+            kernel_variant(variant)
     cfg = dataclasses.replace(model_preset(args.preset), dtype=args.dtype)
     T = cfg.transition_dim
     model = GPT(cfg)
@@ -52,17 +74,26 @@ def main():
             else:
                 weights = fused_decode.stack_weights(params, cfg.n_layer, dt)
                 x = jnp.zeros((n, cfg.n_embd), dt)
-                warps = int(variant.removeprefix("loop"))
+                rows_fn, warps, rows, chunk = kernel_variant(variant)
 
-                def fn(x, p, k, v, w, warps=warps):
-                    return fused_decode.fused_rows(x, p, k, v, w, transition_dim=T, value_col=T - 1,
-                                                   num_warps=warps)
+                def fn(x, p, k, v, w, rows_fn=rows_fn, warps=warps):
+                    return rows_fn(x, p, k, v, w, transition_dim=T, value_col=T - 1, num_warps=warps)
 
-                case = timed(fn, x, pos, cache.k, cache.v, weights)
+                defaults = fused_decode.ROWS, fused_decode.MLP_CHUNK
+                fused_decode.ROWS, fused_decode.MLP_CHUNK = rows, chunk  # read when fn is traced (compiled)
+                try:
+                    case = timed(fn, x, pos, cache.k, cache.v, weights)
+                except Exception as e:  # a configuration Triton cannot build (shared memory, registers): record it
+                    case = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
+                finally:
+                    fused_decode.ROWS, fused_decode.MLP_CHUNK = defaults
             case.update(rows=n, variant=variant)
             results["cases"].append(case)
             write_json_atomic(args.out, results)
-            print(f"rows {n:5d} {variant:8s}: run {case['median_us']:9.1f} us  compile {case['compile_s']:.1f} s",
+            if "error" in case:
+                print(f"rows {n:5d} {variant:12s}: {case['error']}", flush=True)
+                continue
+            print(f"rows {n:5d} {variant:12s}: run {case['median_us']:9.1f} us  compile {case['compile_s']:.1f} s",
                   flush=True)
 
 
