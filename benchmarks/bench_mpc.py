@@ -42,6 +42,7 @@ def main():
     parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused", "fused_layers"),
                         help="decode attention (default: the backend's)")
     parser.add_argument("--cache-dtype", default=None, help="KV-cache storage type (default: the model's)")
+    parser.add_argument("--unroll", type=int, default=1, help="lax.scan unroll of the per-token loops (0: full)")
     parser.add_argument("--share-prefix", type=lambda v: bool(int(v)), default=None,
                         help="1: candidates share their beam's KV cache, 0: a copy each (default: the backend's)")
     parser.add_argument("--out", default="benchmarks/results/mpc.json")
@@ -63,7 +64,8 @@ def main():
 
         def make_plan(delta, plan_cfg=plan_cfg):
             return make_gpt_planner(plan_cfg, model_cfg, centers, delta=delta, attention=args.attention,
-                                    share_prefix=args.share_prefix, cache_dtype=args.cache_dtype)
+                                    share_prefix=args.share_prefix, cache_dtype=args.cache_dtype,
+                                    unroll=True if args.unroll == 0 else args.unroll)
 
         run = jax.jit(make_rollout(env, layout, discretizer, make_plan, plan_cfg.context_transitions,
                                    args.chunk_steps))
@@ -83,7 +85,7 @@ def main():
             case = {"preset": args.preset, "physics": args.physics, "method": method, "batch": batch,
                     "dtype": args.dtype, "cache_dtype": args.cache_dtype or args.dtype,
                     "share_prefix": resolve_share_prefix(args.share_prefix, args.attention),
-                    "attention": args.attention,
+                    "attention": args.attention, "unroll": args.unroll,
                     "compile_s": compile_s, "horizon": plan_cfg.horizon, "beam_width": plan_cfg.beam_width,
                     "chunk_s": []}
             results["cases"].append(case)
