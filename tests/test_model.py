@@ -343,7 +343,14 @@ def test_layered_kernels_sum_their_partials(params, monkeypatch):
     for a, b in zip(got, ref, strict=True):
         assert a.shape == b.shape
         np.testing.assert_allclose(a, b, atol=2e-5)
-    with pytest.raises(ValueError, match="kernel must be one of"):
+    # In place: the same residual stream, and the caches with exactly those keys and values in each row's slot.
+    x_in, k_in, v_in = fused_decode.layered_rows(x, pos, ck, cv, weights, transition_dim=T, value_col=T - 1,
+                                                 interpret=True, in_place=True)
+    np.testing.assert_allclose(x_in, ref[0], atol=2e-5)
+    rows = jnp.arange(n)
+    for cache, new, written in ((ck, got[1], k_in), (cv, got[2], v_in)):
+        np.testing.assert_array_equal(written, cache.at[rows, :, :, pos].set(new))
+    with pytest.raises(ValueError, match="kernel must be 'blocks' or 'layers'"):
         fused_decode.fused_blocks(x[0], pos[0], ck[0], cv[0], weights, transition_dim=T, value_col=T - 1,
                                   kernel="rows")
 
@@ -384,6 +391,13 @@ def test_fused_decode_errors_and_empty_batches(params):
         assert [a.shape for a in nested] == [(outer, inner, CFG.n_embd)] + [(outer, inner) + kv_shape[1:]] * 2
     with pytest.raises(ValueError, match=r"one stream .* got x \(3, 16\)"):
         f(jnp.zeros((3, CFG.n_embd)), 3, cache, cache)
+    in_place = lambda x, pos, k, v: fused_decode.decode_in_place(  # noqa: E731
+        x, pos, k, v, weights, transition_dim=T, value_col=T - 1)
+    empty = jax.vmap(in_place)(jnp.zeros((0, CFG.n_embd)), jnp.zeros((0,), jnp.int32), cache[None][:0],
+                               cache[None][:0])
+    assert [a.shape for a in empty] == [(0, CFG.n_embd), (0,) + cache.shape, (0,) + cache.shape]
+    with pytest.raises(ValueError, match="one stream"):
+        in_place(jnp.zeros((3, CFG.n_embd)), 3, cache, cache)
     with pytest.raises(NotImplementedError, match="no derivatives"):
         jax.grad(lambda x: f(x, 3, cache, cache)[0].sum())(x)
     with pytest.raises(NotImplementedError, match="no derivatives"):

@@ -279,14 +279,29 @@ def _residual(x_ref, part_ref, bias_ref, layer):
     return x + jnp.sum(part_ref[...], axis=0) + bias_ref[layer, :]
 
 
-def _attention_kernel(*refs, layer, has_partials, transition_dim, value_col):
+def _write_slot(cache_ref, layer, hd, pos, value):
+    """Store ``value [R, Dh]`` into slot ``pos [R]`` (one per row) of ``cache_ref [R, L, H, C, Dh]``'s layer and
+    head: a masked store per ``SLOT_CHUNK`` slots, chunks placed as :func:`_attend` places them."""
+    rows, n_slots, head = value.shape[0], cache_ref.shape[3], value.shape[1]
+    for c in range(-(-n_slots // SLOT_CHUNK)):
+        start = min(c * SLOT_CHUNK, n_slots - SLOT_CHUNK)
+        slots = start + jax.lax.broadcasted_iota(jnp.int32, (1, SLOT_CHUNK), 1)  # [1, S]
+        hit = (slots == pos[:, None]) & (slots >= c * SLOT_CHUNK)  # [R, S]
+        tile = jnp.broadcast_to(value[:, None, :], (rows, SLOT_CHUNK, head)).astype(cache_ref.dtype)
+        plgpu.store(cache_ref.at[:, layer, hd, pl.ds(start, SLOT_CHUNK), :], tile, mask=hit[:, :, None])
+
+
+def _attention_kernel(*refs, layer, has_partials, in_place, transition_dim, value_col):
     """Program ``(i, h)`` of block ``layer``'s attention: rows ``i``, head ``h``.
 
     Refs: ``x_ref [R, D]``, (``part_ref [P, R, D]``, ``bias_ref [L, D]``: the previous MLP's partial sums and its
     output bias, when ``has_partials``), ``pos_ref [R]``, ``ck_ref``/``cv_ref [R, L, H, C, Dh]``, the layer
     norm and q/k/v/proj weights (``[L, ...]``, whole); outputs ``out_x_ref [R, D]`` (the residual stream before
-    the block, written by head 0), ``out_k_ref``/``out_v_ref [R, H, Dh]`` (this head's slice) and
-    ``out_part_ref [H, R, D]`` (this head's share of the output projection, in its slice)."""
+    the block, written by head 0), ``out_k_ref``/``out_v_ref`` and ``out_part_ref [H, R, D]`` (this head's
+    share of the output projection, in its slice). ``out_k_ref``/``out_v_ref`` are ``[R, H, Dh]`` (the token's
+    keys and values; this head's slice is written) or, ``in_place``, the caches themselves (``[R, L, H, C, Dh]``,
+    aliased to ``ck_ref``/``cv_ref``: this head's keys and values are written into slot ``pos``). The attention
+    reads only slots before ``pos``, so the write cannot race with it."""
     if has_partials:
         x_ref, part_ref, bias_ref, *refs = refs
     else:
@@ -306,10 +321,15 @@ def _attention_kernel(*refs, layer, has_partials, transition_dim, value_col):
     q = (_dot(h, wq[layer, :, cols]) + bq[layer, cols]) * (1.0 / math.sqrt(head))  # [R, Dh]
     k = _dot(h, wk[layer, :, cols]) + bk[layer, cols]
     v = _dot(h, wv[layer, :, cols]) + bv[layer, cols]
-    out_k_ref[:, hd, :] = k.astype(out_k_ref.dtype)
-    out_v_ref[:, hd, :] = v.astype(out_v_ref.dtype)
-    a = _attend(ck_ref, cv_ref, jnp.int32(layer), hd, pos_ref[...], q, k, v,  # (Pallas' interpreter wants an array)
-                transition_dim=transition_dim, value_col=value_col)
+    layer_index = jnp.int32(layer)  # (Pallas' interpreter wants an array index)
+    if in_place:
+        _write_slot(out_k_ref, layer_index, hd, pos_ref[...], k)
+        _write_slot(out_v_ref, layer_index, hd, pos_ref[...], v)
+    else:
+        out_k_ref[:, hd, :] = k.astype(out_k_ref.dtype)
+        out_v_ref[:, hd, :] = v.astype(out_v_ref.dtype)
+    a = _attend(ck_ref, cv_ref, layer_index, hd, pos_ref[...], q, k, v, transition_dim=transition_dim,
+                value_col=value_col)
     out_part_ref[hd, :, :] = _dot(a, wo[layer, cols, :])
 
 
@@ -334,10 +354,14 @@ def _mlp_kernel(x_ref, part_ref, bo, ln2s, ln2b, w1, b1, w2, out_x_ref, out_part
 
 
 def layered_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transition_dim: int, value_col: int,
-                 interpret: bool | None = None, num_warps: int = 4):
+                 interpret: bool | None = None, num_warps: int = 4, in_place: bool = False):
     """:func:`fused_rows` as two kernels per block over ``N / ROWS x H`` and ``N / ROWS x 4D / MLP_CHUNK``
     programs (see the module docstring); same arguments and results. ``num_warps``: Triton warps per
-    program of both kernels (not tuned on a GPU yet)."""
+    program of both kernels (not tuned on a GPU yet).
+
+    ``in_place``: return the caches with the token's keys and values written into slot ``position`` instead of
+    the keys and values (``(x, cache_k, cache_v)``): each attention kernel writes its layer's slot itself, into
+    the cache it reads (aliased), so the decode needs no cache update of its own."""
     n, width = x.shape
     _, n_layer, n_head, n_slots, head = cache_k.shape
     hidden = weights.w1.shape[-1]
@@ -345,7 +369,7 @@ def layered_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transi
         interpret = default_interpret()
     check_supported(width, n_head, n_slots, hidden=hidden, gpu=not interpret)
     if n == 0:
-        return x, cache_k[:, :, :, 0], cache_v[:, :, :, 0]
+        return (x, cache_k, cache_v) if in_place else (x, cache_k[:, :, :, 0], cache_v[:, :, :, 0])
     pad = (-n) % ROWS
     if pad:
         grow = lambda a: jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1))  # noqa: E731
@@ -361,26 +385,37 @@ def layered_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transi
     call = functools.partial(pl.pallas_call, interpret=interpret, compiler_params=params)
     position = position.astype(jnp.int32)
     in_dtype, x = x.dtype, x.astype(f32)
+    cache_spec = rows_of(n_layer, n_head, n_slots, head)
+    if in_place:  # the kernels' k/v outputs are the caches themselves
+        kv_specs = (cache_spec, cache_spec)
+        kv_shapes = (jax.ShapeDtypeStruct(cache_k.shape, cache_k.dtype),
+                     jax.ShapeDtypeStruct(cache_v.shape, cache_v.dtype))
+    else:
+        kv_specs = (rows_of(n_head, head), rows_of(n_head, head))
+        kv_shapes = (jax.ShapeDtypeStruct((rows, n_head, head), cache_k.dtype),
+                     jax.ShapeDtypeStruct((rows, n_head, head), cache_v.dtype))
     part, ks, vs = None, [], []
     for layer in range(n_layer):
         att_in = [x] + ([part, w.b2] if part is not None else []) + [position, cache_k, cache_v, w.ln1_scale,
                                                                      w.ln1_bias, w.wq, w.bq, w.wk, w.bk, w.wv, w.bv,
                                                                      w.wo]
         att_specs = [rows_of(width)] + ([parts_of(n_chunks), whole(w.b2)] if part is not None else []) + [
-            rows_of(), rows_of(n_layer, n_head, n_slots, head), rows_of(n_layer, n_head, n_slots, head)] + [
-            whole(a) for a in att_in[-9:]]
-        kernel = functools.partial(_attention_kernel, layer=layer, has_partials=part is not None,
+            rows_of(), cache_spec, cache_spec] + [whole(a) for a in att_in[-9:]]
+        first_cache = len(att_in) - 11  # the index of cache_k among the inputs
+        kernel = functools.partial(_attention_kernel, layer=layer, has_partials=part is not None, in_place=in_place,
                                    transition_dim=transition_dim, value_col=value_col)
         x, k, v, part = call(
             kernel, grid=(rows // ROWS, n_head), in_specs=att_specs,
-            out_specs=(rows_of(width), rows_of(n_head, head), rows_of(n_head, head), parts_of(n_head)),
-            out_shape=(jax.ShapeDtypeStruct((rows, width), f32),
-                       jax.ShapeDtypeStruct((rows, n_head, head), cache_k.dtype),
-                       jax.ShapeDtypeStruct((rows, n_head, head), cache_v.dtype),
+            out_specs=(rows_of(width), *kv_specs, parts_of(n_head)),
+            out_shape=(jax.ShapeDtypeStruct((rows, width), f32), *kv_shapes,
                        jax.ShapeDtypeStruct((n_head, rows, width), f32)),
+            input_output_aliases={first_cache: 1, first_cache + 1: 2} if in_place else {},
             name=f"wsts_decode_attention_{layer}")(*att_in)
-        ks.append(k)
-        vs.append(v)
+        if in_place:
+            cache_k, cache_v = k, v
+        else:
+            ks.append(k)
+            vs.append(v)
         mlp_in = [x, part, w.bo, w.ln2_scale, w.ln2_bias, w.w1, w.b1, w.w2]
         x, part = call(
             functools.partial(_mlp_kernel, layer=layer), grid=(rows // ROWS, n_chunks),
@@ -388,11 +423,15 @@ def layered_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transi
             out_specs=(rows_of(width), parts_of(n_chunks)),
             out_shape=(jax.ShapeDtypeStruct((rows, width), f32), jax.ShapeDtypeStruct((n_chunks, rows, width), f32)),
             name=f"wsts_decode_mlp_{layer}")(*mlp_in)
-    x = x + jnp.sum(part, axis=0) + w.b2[n_layer - 1]
-    return x[:n].astype(in_dtype), jnp.stack(ks, 1)[:n], jnp.stack(vs, 1)[:n]
+    x = (x + jnp.sum(part, axis=0) + w.b2[n_layer - 1])[:n].astype(in_dtype)
+    if in_place:
+        return x, cache_k[:n], cache_v[:n]
+    return x, jnp.stack(ks, 1)[:n], jnp.stack(vs, 1)[:n]
 
 
-KERNELS = {"blocks": fused_rows, "layers": layered_rows}  # fused_blocks' kernel -> its multi-row launch
+# fused_blocks' kernels -> their multi-row launch; "layers_in_place" (decode_in_place's) returns the caches
+KERNELS = {"blocks": fused_rows, "layers": layered_rows,
+           "layers_in_place": functools.partial(layered_rows, in_place=True)}
 
 
 def _broadcast_batched(axis_size, in_batched, args):
@@ -452,6 +491,13 @@ def _single_stream(transition_dim: int, value_col: int, interpret: bool | None, 
     return _no_derivatives(one)
 
 
+def _check_one_stream(x, position, cache_k, cache_v) -> None:
+    if x.ndim != 1 or position.ndim != 0 or cache_k.ndim != 4 or cache_v.shape != cache_k.shape:
+        raise ValueError(
+            f"the fused decode works on one stream (vmap it for more): expected x [D], position [], caches "
+            f"[L, H, C, Dh]; got x {x.shape}, position {position.shape}, caches {cache_k.shape} / {cache_v.shape}")
+
+
 def fused_blocks(x, position, cache_k, cache_v, weights: BlockWeights, *, transition_dim: int, value_col: int,
                  interpret: bool | None = None, kernel: str = "blocks"):
     """One stream: x ``[D]``, position ``[]``, caches ``[L, H, C, Dh]`` -> (x ``[D]``, k, v ``[L, H, Dh]``).
@@ -462,11 +508,22 @@ def fused_blocks(x, position, cache_k, cache_v, weights: BlockWeights, *, transi
     (``NotImplementedError``). No derivatives.
     """
     position = jnp.asarray(position, jnp.int32)
-    if x.ndim != 1 or position.ndim != 0 or cache_k.ndim != 4 or cache_v.shape != cache_k.shape:
-        raise ValueError(
-            f"fused_blocks works on one stream (vmap it for more): expected x [D], position [], caches "
-            f"[L, H, C, Dh]; got x {x.shape}, position {position.shape}, caches {cache_k.shape} / {cache_v.shape}")
-    if kernel not in KERNELS:
-        raise ValueError(f"fused_blocks: kernel must be one of {sorted(KERNELS)}, got {kernel!r}")
+    _check_one_stream(x, position, cache_k, cache_v)
+    if kernel not in ("blocks", "layers"):
+        raise ValueError(f"fused_blocks: kernel must be 'blocks' or 'layers', got {kernel!r}")
     return _single_stream(transition_dim, value_col, interpret, kernel)(x, position, cache_k, cache_v, weights)
+
+
+def decode_in_place(x, position, cache_k, cache_v, weights: BlockWeights, *, transition_dim: int, value_col: int,
+                    interpret: bool | None = None):
+    """:func:`fused_blocks` with ``kernel="layers"`` that also writes the token's keys and values of every layer
+    into slot ``position`` of the caches, inside the attention kernels (:func:`layered_rows` ``in_place``).
+
+    One stream: x ``[D]``, position ``[]``, caches ``[L, H, C, Dh]`` -> (x ``[D]``, the updated caches), vmapped
+    like :func:`fused_blocks`. Where the caches are not needed afterwards (a loop carry), XLA updates them in
+    place; otherwise it copies them first."""
+    position = jnp.asarray(position, jnp.int32)
+    _check_one_stream(x, position, cache_k, cache_v)
+    return _single_stream(transition_dim, value_col, interpret, "layers_in_place")(x, position, cache_k, cache_v,
+                                                                                   weights)
 
