@@ -22,6 +22,7 @@ source benchmarks/gpu_cases.sh
   --variants ${STEP_VARIANTS:-xla,loop8,layers4,layers2,layers8,layers4c64,layers4r32,layers2c64}
 run new $B
 [ "${LAYERS:-1}" = 1 ] && CASE_S=150 run new_layers $B --attention fused_layers --tag layers
+[ "${LAYERS:-1}" = 1 ] && [ "${UNROLL:-1}" = 1 ] && CASE_S=200 run new_layers_unroll $B --attention fused_layers --unroll 0 --tag layers_unroll
 [ "${UNROLL:-1}" = 1 ] && CASE_S=200 run new_unroll $B --unroll 0 --tag unroll
 [ "${PREV:-1}" = 1 ] && (cd .bench_prev && PYTHONPATH=/tmp/site:$PWD run prev $B)
 # cuBLAS GEMMs instead of XLA's Triton ones: counted without a GPU at 48 instead of 53 kernels per obs token.
