@@ -8,9 +8,9 @@
 # cuts (6fb540d, exported to .bench_prev/ with `git archive 6fb540d wsts_jax benchmarks | tar -x -C .bench_prev`,
 # carried) timed in the same call.
 # Results: $OUT/kernel_cuts.json, one entry per case, merged after each, most wanted first. Switches (1 = run):
-# STEP (one decode step alone, XLA against the Pallas kernels and a sweep of their settings), LAYERS, UNROLL,
-# PREV (default 1); CUBLAS (the current planner with cuBLAS GEMMs), MEMORY (the bf16 cache and
-# the shared prefix at 15 contexts), CHECK (the fused kernels' agreement with XLA), PROFILE (default 0).
+# STEP (one decode step alone, XLA against the Pallas kernels and a sweep of their settings), LAYERS,
+# LAYERS_UNROLL, UNROLL, PREV (default 1); CUBLAS (the current planner with cuBLAS GEMMs), MEMORY (the bf16
+# cache and the shared prefix at 15 contexts), CHECK (the fused kernels' agreement with XLA), PROFILE (default 0).
 set -u
 source benchmarks/gpu_env.sh
 BATCHES=${BATCHES:-1,15}
@@ -22,7 +22,7 @@ source benchmarks/gpu_cases.sh
   --variants ${STEP_VARIANTS:-xla,loop8,layers4,layers2,layers8,layers4c64,layers4r32,layers2c64}
 run new $B
 [ "${LAYERS:-1}" = 1 ] && CASE_S=150 run new_layers $B --attention fused_layers --tag layers
-[ "${LAYERS:-1}" = 1 ] && [ "${UNROLL:-1}" = 1 ] && CASE_S=200 run new_layers_unroll $B --attention fused_layers --unroll 0 --tag layers_unroll
+[ "${LAYERS_UNROLL:-1}" = 1 ] && CASE_S=200 run new_layers_unroll $B --attention fused_layers --unroll 0 --tag layers_unroll
 [ "${UNROLL:-1}" = 1 ] && CASE_S=200 run new_unroll $B --unroll 0 --tag unroll
 [ "${PREV:-1}" = 1 ] && (cd .bench_prev && PYTHONPATH=/tmp/site:$PWD run prev $B)
 # cuBLAS GEMMs instead of XLA's Triton ones: counted without a GPU at 48 instead of 53 kernels per obs token.
