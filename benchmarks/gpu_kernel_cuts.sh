@@ -9,8 +9,8 @@
 # carried) timed in the same call.
 # Results: $OUT/kernel_cuts.json, one entry per case, merged after each, most wanted first. Switches (1 = run):
 # STEP (one decode step alone, XLA against the Pallas kernels and a sweep of their settings), LAYERS,
-# LAYERS_UNROLL, UNROLL, PREV (default 1); CUBLAS (the current planner with cuBLAS GEMMs), MEMORY (the bf16
-# cache and the shared prefix at 15 contexts), CHECK (the fused kernels' agreement with XLA), PROFILE (default 0).
+# LAYERS_UNROLL, CHECK (the Pallas layers' agreement with XLA), UNROLL, PREV (default 1); CUBLAS (the current
+# planner with cuBLAS GEMMs), MEMORY (the bf16 cache and the shared prefix at 15 contexts), PROFILE (default 0).
 set -u
 source benchmarks/gpu_env.sh
 BATCHES=${BATCHES:-1,15}
@@ -23,6 +23,9 @@ source benchmarks/gpu_cases.sh
 run new $B
 [ "${LAYERS:-1}" = 1 ] && CASE_S=150 run new_layers $B --attention fused_layers --tag layers
 [ "${LAYERS_UNROLL:-1}" = 1 ] && CASE_S=200 run new_layers_unroll $B --attention fused_layers --unroll 0 --tag layers_unroll
+# The Pallas layers against XLA on this GPU (logits, caches, plans), before more timings.
+[ "${CHECK:-1}" = 1 ] && run check python3 -m benchmarks.check_fused --configs hopper --dtypes float32 --batch 4 \
+  --kernels ${CHECK_KERNELS:-layers}
 [ "${UNROLL:-1}" = 1 ] && CASE_S=200 run new_unroll $B --unroll 0 --tag unroll
 [ "${PREV:-1}" = 1 ] && (cd .bench_prev && PYTHONPATH=/tmp/site:$PWD run prev $B)
 # cuBLAS GEMMs instead of XLA's Triton ones: counted without a GPU at 48 instead of 53 kernels per obs token.
@@ -33,6 +36,5 @@ if [ "${MEMORY:-0}" = 1 ]; then
   run new_bf16cache $B --batches 15 --cache-dtype bfloat16 --tag bf16cache
   run new_share $B --batches 15 --share-prefix 1 --tag share
 fi
-[ "${CHECK:-0}" = 1 ] && run check python3 -m benchmarks.check_fused --configs hopper --dtypes float32 --batch 4
 [ "${PROFILE:-0}" = 1 ] && run profile python3 -m benchmarks.profile_planning --configs hopper --batches $BATCHES --attention reduce --top 25
 echo "done ($(( $(date +%s) - t0 )) s)"
