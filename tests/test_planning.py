@@ -134,6 +134,7 @@ def test_cached_planner_equals_naive_planner(params, method, n_past, context, te
                          [(False, "dot", 1, True), (True, "reduce", 1, True), (True, "dot", True, True),
                           (True, "fused", 1, True),  # fused overrides share_prefix=True (no shared prefix)
                           (False, "fused_layers", 1, True),
+                          (False, "fused_layers", True, True),  # the fused layers with the loops unrolled
                           (False, "reduce", 1, False), (True, "dot", 1, False)])
 def test_planner_variants_give_the_same_plan(params, share_prefix, attention, unroll, fold):
     """The speed options (shared beam cache vs a copy per candidate, dot vs reduce attention, the fused Pallas
