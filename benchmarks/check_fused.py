@@ -31,12 +31,18 @@ def check_case(name: str, dtype: str, batch: int, kernel: str = "blocks") -> dic
     layout = TokenLayout(cfg.obs_dim, cfg.act_dim, cfg.n_bins)
     model = GPT(cfg)
     params = init_params(cfg, jax.random.PRNGKey(0))
+    # Noise on every leaf: freshly initialised biases and LayerNorms (0 and 1) would hide a kernel that drops one.
+    leaves, tree = jax.tree_util.tree_flatten(params)
+    params = jax.tree_util.tree_unflatten(tree, [
+        leaf + 0.1 * jax.random.normal(k, leaf.shape, leaf.dtype)
+        for leaf, k in zip(leaves, jax.random.split(jax.random.PRNGKey(5), len(leaves)), strict=True)])
     T, n = layout.transition_dim, 256
     window = 5 * T
     tokens = jax.random.randint(jax.random.PRNGKey(1), (n, window), 0, cfg.n_bins)
     _, cache = jax.jit(jax.vmap(lambda t: model.apply({"params": params}, t, method=GPT.forward)))(tokens)
     pos = jax.random.randint(jax.random.PRNGKey(2), (n,), T, window)
-    tok = tokens[jnp.arange(n), pos]
+    # Not the token the cache was built from, so that a decode which fails to write its slot shows in the caches.
+    tok = (tokens[jnp.arange(n), pos] + 1) % cfg.n_bins
 
     def step(method, *extra):
         one = lambda t, p, c: model.apply({"params": params}, t, p, c, *extra, method=method)  # noqa: E731
@@ -49,6 +55,7 @@ def check_case(name: str, dtype: str, batch: int, kernel: str = "blocks") -> dic
             "max_logit_err": float(jnp.max(jnp.abs(ref_logits - fus_logits))),
             "max_logit": float(jnp.max(jnp.abs(ref_logits))),
             "max_k_err": float(jnp.max(jnp.abs(f32(ref_cache.k) - f32(fus_cache.k)))),
+            "max_v_err": float(jnp.max(jnp.abs(f32(ref_cache.v) - f32(fus_cache.v)))),
             "same_argmax": float(jnp.mean(jnp.argmax(ref_logits, -1) == jnp.argmax(fus_logits, -1)))}
     centers = jnp.tile(jnp.linspace(-1.0, 1.0, layout.n_bins), (T, 1))
     plan_cfg = planner_preset(CONFIGS[name], "embs")

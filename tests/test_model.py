@@ -28,6 +28,16 @@ def params():
     return init_params(CFG, jax.random.PRNGKey(0))
 
 
+def _perturbed(params, key, scale=0.1):
+    """``params`` with noise on every leaf: non-zero biases and LayerNorm weights (freshly initialised ones are
+    0 and 1, under which a kernel that drops or mixes up a bias or LayerNorm would still pass)."""
+    leaves, tree = jax.tree_util.tree_flatten(params)
+    keys = jax.random.split(key, len(leaves))
+    return jax.tree_util.tree_unflatten(
+        tree, [leaf + scale * jax.random.normal(k, leaf.shape, leaf.dtype)
+               for leaf, k in zip(leaves, keys, strict=True)])
+
+
 def _random_tokens(key, shape, with_stop=True):
     hi = CFG.n_bins + 1 if with_stop else CFG.n_bins
     return jax.random.randint(key, shape, 0, hi)
@@ -266,6 +276,7 @@ def test_fused_decode_matches_full_forward(params, kernel):
     """The fused Pallas decodes (Pallas' interpreter on CPU), token by token over value columns and crops of the
     visible slots, give the full forward's logits and the XLA decode's cache."""
     model = GPT(CFG)
+    params = _perturbed(params, jax.random.PRNGKey(31))
     length, prefix = 19, 4
     tokens = _random_tokens(jax.random.PRNGKey(7), (length,))
     full = model.apply({"params": params}, tokens)
@@ -292,10 +303,12 @@ def test_fused_decode_under_nested_vmap(params, dtype, kernel):
     flattened rows, equal to the XLA decode (bf16: to bf16 rounding)."""
     cfg = dataclasses.replace(CFG, dtype=dtype)
     model = GPT(cfg)
+    params = _perturbed(params, jax.random.PRNGKey(32))
     tokens = _random_tokens(jax.random.PRNGKey(8), (2, 3, cfg.block_size))
     _, cache = jax.vmap(jax.vmap(lambda t: model.apply({"params": params}, t, method=GPT.forward)))(tokens)
     pos = jnp.array([[5, 9, 12], [14, 4, 18]])  # 9 and 14 are value columns (T = 5)
-    tok = jnp.take_along_axis(tokens, pos[..., None], axis=-1)[..., 0]
+    # Not the token the cache was built from: its slot must be rewritten (a missing write would show).
+    tok = (jnp.take_along_axis(tokens, pos[..., None], axis=-1)[..., 0] + 1) % cfg.n_bins
 
     def run(method, *extra):
         one = lambda t, p, c: model.apply({"params": params}, t, p, c, *extra, method=method)  # noqa: E731
@@ -312,9 +325,10 @@ def test_fused_decode_under_nested_vmap(params, dtype, kernel):
 def test_fused_decode_with_unbatched_arguments(params, kernel):
     """vmap with a shared (unbatched) position in the inner vmap and a shared cache in the outer one."""
     model = GPT(CFG)
+    params = _perturbed(params, jax.random.PRNGKey(33))
     tokens = _random_tokens(jax.random.PRNGKey(9), (3, CFG.block_size))
     _, cache = jax.vmap(lambda t: model.apply({"params": params}, t, method=GPT.forward))(tokens)
-    tok = tokens[:, 11]
+    tok = (tokens[:, 11] + 1) % CFG.n_bins  # not the cached token: slots 11 and 12 must be rewritten
 
     def run(method, *extra):
         one = lambda t, p, c: model.apply({"params": params}, t, p, c, *extra, method=method)  # noqa: E731
@@ -323,6 +337,7 @@ def test_fused_decode_with_unbatched_arguments(params, kernel):
 
     (ref, ref_cache), (got, got_cache) = run(GPT.decode), run(GPT.decode_fused, None, kernel)
     np.testing.assert_allclose(got, ref, atol=2e-5)
+    np.testing.assert_allclose(got_cache.k, ref_cache.k, atol=2e-5)
     np.testing.assert_allclose(got_cache.v, ref_cache.v, atol=2e-5)
 
 
@@ -332,7 +347,7 @@ def test_layered_kernels_sum_their_partials(params, monkeypatch):
     from wsts_jax.model import fused_decode
 
     monkeypatch.setattr(fused_decode, "MLP_CHUNK", CFG.n_embd)  # 4 chunks of the 4 D hidden units
-    weights = fused_decode.stack_weights(params, CFG.n_layer, jnp.float32)
+    weights = fused_decode.stack_weights(_perturbed(params, jax.random.PRNGKey(34)), CFG.n_layer, jnp.float32)
     T, head, n = CFG.transition_dim, CFG.n_embd // CFG.n_head, 37
     keys = jax.random.split(jax.random.PRNGKey(11), 4)
     x = jax.random.normal(keys[0], (n, CFG.n_embd))

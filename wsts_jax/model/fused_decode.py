@@ -104,6 +104,8 @@ def check_supported(n_embd: int, n_head: int, n_slots: int, hidden: int | None =
         problems.append(f"at least {SLOT_CHUNK} cache slots (got {n_slots})")
     if hidden is not None and hidden % min(MLP_CHUNK, hidden):
         problems.append(f"an MLP width that is a multiple of {MLP_CHUNK} or below it (got {hidden})")
+    elif gpu and hidden is not None and not pow2(hidden // min(MLP_CHUNK, hidden)):
+        problems.append(f"a power-of-two number of {MLP_CHUNK}-unit MLP chunks on GPU (got {hidden // MLP_CHUNK})")
     if gpu and not (pow2(n_embd) and pow2(head) and head >= 16):
         problems.append(f"a power-of-two width and head size >= 16 on GPU (got n_embd={n_embd}, n_head={n_head}, "
                         f"head size {head})")
@@ -145,7 +147,11 @@ def _dot(a, b):
 def _attend(ck_ref, cv_ref, layer, hd, pos, q, k, v, *, transition_dim, value_col):
     """One head's attention for a program's ``R`` rows: an online softmax over the cache slots before ``pos``
     (``ck_ref``/``cv_ref [R, L, H, C, Dh]``, layer ``layer``, head ``hd``) plus the token's own key (not in the
-    cache yet); value columns are hidden from every query. pos ``[R]``, q, k, v ``[R, Dh]`` -> ``[R, Dh]``."""
+    cache yet); value columns are hidden from every query. pos ``[R]``, q, k, v ``[R, Dh]`` -> ``[R, Dh]``.
+
+    Slot ``pos`` itself is never read: :func:`layered_rows` ``in_place`` stores the token there while other
+    programs attend (on a GPU the aliased caches are one buffer; Pallas' interpreter keeps them apart, so a
+    read of that slot would pass on the CPU and race on the GPU)."""
     n_slots = ck_ref.shape[3]
     self_visible = (pos % transition_dim) != value_col  # [R]
 
