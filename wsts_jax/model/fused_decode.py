@@ -27,6 +27,9 @@ chunk of ``MLP_CHUNK`` hidden units. Each writes partial sums (per head, per chu
 the residual stream, so no program waits on another: ``2 L`` launches a token, ``H`` (or ``4 D / MLP_CHUNK``)
 times the programs of :func:`fused_rows`, each with a few matmuls instead of ~100.
 
+Both are built on Pallas' Triton backend, which jax 0.11 deprecates (it warns at every lowering: "will be
+removed in a future JAX version"; its successor is the Mosaic GPU backend). Porting them is future work.
+
 Shapes: ``D`` width, ``L`` layers, ``H`` heads, ``Dh = D / H``, ``C`` cache slots, ``N`` rows (streams),
 ``P`` partial sums.
 """
