@@ -24,9 +24,9 @@ from wsts_jax.types import TokenLayout
 
 
 def check_case(name: str, dtype: str, batch: int, kernel: str = "blocks") -> dict:
-    """Agreement of the XLA decode and a fused one (``kernel``: ``fused_decode.fused_blocks``') for one config
-    and compute dtype."""
-    attention = {kernel: name for name, kernel in FUSED_KERNELS.items()}[kernel]
+    """Agreement of the XLA decode and a fused one (``kernel``, as ``fused_decode.fused_blocks`` takes it) for
+    one config and compute dtype."""
+    attention = next(option for option, k in FUSED_KERNELS.items() if k == kernel)  # the planner's name for it
     cfg = dataclasses.replace(model_preset(CONFIGS[name]), dtype=dtype)
     layout = TokenLayout(cfg.obs_dim, cfg.act_dim, cfg.n_bins)
     model = GPT(cfg)
