@@ -193,7 +193,7 @@ def abstract(tree, sharding):
 
 def main():
     from benchmarks.bench_planning import CONFIGS, batched, planner_inputs
-    from benchmarks.common import random_model, write_json_atomic
+    from benchmarks.common import add_unroll_option, random_model, scan_unroll, write_json_atomic
     from wsts_jax.configs import planner_preset
     from wsts_jax.planning.planners import make_gpt_planner
 
@@ -207,7 +207,7 @@ def main():
     parser.add_argument("--share-prefix", type=lambda s: bool(int(s)), default=False,
                         help="0 (the GPU default): a cache copy per candidate")
     parser.add_argument("--cache-dtype", default=None)
-    parser.add_argument("--unroll", type=int, default=1, help="lax.scan unroll of the per-token loops (0: full)")
+    add_unroll_option(parser)
     parser.add_argument("--target", default="h100", choices=sorted(TARGETS))
     parser.add_argument("--tag", default="")
     parser.add_argument("--hlo-dir", default="", help="write each case's optimized HLO text here")
@@ -231,7 +231,7 @@ def main():
         plan_cfg = planner_preset(preset, args.method)
         plan = make_gpt_planner(plan_cfg, model_cfg, centers, share_prefix=args.share_prefix,
                                 attention=args.attention, cache_dtype=args.cache_dtype,
-                                unroll=True if args.unroll == 0 else args.unroll)
+                                unroll=scan_unroll(args.unroll))
         tokens_per_call = plan_cfg.horizon * layout.transition_dim
         for batch in [int(b) for b in args.batches.split(",") if b]:
             inputs = abstract((params, *planner_inputs(layout, batch)), sharding)

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import device_info, write_json_atomic
+from benchmarks.common import add_unroll_option, device_info, scan_unroll, write_json_atomic
 from wsts_jax.configs import model_preset, planner_preset
 from wsts_jax.data import fit
 from wsts_jax.envs import make_env
@@ -42,7 +42,7 @@ def main():
     parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused", "fused_layers"),
                         help="decode attention (default: the backend's)")
     parser.add_argument("--cache-dtype", default=None, help="KV-cache storage type (default: the model's)")
-    parser.add_argument("--unroll", type=int, default=1, help="lax.scan unroll of the per-token loops (0: full)")
+    add_unroll_option(parser)
     parser.add_argument("--share-prefix", type=lambda v: bool(int(v)), default=None,
                         help="1: candidates share their beam's KV cache, 0: a copy each (default: the backend's)")
     parser.add_argument("--out", default="benchmarks/results/mpc.json")
@@ -65,7 +65,7 @@ def main():
         def make_plan(delta, plan_cfg=plan_cfg):
             return make_gpt_planner(plan_cfg, model_cfg, centers, delta=delta, attention=args.attention,
                                     share_prefix=args.share_prefix, cache_dtype=args.cache_dtype,
-                                    unroll=True if args.unroll == 0 else args.unroll)
+                                    unroll=scan_unroll(args.unroll))
 
         run = jax.jit(make_rollout(env, layout, discretizer, make_plan, plan_cfg.context_transitions,
                                    args.chunk_steps))

@@ -14,7 +14,14 @@ import time
 import jax
 import jax.numpy as jnp
 
-from benchmarks.common import device_info, random_model, time_compiled, write_json_atomic
+from benchmarks.common import (
+    add_unroll_option,
+    device_info,
+    random_model,
+    scan_unroll,
+    time_compiled,
+    write_json_atomic,
+)
 from wsts_jax.configs import planner_preset
 from wsts_jax.planning.decoder import default_attention, make_window, resolve_share_prefix
 from wsts_jax.planning.planners import make_gpt_planner
@@ -58,14 +65,14 @@ def main():
     parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused", "fused_layers"),
                         help="decode attention (default: the backend's)")
     parser.add_argument("--cache-dtype", default=None, help="KV-cache storage type (default: the model's)")
-    parser.add_argument("--unroll", type=int, default=1, help="lax.scan unroll of the per-token loops (0: full)")
+    add_unroll_option(parser)
     parser.add_argument("--tag", default="", help="a label stored with every case (e.g. an XLA flag set)")
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--deadline-s", type=float, default=480.0, help="stop starting new cases after this")
     parser.add_argument("--out", default="benchmarks/results/planning.json")
     args = parser.parse_args()
 
-    unroll = True if args.unroll == 0 else args.unroll
+    unroll = scan_unroll(args.unroll)
     share = resolve_share_prefix(args.share_prefix, args.attention)
     start = time.time()
     results = {"device": device_info(), "cases": []}

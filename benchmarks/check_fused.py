@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks.bench_planning import CONFIGS, batched, contexts
-from benchmarks.common import device_info, write_json_atomic
+from benchmarks.common import device_info, perturbed, write_json_atomic
 from wsts_jax.configs import model_preset, planner_preset
 from wsts_jax.model.gpt import GPT, init_params
 from wsts_jax.planning.decoder import FUSED_KERNELS
@@ -30,12 +30,7 @@ def check_case(name: str, dtype: str, batch: int, kernel: str = "blocks") -> dic
     cfg = dataclasses.replace(model_preset(CONFIGS[name]), dtype=dtype)
     layout = TokenLayout(cfg.obs_dim, cfg.act_dim, cfg.n_bins)
     model = GPT(cfg)
-    params = init_params(cfg, jax.random.PRNGKey(0))
-    # Noise on every leaf: freshly initialised biases and LayerNorms (0 and 1) would hide a kernel that drops one.
-    leaves, tree = jax.tree_util.tree_flatten(params)
-    params = jax.tree_util.tree_unflatten(tree, [
-        leaf + 0.1 * jax.random.normal(k, leaf.shape, leaf.dtype)
-        for leaf, k in zip(leaves, jax.random.split(jax.random.PRNGKey(5), len(leaves)), strict=True)])
+    params = perturbed(init_params(cfg, jax.random.PRNGKey(0)), jax.random.PRNGKey(5))
     T, n = layout.transition_dim, 256
     window = 5 * T
     tokens = jax.random.randint(jax.random.PRNGKey(1), (n, window), 0, cfg.n_bins)

@@ -36,6 +36,26 @@ def random_model(preset: str, dtype: str = "float32") -> RandomModel:
     return RandomModel(config, layout, init_params(config, jax.random.PRNGKey(0)), centers)
 
 
+def perturbed(params, key: jax.Array, scale: float = 0.1):
+    """``params`` with ``scale`` x standard-normal noise on every leaf: non-zero biases and LayerNorm weights
+    (freshly initialised ones are 0 and 1, under which a kernel that drops or mixes up one would still agree)."""
+    leaves, tree = jax.tree_util.tree_flatten(params)
+    keys = jax.random.split(key, len(leaves))
+    return jax.tree_util.tree_unflatten(
+        tree, [leaf + scale * jax.random.normal(k, leaf.shape, leaf.dtype)
+               for leaf, k in zip(leaves, keys, strict=True)])
+
+
+def add_unroll_option(parser) -> None:
+    """``--unroll N``: the planner's per-token ``lax.scan`` unroll, 0 for full (:func:`scan_unroll`)."""
+    parser.add_argument("--unroll", type=int, default=1, help="lax.scan unroll of the per-token loops (0: full)")
+
+
+def scan_unroll(value: int) -> int | bool:
+    """``--unroll``'s value as ``make_gpt_planner`` takes it: 0 -> ``True`` (fully unrolled)."""
+    return True if value == 0 else value
+
+
 def device_info() -> dict[str, Any]:
     """The device kind as JAX names it, the GPU name from nvidia-smi when present, and versions."""
     info = {

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from benchmarks.common import perturbed
 from wsts_jax.configs import ModelConfig
 from wsts_jax.model.gpt import (
     GPT,
@@ -26,16 +27,6 @@ CFG = ModelConfig(obs_dim=2, act_dim=1, n_bins=7, seq_transitions=4, n_layer=2, 
 @pytest.fixture(scope="module")
 def params():
     return init_params(CFG, jax.random.PRNGKey(0))
-
-
-def _perturbed(params, key, scale=0.1):
-    """``params`` with noise on every leaf: non-zero biases and LayerNorm weights (freshly initialised ones are
-    0 and 1, under which a kernel that drops or mixes up a bias or LayerNorm would still pass)."""
-    leaves, tree = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(key, len(leaves))
-    return jax.tree_util.tree_unflatten(
-        tree, [leaf + scale * jax.random.normal(k, leaf.shape, leaf.dtype)
-               for leaf, k in zip(leaves, keys, strict=True)])
 
 
 def _random_tokens(key, shape, with_stop=True):
@@ -276,7 +267,7 @@ def test_fused_decode_matches_full_forward(params, kernel):
     """The fused Pallas decodes (Pallas' interpreter on CPU), token by token over value columns and crops of the
     visible slots, give the full forward's logits and the XLA decode's cache."""
     model = GPT(CFG)
-    params = _perturbed(params, jax.random.PRNGKey(31))
+    params = perturbed(params, jax.random.PRNGKey(31))
     length, prefix = 19, 4
     tokens = _random_tokens(jax.random.PRNGKey(7), (length,))
     full = model.apply({"params": params}, tokens)
@@ -303,7 +294,7 @@ def test_fused_decode_under_nested_vmap(params, dtype, kernel):
     flattened rows, equal to the XLA decode (bf16: to bf16 rounding)."""
     cfg = dataclasses.replace(CFG, dtype=dtype)
     model = GPT(cfg)
-    params = _perturbed(params, jax.random.PRNGKey(32))
+    params = perturbed(params, jax.random.PRNGKey(32))
     tokens = _random_tokens(jax.random.PRNGKey(8), (2, 3, cfg.block_size))
     _, cache = jax.vmap(jax.vmap(lambda t: model.apply({"params": params}, t, method=GPT.forward)))(tokens)
     pos = jnp.array([[5, 9, 12], [14, 4, 18]])  # 9 and 14 are value columns (T = 5)
@@ -325,7 +316,7 @@ def test_fused_decode_under_nested_vmap(params, dtype, kernel):
 def test_fused_decode_with_unbatched_arguments(params, kernel):
     """vmap with a shared (unbatched) position in the inner vmap and a shared cache in the outer one."""
     model = GPT(CFG)
-    params = _perturbed(params, jax.random.PRNGKey(33))
+    params = perturbed(params, jax.random.PRNGKey(33))
     tokens = _random_tokens(jax.random.PRNGKey(9), (3, CFG.block_size))
     _, cache = jax.vmap(lambda t: model.apply({"params": params}, t, method=GPT.forward))(tokens)
     tok = (tokens[:, 11] + 1) % CFG.n_bins  # not the cached token: slots 11 and 12 must be rewritten
@@ -347,7 +338,7 @@ def test_layered_kernels_sum_their_partials(params, monkeypatch):
     from wsts_jax.model import fused_decode
 
     monkeypatch.setattr(fused_decode, "MLP_CHUNK", CFG.n_embd)  # 4 chunks of the 4 D hidden units
-    weights = fused_decode.stack_weights(_perturbed(params, jax.random.PRNGKey(34)), CFG.n_layer, jnp.float32)
+    weights = fused_decode.stack_weights(perturbed(params, jax.random.PRNGKey(34)), CFG.n_layer, jnp.float32)
     T, head, n = CFG.transition_dim, CFG.n_embd // CFG.n_head, 37
     keys = jax.random.split(jax.random.PRNGKey(11), 4)
     x = jax.random.normal(keys[0], (n, CFG.n_embd))
