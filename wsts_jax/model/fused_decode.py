@@ -330,15 +330,14 @@ def _attention_kernel(*refs, layer, has_partials, in_place, transition_dim, valu
     q = (_dot(h, wq[layer, :, cols]) + bq[layer, cols]) * (1.0 / math.sqrt(head))  # [R, Dh]
     k = _dot(h, wk[layer, :, cols]) + bk[layer, cols]
     v = _dot(h, wv[layer, :, cols]) + bv[layer, cols]
-    layer_index = jnp.int32(layer)  # (Pallas' interpreter wants an array index)
+    layer_index, pos = jnp.int32(layer), pos_ref[...]  # (Pallas' interpreter wants an array index)
     if in_place:
-        _write_slot(out_k_ref, layer_index, hd, pos_ref[...], k)
-        _write_slot(out_v_ref, layer_index, hd, pos_ref[...], v)
+        _write_slot(out_k_ref, layer_index, hd, pos, k)
+        _write_slot(out_v_ref, layer_index, hd, pos, v)
     else:
         out_k_ref[:, hd, :] = k.astype(out_k_ref.dtype)
         out_v_ref[:, hd, :] = v.astype(out_v_ref.dtype)
-    a = _attend(ck_ref, cv_ref, layer_index, hd, pos_ref[...], q, k, v, transition_dim=transition_dim,
-                value_col=value_col)
+    a = _attend(ck_ref, cv_ref, layer_index, hd, pos, q, k, v, transition_dim=transition_dim, value_col=value_col)
     out_part_ref[hd, :, :] = _dot(a, wo[layer, cols, :])
 
 
