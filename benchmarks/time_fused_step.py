@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import re
 
 import jax
@@ -76,17 +77,12 @@ def main():
                 x = jnp.zeros((n, cfg.n_embd), dt)
                 rows_fn, warps, rows, chunk = kernel_variant(variant)
 
-                def fn(x, p, k, v, w, rows_fn=rows_fn, warps=warps):
-                    return rows_fn(x, p, k, v, w, transition_dim=T, value_col=T - 1, num_warps=warps)
-
-                defaults = fused_decode.ROWS, fused_decode.MLP_CHUNK
-                fused_decode.ROWS, fused_decode.MLP_CHUNK = rows, chunk  # read when fn is traced (compiled)
+                fn = functools.partial(rows_fn, transition_dim=T, value_col=T - 1, num_warps=warps, rows=rows,
+                                       mlp_chunk=chunk)
                 try:
                     case = timed(fn, x, pos, cache.k, cache.v, weights)
                 except Exception as e:  # a configuration Triton cannot build (shared memory, registers): record it
                     case = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
-                finally:
-                    fused_decode.ROWS, fused_decode.MLP_CHUNK = defaults
             case.update(rows=n, variant=variant)
             results["cases"].append(case)
             write_json_atomic(args.out, results)

@@ -332,26 +332,26 @@ def test_fused_decode_with_unbatched_arguments(params, kernel):
     np.testing.assert_allclose(got_cache.v, ref_cache.v, atol=2e-5)
 
 
-def test_layered_kernels_sum_their_partials(params, monkeypatch):
-    """The two-kernels-per-block decode over several MLP chunks and a padded last row block (37 rows): each
-    program's partial sums add up to the one-kernel decode's residual stream."""
+def test_layered_kernels_sum_their_partials(params):
+    """The two-kernels-per-block decode over several MLP chunks and a padded last row block (37 rows, 8 and 16
+    per program): each program's partial sums add up to the one-kernel decode's residual stream."""
     from wsts_jax.model import fused_decode
 
-    monkeypatch.setattr(fused_decode, "MLP_CHUNK", CFG.n_embd)  # 4 chunks of the 4 D hidden units
+    tiles = dict(mlp_chunk=CFG.n_embd, interpret=True)  # 4 chunks of the 4 D hidden units
     weights = fused_decode.stack_weights(perturbed(params, jax.random.PRNGKey(34)), CFG.n_layer, jnp.float32)
     T, head, n = CFG.transition_dim, CFG.n_embd // CFG.n_head, 37
     keys = jax.random.split(jax.random.PRNGKey(11), 4)
     x = jax.random.normal(keys[0], (n, CFG.n_embd))
     pos = jax.random.randint(keys[1], (n,), 0, 20)
     ck, cv = (jax.random.normal(k, (n, CFG.n_layer, CFG.n_head, 20, head)) for k in keys[2:])
-    ref = fused_decode.fused_rows(x, pos, ck, cv, weights, transition_dim=T, value_col=T - 1, interpret=True)
-    got = fused_decode.layered_rows(x, pos, ck, cv, weights, transition_dim=T, value_col=T - 1, interpret=True)
+    ref = fused_decode.fused_rows(x, pos, ck, cv, weights, transition_dim=T, value_col=T - 1, **tiles)
+    got = fused_decode.layered_rows(x, pos, ck, cv, weights, transition_dim=T, value_col=T - 1, rows=8, **tiles)
     for a, b in zip(got, ref, strict=True):
         assert a.shape == b.shape
         np.testing.assert_allclose(a, b, atol=2e-5)
     # In place: the same residual stream, and the caches with exactly those keys and values in each row's slot.
     x_in, k_in, v_in = fused_decode.layered_rows(x, pos, ck, cv, weights, transition_dim=T, value_col=T - 1,
-                                                 interpret=True, in_place=True)
+                                                 in_place=True, **tiles)
     np.testing.assert_allclose(x_in, ref[0], atol=2e-5)
     rows = jnp.arange(n)
     for cache, new, written in ((ck, got[1], k_in), (cv, got[2], v_in)):
@@ -374,6 +374,11 @@ def test_fused_decode_rejects_what_it_cannot_build():
         fused_decode.check_supported(n_embd=48, n_head=4, n_slots=80)
     with pytest.raises(ValueError, match="cache slots"):
         fused_decode.check_supported(n_embd=128, n_head=4, n_slots=8)
+    with pytest.raises(ValueError, match=r"rows per program >= 16 on GPU \(got 8\)"):
+        fused_decode.check_supported(n_embd=128, n_head=4, n_slots=80, rows=8)
+    with pytest.raises(ValueError, match=r"power-of-two number of 192-unit MLP chunks on GPU \(got 3\)"):
+        fused_decode.check_supported(n_embd=128, n_head=4, n_slots=80, hidden=576, mlp_chunk=192)
+    fused_decode.check_supported(n_embd=128, n_head=4, n_slots=80, hidden=512, mlp_chunk=64, rows=32)
 
 
 def test_fused_decode_errors_and_empty_batches(params):

@@ -96,19 +96,26 @@ def stack_weights(params: dict, n_layer: int, dtype) -> BlockWeights:
     )
 
 
-def check_supported(n_embd: int, n_head: int, n_slots: int, hidden: int | None = None, gpu: bool = True) -> None:
+def check_supported(n_embd: int, n_head: int, n_slots: int, hidden: int | None = None, gpu: bool = True,
+                    mlp_chunk: int = MLP_CHUNK, rows: int = ROWS) -> None:
     """Raise ``ValueError`` unless the kernel can be built for these sizes: at least ``SLOT_CHUNK`` cache slots,
-    an MLP width (``hidden``, when given) that is a multiple of ``MLP_CHUNK`` or below it, and for the GPU
-    (``gpu``) a power-of-two width and head size of at least 16 (Triton's block shapes)."""
+    an MLP width (``hidden``, when given) that is a multiple of ``mlp_chunk`` or below it, and for the GPU
+    (``gpu``) a power-of-two width and head size of at least 16, a power-of-two number of MLP chunks and of
+    ``rows`` per program, at least 16 (Triton's block shapes)."""
     head = n_embd // n_head
     pow2 = lambda n: n > 0 and (n & (n - 1)) == 0  # noqa: E731
     problems = []
     if n_slots < SLOT_CHUNK:
         problems.append(f"at least {SLOT_CHUNK} cache slots (got {n_slots})")
-    if hidden is not None and hidden % min(MLP_CHUNK, hidden):
-        problems.append(f"an MLP width that is a multiple of {MLP_CHUNK} or below it (got {hidden})")
-    elif gpu and hidden is not None and not pow2(hidden // min(MLP_CHUNK, hidden)):
-        problems.append(f"a power-of-two number of {MLP_CHUNK}-unit MLP chunks on GPU (got {hidden // MLP_CHUNK})")
+    if mlp_chunk < 1 or rows < 1:
+        problems.append(f"a positive MLP chunk and rows per program (got mlp_chunk={mlp_chunk}, rows={rows})")
+    elif hidden is not None and hidden % min(mlp_chunk, hidden):
+        problems.append(f"an MLP width that is a multiple of mlp_chunk={mlp_chunk} or below it (got {hidden})")
+    elif gpu and hidden is not None and not pow2(hidden // min(mlp_chunk, hidden)):
+        problems.append(f"a power-of-two number of {mlp_chunk}-unit MLP chunks on GPU "
+                        f"(got {hidden // min(mlp_chunk, hidden)})")
+    if gpu and not (pow2(rows) and rows >= 16):
+        problems.append(f"a power-of-two number of rows per program >= 16 on GPU (got {rows})")
     if gpu and not (pow2(n_embd) and pow2(head) and head >= 16):
         problems.append(f"a power-of-two width and head size >= 16 on GPU (got n_embd={n_embd}, n_head={n_head}, "
                         f"head size {head})")
@@ -184,8 +191,8 @@ def _attend(ck_ref, cv_ref, layer, hd, pos, q, k, v, *, transition_dim, value_co
 
 
 def _kernel(x_ref, pos_ref, ck_ref, cv_ref, ln1s, ln1b, wq, bq, wk, bk, wv, bv, wo, bo, ln2s, ln2b, w1, b1, w2,
-            b2, out_x_ref, out_k_ref, out_v_ref, *, transition_dim, value_col):
-    """One program: ``R = ROWS`` rows through every block.
+            b2, out_x_ref, out_k_ref, out_v_ref, *, transition_dim, value_col, mlp_chunk):
+    """One program: ``R`` rows through every block, ``mlp_chunk`` hidden units per MLP step.
 
     Refs: ``x_ref [R, D]``, ``pos_ref [R]``, ``ck_ref``/``cv_ref [R, L, H, C, Dh]``, the :class:`BlockWeights`
     leaves (whole arrays), ``out_x_ref [R, D]``, ``out_k_ref``/``out_v_ref [R, L, H, Dh]``. Layers, heads, cache
@@ -193,7 +200,7 @@ def _kernel(x_ref, pos_ref, ck_ref, cv_ref, ln1s, ln1b, wq, bq, wk, bk, wv, bv, 
     the default precision (TF32 for float32 on a GPU, as XLA's default)."""
     _, n_layer, n_head, n_slots, head = ck_ref.shape
     hidden = w1.shape[-1]
-    mlp_step = min(MLP_CHUNK, hidden)
+    mlp_step = min(mlp_chunk, hidden)
     scale = 1.0 / math.sqrt(head)
     pos = pos_ref[...]  # [R]
 
@@ -226,7 +233,7 @@ def _kernel(x_ref, pos_ref, ck_ref, cv_ref, ln1s, ln1b, wq, bq, wk, bk, wv, bv, 
 
 
 def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transition_dim: int, value_col: int,
-               interpret: bool | None = None, num_warps: int = 8):
+               interpret: bool | None = None, num_warps: int = 8, rows: int = ROWS, mlp_chunk: int = MLP_CHUNK):
     """All blocks for ``N`` streams in one kernel.
 
     Args:
@@ -237,8 +244,10 @@ def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transiti
       weights: :class:`BlockWeights`.
       interpret: run in Pallas' interpreter (default: everywhere but on GPU).
       num_warps: Triton warps per program (8: the fewest spills in an offline compile, ``benchmarks/RESULTS.md``).
+      rows: streams per program (``R``); mlp_chunk: MLP hidden units per step (the tuning knobs of
+        ``benchmarks/time_fused_step.py``).
 
-    ``N`` that is not a multiple of ``ROWS`` is padded, which copies the caches: keep it a multiple where speed
+    ``N`` that is not a multiple of ``rows`` is padded, which copies the caches: keep it a multiple where speed
     matters (the planner's beams and candidates are).
 
     Returns:
@@ -248,27 +257,28 @@ def fused_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transiti
     _, n_layer, n_head, n_slots, head = cache_k.shape
     if interpret is None:
         interpret = default_interpret()
-    check_supported(width, n_head, n_slots, hidden=weights.w1.shape[-1], gpu=not interpret)
+    check_supported(width, n_head, n_slots, hidden=weights.w1.shape[-1], gpu=not interpret, mlp_chunk=mlp_chunk,
+                    rows=rows)
     if n == 0:  # an empty vmap: nothing to launch
         return x, cache_k[:, :, :, 0], cache_v[:, :, :, 0]
-    pad = (-n) % ROWS
+    pad = (-n) % rows
     if pad:
         grow = lambda a: jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1))  # noqa: E731
         x, position, cache_k, cache_v = map(grow, (x, position, cache_k, cache_v))
-    rows = n + pad
-    kernel = functools.partial(_kernel, transition_dim=transition_dim, value_col=value_col)
-    row_block = lambda *shape: pl.BlockSpec((ROWS,) + shape, lambda i: (i,) + (0,) * len(shape))  # noqa: E731
+    n_rows = n + pad
+    kernel = functools.partial(_kernel, transition_dim=transition_dim, value_col=value_col, mlp_chunk=mlp_chunk)
+    row_block = lambda *shape: pl.BlockSpec((rows,) + shape, lambda i: (i,) + (0,) * len(shape))  # noqa: E731
     whole = lambda a: pl.BlockSpec(a.shape, lambda i: (0,) * a.ndim)  # noqa: E731
     leaves = jax.tree_util.tree_leaves(weights)
-    new_k = jax.ShapeDtypeStruct((rows, n_layer, n_head, head), cache_k.dtype)
-    new_v = jax.ShapeDtypeStruct((rows, n_layer, n_head, head), cache_v.dtype)
+    new_k = jax.ShapeDtypeStruct((n_rows, n_layer, n_head, head), cache_k.dtype)
+    new_v = jax.ShapeDtypeStruct((n_rows, n_layer, n_head, head), cache_v.dtype)
     params = None
     if not interpret:
         params = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
     out_x, out_k, out_v = pl.pallas_call(
         kernel,
-        out_shape=(jax.ShapeDtypeStruct((rows, width), x.dtype), new_k, new_v),
-        grid=(rows // ROWS,),
+        out_shape=(jax.ShapeDtypeStruct((n_rows, width), x.dtype), new_k, new_v),
+        grid=(n_rows // rows,),
         in_specs=[row_block(width), row_block(), row_block(n_layer, n_head, n_slots, head),
                   row_block(n_layer, n_head, n_slots, head)] + [whole(a) for a in leaves],
         out_specs=(row_block(width), row_block(n_layer, n_head, head), row_block(n_layer, n_head, head)),
@@ -362,8 +372,9 @@ def _mlp_kernel(x_ref, part_ref, bo, ln2s, ln2b, w1, b1, w2, out_x_ref, out_part
 
 
 def layered_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transition_dim: int, value_col: int,
-                 interpret: bool | None = None, num_warps: int = 4, in_place: bool = False):
-    """:func:`fused_rows` as two kernels per block over ``N / ROWS x H`` and ``N / ROWS x 4D / MLP_CHUNK``
+                 interpret: bool | None = None, num_warps: int = 4, rows: int = ROWS, mlp_chunk: int = MLP_CHUNK,
+                 in_place: bool = False):
+    """:func:`fused_rows` as two kernels per block over ``N / rows x H`` and ``N / rows x 4D / mlp_chunk``
     programs (see the module docstring); same arguments and results. ``num_warps``: Triton warps per
     program of both kernels (not tuned on a GPU yet).
 
@@ -375,18 +386,18 @@ def layered_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transi
     hidden = weights.w1.shape[-1]
     if interpret is None:
         interpret = default_interpret()
-    check_supported(width, n_head, n_slots, hidden=hidden, gpu=not interpret)
+    check_supported(width, n_head, n_slots, hidden=hidden, gpu=not interpret, mlp_chunk=mlp_chunk, rows=rows)
     if n == 0:
         return (x, cache_k, cache_v) if in_place else (x, cache_k[:, :, :, 0], cache_v[:, :, :, 0])
-    pad = (-n) % ROWS
+    pad = (-n) % rows
     if pad:
         grow = lambda a: jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1))  # noqa: E731
         x, position, cache_k, cache_v = map(grow, (x, position, cache_k, cache_v))
-    rows = n + pad
-    n_chunks = hidden // min(MLP_CHUNK, hidden)
+    n_rows = n + pad
+    n_chunks = hidden // min(mlp_chunk, hidden)
     f32 = jnp.float32
-    rows_of = lambda *shape: pl.BlockSpec((ROWS,) + shape, lambda i, j: (i,) + (0,) * len(shape))  # noqa: E731
-    parts_of = lambda p: pl.BlockSpec((p, ROWS, width), lambda i, j: (0, i, 0))  # noqa: E731
+    rows_of = lambda *shape: pl.BlockSpec((rows,) + shape, lambda i, j: (i,) + (0,) * len(shape))  # noqa: E731
+    parts_of = lambda p: pl.BlockSpec((p, rows, width), lambda i, j: (0, i, 0))  # noqa: E731
     whole = lambda a: pl.BlockSpec(a.shape, lambda i, j: (0,) * a.ndim)  # noqa: E731
     w = weights
     params = None if interpret else plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
@@ -400,8 +411,8 @@ def layered_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transi
                      jax.ShapeDtypeStruct(cache_v.shape, cache_v.dtype))
     else:
         kv_specs = (rows_of(n_head, head), rows_of(n_head, head))
-        kv_shapes = (jax.ShapeDtypeStruct((rows, n_head, head), cache_k.dtype),
-                     jax.ShapeDtypeStruct((rows, n_head, head), cache_v.dtype))
+        kv_shapes = (jax.ShapeDtypeStruct((n_rows, n_head, head), cache_k.dtype),
+                     jax.ShapeDtypeStruct((n_rows, n_head, head), cache_v.dtype))
     part, ks, vs = None, [], []
     for layer in range(n_layer):
         att_in = [x] + ([part, w.b2] if part is not None else []) + [position, cache_k, cache_v, w.ln1_scale,
@@ -413,10 +424,10 @@ def layered_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transi
         kernel = functools.partial(_attention_kernel, layer=layer, has_partials=part is not None, in_place=in_place,
                                    transition_dim=transition_dim, value_col=value_col)
         x, k, v, part = call(
-            kernel, grid=(rows // ROWS, n_head), in_specs=att_specs,
+            kernel, grid=(n_rows // rows, n_head), in_specs=att_specs,
             out_specs=(rows_of(width), *kv_specs, parts_of(n_head)),
-            out_shape=(jax.ShapeDtypeStruct((rows, width), f32), *kv_shapes,
-                       jax.ShapeDtypeStruct((n_head, rows, width), f32)),
+            out_shape=(jax.ShapeDtypeStruct((n_rows, width), f32), *kv_shapes,
+                       jax.ShapeDtypeStruct((n_head, n_rows, width), f32)),
             input_output_aliases={first_cache: 1, first_cache + 1: 2} if in_place else {},
             name=f"wsts_decode_attention_{layer}")(*att_in)
         if in_place:
@@ -426,10 +437,11 @@ def layered_rows(x, position, cache_k, cache_v, weights: BlockWeights, *, transi
             vs.append(v)
         mlp_in = [x, part, w.bo, w.ln2_scale, w.ln2_bias, w.w1, w.b1, w.w2]
         x, part = call(
-            functools.partial(_mlp_kernel, layer=layer), grid=(rows // ROWS, n_chunks),
+            functools.partial(_mlp_kernel, layer=layer), grid=(n_rows // rows, n_chunks),
             in_specs=[rows_of(width), parts_of(n_head)] + [whole(a) for a in mlp_in[2:]],
             out_specs=(rows_of(width), parts_of(n_chunks)),
-            out_shape=(jax.ShapeDtypeStruct((rows, width), f32), jax.ShapeDtypeStruct((n_chunks, rows, width), f32)),
+            out_shape=(jax.ShapeDtypeStruct((n_rows, width), f32),
+                       jax.ShapeDtypeStruct((n_chunks, n_rows, width), f32)),
             name=f"wsts_decode_mlp_{layer}")(*mlp_in)
     x = (x + jnp.sum(part, axis=0) + w.b2[n_layer - 1])[:n].astype(in_dtype)
     if in_place:
