@@ -90,7 +90,7 @@ def main():
                         write_json_atomic(args.out, results)
                         return
                     plan = make_gpt_planner(plan_cfg, model_cfg, centers, naive=naive,
-                                            share_prefix=share, attention=args.attention,
+                                            share_prefix=share, attention=None if naive else args.attention,
                                             unroll=unroll, cache_dtype=args.cache_dtype)
                     timing = time_compiled(batched(plan), params, *planner_inputs(layout, batch),
                                            repeats=args.repeats)

@@ -143,8 +143,13 @@ def test_planner_variants_give_the_same_plan(params, share_prefix, attention, un
     config = PlannerConfig(method="wsts", horizon=4, beam_width=4, n_expand=3, delta=0.5)
     tokens, length = _window(5)
     default = jax.jit(make_gpt_planner(config, MODEL, CENTERS))
-    variant = jax.jit(make_gpt_planner(config, MODEL, CENTERS, share_prefix=share_prefix, attention=attention,
-                                       unroll=unroll, fold_weights=fold))
+    if unroll is True:  # through the config's own fields (0: fully unrolled), as `wsts-jax evaluate` passes them
+        variant = make_gpt_planner(dataclasses.replace(config, attention=attention, unroll=0), MODEL, CENTERS,
+                                   share_prefix=share_prefix, fold_weights=fold)
+    else:
+        variant = make_gpt_planner(config, MODEL, CENTERS, share_prefix=share_prefix, attention=attention,
+                                   unroll=unroll, fold_weights=fold)
+    variant = jax.jit(variant)
     a_ref, info_ref = default(params, tokens, length, jax.random.PRNGKey(3))
     a_var, info_var = variant(params, tokens, length, jax.random.PRNGKey(3))
     np.testing.assert_array_equal(info_var.plan, info_ref.plan)
@@ -438,6 +443,14 @@ def test_bad_planner_config_is_an_error():
         make_gpt_planner(PlannerConfig(context_transitions=1, horizon=3), MODEL, CENTERS)
     with pytest.raises(ValueError, match="naive=True keeps no KV cache"):
         make_gpt_planner(PlannerConfig(), MODEL, CENTERS, naive=True, cache_dtype="bfloat16")
+    with pytest.raises(ValueError, match="naive=True decodes by a full forward per token: attention='fused'"):
+        make_gpt_planner(PlannerConfig(attention="fused"), MODEL, CENTERS, naive=True)
+    with pytest.raises(ValueError, match="attention='fused' keeps the cache in the model's dtype"):  # the field
+        make_gpt_planner(PlannerConfig(attention="fused", cache_dtype="bfloat16"), MODEL, CENTERS)  # is used
+    with pytest.raises(ValueError, match=r"unroll.*an integer >= 0 \(0: full\)"):
+        PlannerConfig(unroll=-1)
+    with pytest.raises(ValueError, match="attention"):
+        PlannerConfig(attention="flash")
 
 
 def test_encode_within_equals_encode(params):

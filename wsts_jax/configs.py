@@ -152,7 +152,11 @@ class TrainConfig:
 
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
-    """Beam-search planning (TT's ``beam_plan``) and the WSTS risk-aware filter."""
+    """Beam-search planning (TT's ``beam_plan``) and the WSTS risk-aware filter.
+
+    ``attention``, ``unroll`` and ``cache_dtype`` pick how the plan is computed, not what it is: XLA's ``"dot"`` or
+    ``"reduce"`` decode attention, or the Pallas ``"fused"`` (one kernel for all blocks) or ``"fused_layers"``
+    (two per block) decode; their speed is in ``benchmarks/RESULTS.md``."""
 
     method: Literal["embs", "wsts"] = "wsts"
     horizon: int = 15  # planning horizon H in transitions
@@ -166,13 +170,16 @@ class PlannerConfig:
     delta: float = 1.0  # WSTS risk aversion; 0 = greedy argmax of the mean
     covariance: Literal["diagonal", "qp"] = "diagonal"  # closed form, or jaxopt's OSQP on the same problem
     cache_dtype: Literal["float32", "bfloat16"] | None = None  # KV-cache storage (none: the model's dtype)
+    attention: Literal["dot", "reduce", "fused", "fused_layers"] | None = None  # decode kernel (none: backend's)
+    unroll: int = 1  # lax.scan unroll of the per-token loops (0: fully unrolled; fewer kernels, longer compile)
 
     def __post_init__(self):
         _check_fields(self, {"horizon": _POSITIVE_INT, "beam_width": _POSITIVE_INT, "n_expand": _POSITIVE_INT,
                              "cdf_act": (lambda x: _number(x) and 0 < x <= 1, "a probability mass in (0, 1], or none"),
                              "k_act": _POSITIVE_INT, "temperature": _POSITIVE,
                              "context_transitions": _POSITIVE_INT, "discount": _DISCOUNT,
-                             "delta": _NON_NEGATIVE})
+                             "delta": _NON_NEGATIVE,
+                             "unroll": (lambda x: _positive_int(x) or x == 0, "an integer >= 0 (0: full)")})
 
 
 @dataclasses.dataclass(frozen=True)

@@ -31,7 +31,7 @@ def decode_tokens(centers: jax.Array, tokens: jax.Array, columns: slice | jax.Ar
 
 
 def make_planner(config: PlannerConfig, layout: TokenLayout, centers: jax.Array, decoder: Decoder,
-                 delta: float | jax.Array | None = None, unroll: int | bool = 1) -> PlanFn:
+                 delta: float | jax.Array | None = None, unroll: int | bool | None = None) -> PlanFn:
     """Build ``plan(params, tokens [C+1], length [], key) -> (action [act_dim] float32, PlanInfo)``.
 
     Args:
@@ -40,7 +40,8 @@ def make_planner(config: PlannerConfig, layout: TokenLayout, centers: jax.Array,
       centers: ``[T, N]`` bin centres of every column (``Discretizer.centers``).
       decoder: the model callbacks (:func:`gpt_decoder` or :func:`naive_decoder`).
       delta: WSTS risk aversion, overriding ``config.delta``; may be traced (vmap over deltas).
-      unroll: ``lax.scan`` unroll of the per-token loops (fewer, larger kernels against a longer compile).
+      unroll: ``lax.scan`` unroll of the per-token loops (fewer, larger kernels against a longer compile;
+        ``True``: fully unrolled), overriding ``config.unroll`` (whose 0 means fully unrolled).
     """
     if config.horizon > 1 and config.context_transitions < 2:
         raise InputError(f"context_transitions={config.context_transitions} with horizon {config.horizon}: TT's "
@@ -52,7 +53,7 @@ def make_planner(config: PlannerConfig, layout: TokenLayout, centers: jax.Array,
     else:
         raise InputError(f"unknown planner method {config.method!r}: expected 'embs' or 'wsts'")
     search = BeamSearch(layout=layout, config=config, decoder=decoder, centers=jnp.asarray(centers),
-                        select=select, unroll=unroll)
+                        select=select, unroll=(config.unroll or True) if unroll is None else unroll)
 
     def plan(params, tokens, length, key):
         action_tokens, info = search(params, tokens, length, key)
@@ -64,7 +65,7 @@ def make_planner(config: PlannerConfig, layout: TokenLayout, centers: jax.Array,
 def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: jax.Array,
                      temperature: float | jax.Array = 1.0, naive: bool = False,
                      delta: float | jax.Array | None = None, share_prefix: bool | None = None,
-                     attention: str | None = None, unroll: int | bool = 1,
+                     attention: str | None = None, unroll: int | bool | None = None,
                      cache_dtype: str | None = None, fold_weights: bool = True) -> PlanFn:
     """A planner over the GPT, KV-cached (default) or with a full forward per token (``naive=True``).
 
@@ -73,8 +74,8 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
         new keys/values (:class:`~wsts_jax.model.gpt.BranchCache`) instead of a full copy each; same plans.
         ``None``: the backend's default (:func:`~wsts_jax.planning.decoder.default_share_prefix`).
       attention: decode attention kernel, ``"dot"`` / ``"reduce"`` / ``"fused"`` (one Pallas kernel for all
-        blocks) / ``"fused_layers"`` (two per block); the fused ones imply ``share_prefix=False``. ``None``: the
-        backend's default.
+        blocks) / ``"fused_layers"`` (two per block), overriding ``config.attention``; the fused ones imply
+        ``share_prefix=False``. Both ``None``: the backend's default. The naive planner rejects it.
       unroll: see :func:`make_planner`.
       cache_dtype: KV-cache storage type, overriding ``config.cache_dtype`` (both ``None``: the model's dtype;
         see :func:`~wsts_jax.planning.decoder.gpt_decoder`). The naive planner has no cache and rejects it.
@@ -82,8 +83,11 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
         model's own weights).
     """
     cache_dtype = config.cache_dtype if cache_dtype is None else cache_dtype
+    attention = config.attention if attention is None else attention
     if naive and cache_dtype is not None:
         raise InputError(f"naive=True keeps no KV cache: cache_dtype={cache_dtype!r} does not apply")
+    if naive and attention is not None:
+        raise InputError(f"naive=True decodes by a full forward per token: attention={attention!r} does not apply")
     layout = TokenLayout(model_config.obs_dim, model_config.act_dim, model_config.n_bins)
     if layout.max_window(config.context_transitions) + 1 > model_config.block_size:
         raise InputError(
