@@ -195,6 +195,7 @@ def main():
     from benchmarks.bench_planning import CONFIGS, batched, planner_inputs
     from benchmarks.common import add_unroll_option, random_model, scan_unroll, write_json_atomic
     from wsts_jax.configs import planner_preset
+    from wsts_jax.model import fused_decode
     from wsts_jax.planning.planners import make_gpt_planner
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -214,10 +215,6 @@ def main():
     parser.add_argument("--out", default="benchmarks/results/aot_kernels.json")
     args = parser.parse_args()
 
-    if args.attention.startswith("fused"):  # lower the Pallas kernels for the GPU target, not the interpreter
-        from wsts_jax.model import fused_decode
-
-        fused_decode.default_interpret = lambda: False
     mesh = compile_only_mesh(args.target)
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
     results = {"device": compile_only_device(args.target), "target": TARGETS[args.target]["name"],
@@ -236,7 +233,8 @@ def main():
         for batch in [int(b) for b in args.batches.split(",") if b]:
             inputs = abstract((params, *planner_inputs(layout, batch)), sharding)
             t0 = time.perf_counter()
-            with jax.sharding.use_abstract_mesh(mesh.abstract_mesh):  # Pallas' Triton lowering asks it the GPU
+            # Pallas' Triton lowering asks the abstract mesh for the GPU, and must not fall back to the interpreter
+            with jax.sharding.use_abstract_mesh(mesh.abstract_mesh), fused_decode.interpret_mode(False):
                 compiled = jax.jit(batched(plan)).lower(*inputs).compile()
             compile_s = time.perf_counter() - t0
             text = compiled.as_text()

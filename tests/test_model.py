@@ -413,3 +413,16 @@ def test_fused_decode_errors_and_empty_batches(params):
         jax.grad(lambda x: f(x, 3, cache, cache)[0].sum())(x)
     with pytest.raises(NotImplementedError, match="no derivatives"):
         jax.jvp(lambda x: f(x, 3, cache, cache)[0], (x,), (x,))
+
+
+def test_interpret_mode_overrides_the_backend_default_within_its_block():
+    from wsts_jax.model import fused_decode
+
+    backend_default = jax.default_backend() != "gpu"
+    assert fused_decode.default_interpret() is backend_default
+    with fused_decode.interpret_mode(not backend_default):
+        assert fused_decode.default_interpret() is (not backend_default)
+        with fused_decode.interpret_mode(backend_default):  # nested blocks restore their outer value
+            assert fused_decode.default_interpret() is backend_default
+        assert fused_decode.default_interpret() is (not backend_default)
+    assert fused_decode.default_interpret() is backend_default

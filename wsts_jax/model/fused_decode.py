@@ -36,6 +36,8 @@ Shapes: ``D`` width, ``L`` layers, ``H`` heads, ``Dh = D / H``, ``C`` cache slot
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
 import math
 
@@ -123,10 +125,26 @@ def check_supported(n_embd: int, n_head: int, n_slots: int, hidden: int | None =
         raise ValueError("the fused decode kernel needs " + "; ".join(problems))
 
 
+_INTERPRET: contextvars.ContextVar[bool | None] = contextvars.ContextVar("wsts_fused_interpret", default=None)
+
+
 def default_interpret() -> bool:
-    """Whether the kernels run in Pallas' interpreter when not told: everywhere but on a GPU backend. (The
-    compile-only kernel count, ``benchmarks/aot_kernels.py``, replaces this to lower them for a GPU target.)"""
-    return jax.default_backend() != "gpu"
+    """Whether the kernels run in Pallas' interpreter when not told: everywhere but on a GPU backend, unless
+    :func:`interpret_mode` says otherwise."""
+    forced = _INTERPRET.get()
+    return jax.default_backend() != "gpu" if forced is None else forced
+
+
+@contextlib.contextmanager
+def interpret_mode(interpret: bool):
+    """Within the block, kernels traced without an explicit ``interpret`` use this one: ``False`` lowers them
+    for a GPU target from a host without a GPU (the compile-only kernel count, ``benchmarks/aot_kernels.py``).
+    It is read when a kernel is traced, so compile inside the block."""
+    token = _INTERPRET.set(bool(interpret))
+    try:
+        yield
+    finally:
+        _INTERPRET.reset(token)
 
 
 def _layer_norm(x, scale, bias):
