@@ -9,8 +9,9 @@
 # carried) timed in the same call.
 # Results: $OUT/kernel_cuts.json, one entry per case, merged after each, most wanted first. Switches (1 = run):
 # STEP (one decode step alone, XLA against the Pallas kernels and a sweep of their settings), LAYERS,
-# LAYERS_UNROLL, CHECK (the Pallas layers' agreement with XLA), UNROLL, PREV (default 1); CUBLAS (the current
-# planner with cuBLAS GEMMs), MEMORY (the bf16 cache and the shared prefix at 15 contexts), PROFILE (default 0).
+# LAYERS_UNROLL, LAYERS_BF16 (the same over a bf16 cache), CHECK (the Pallas layers' agreement with XLA),
+# UNROLL, PREV (default 1); CUBLAS (the current planner with cuBLAS GEMMs), MEMORY (the bf16 cache and the
+# shared prefix at 15 contexts), PROFILE (default 0).
 set -u
 source benchmarks/gpu_env.sh
 BATCHES=${BATCHES:-1,15}
@@ -23,6 +24,9 @@ source benchmarks/gpu_cases.sh
 run new $B
 [ "${LAYERS:-1}" = 1 ] && CASE_S=150 run new_layers $B --attention fused_layers --tag layers
 [ "${LAYERS_UNROLL:-1}" = 1 ] && CASE_S=200 run new_layers_unroll $B --attention fused_layers --unroll 0 --tag layers_unroll
+# The same over a bf16 KV cache (half the bytes each token's attention reads: 15 contexts is bound by them).
+[ "${LAYERS_BF16:-1}" = 1 ] && CASE_S=150 run new_layers_unroll_bf16cache $B --batches 15 --attention fused_layers \
+  --unroll 0 --cache-dtype bfloat16 --tag layers_unroll_bf16cache
 # The Pallas layers against XLA on this GPU (logits, caches, plans), before more timings.
 [ "${CHECK:-1}" = 1 ] && run check python3 -m benchmarks.check_fused --configs hopper --dtypes float32 --batch 4 \
   --kernels ${CHECK_KERNELS:-layers}

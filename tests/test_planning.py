@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from benchmarks.common import perturbed
 from wsts_jax.configs import ModelConfig, PlannerConfig
 from wsts_jax.model.gpt import GPT, init_params
 from wsts_jax.planning.decoder import (
@@ -445,8 +446,8 @@ def test_bad_planner_config_is_an_error():
         make_gpt_planner(PlannerConfig(), MODEL, CENTERS, naive=True, cache_dtype="bfloat16")
     with pytest.raises(ValueError, match="naive=True decodes by a full forward per token: attention='fused'"):
         make_gpt_planner(PlannerConfig(attention="fused"), MODEL, CENTERS, naive=True)
-    with pytest.raises(ValueError, match="attention='fused' keeps the cache in the model's dtype"):  # the field
-        make_gpt_planner(PlannerConfig(attention="fused", cache_dtype="bfloat16"), MODEL, CENTERS)  # is used
+    with pytest.raises(ValueError, match="attention='fused' decodes over a full cache"):  # the field is used
+        make_gpt_planner(PlannerConfig(attention="fused"), MODEL, CENTERS, share_prefix=True)
     with pytest.raises(ValueError, match=r"unroll.*an integer >= 0 \(0: full\)"):
         PlannerConfig(unroll=-1)
     with pytest.raises(ValueError, match="attention"):
@@ -515,8 +516,30 @@ def test_bf16_cache_is_stored_in_bf16(params, attention):
         _, info = jax.jit(make_gpt_planner(config, MODEL, CENTERS, share_prefix=share, attention=attention,
                                            cache_dtype="bfloat16"))(params, tokens, length, jax.random.PRNGKey(3))
         assert np.isfinite(float(info.predicted_return))
-    with pytest.raises(ValueError, match="cache_dtype='bfloat16'"):
-        gpt_decoder(MODEL, attention="fused", cache_dtype="bfloat16")
+
+
+@pytest.mark.parametrize("attention", ["fused", "fused_layers"])
+def test_fused_decode_reads_and_writes_a_bf16_cache(params, attention):
+    """The Pallas kernels over a bf16 cache (loaded into float32; the token's keys and values rounded once, as
+    they are stored) decode what XLA's "reduce" attention does over the same cache, and plan the same."""
+    tokens, length = _window(5)
+    noisy = perturbed(params, jax.random.PRNGKey(8))  # no zero biases or unit LayerNorms to hide a slip
+    xla = gpt_decoder(MODEL, attention="reduce", cache_dtype="bfloat16")
+    fused = gpt_decoder(MODEL, attention=attention, cache_dtype="bfloat16")
+    _, cache = xla.encode(xla.prepared(noisy), tokens, length)
+    token = (tokens[length] + 1) % MODEL.n_bins  # not the token the window holds there
+    want, want_cache = xla.decode(xla.prepared(noisy), token, length, cache)
+    got, got_cache = fused.decode(fused.prepared(noisy), token, length, cache)
+    assert got_cache.k.dtype == got_cache.v.dtype == jnp.bfloat16
+    np.testing.assert_allclose(got, want, atol=1e-4)
+    f32 = lambda a: np.asarray(a.astype(jnp.float32))  # noqa: E731
+    for a, b, old in ((got_cache.k, want_cache.k, cache.k), (got_cache.v, want_cache.v, cache.v)):
+        np.testing.assert_allclose(f32(a), f32(b), rtol=1e-2, atol=1e-2)  # the same keys stored, up to a bf16 ulp
+        assert not np.array_equal(f32(a[..., length, :]), f32(old[..., length, :]))  # the slot was written
+    config = PlannerConfig(method="embs", horizon=3, beam_width=4, n_expand=2)
+    plans = [jax.jit(make_gpt_planner(config, MODEL, CENTERS, attention=a, cache_dtype="bfloat16"))(
+        noisy, tokens, length, jax.random.PRNGKey(3))[1].plan for a in ("reduce", attention)]
+    np.testing.assert_array_equal(plans[1], plans[0])
 
 
 def test_planner_config_cache_dtype_is_the_planners(params):

@@ -117,7 +117,8 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
       cache_dtype: storage type of the KV cache (e.g. ``"bfloat16"``: half the bytes every decoded token reads);
         the model computes in its own dtype. ``"reduce"`` attention computes in float32 over the stored keys
         and values; ``"dot"`` multiplies in the cache's dtype (the query and the attention weights rounded to
-        it) and accumulates in float32. ``None``: the model's dtype.
+        it) and accumulates in float32; the fused kernels load it into float32, as ``"reduce"`` does.
+        ``None``: the model's dtype.
       fold_weights: decode with :func:`~wsts_jax.model.gpt.prepare_decode`'s weights (one QKV matmul per
         block, and for float32 models LayerNorms folded into the matmuls after them: fewer kernels per token,
         the same function up to rounding), made once per plan. ``False``: the model's own weights, the
@@ -126,9 +127,6 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
     model = GPT(config)
     attention = default_attention() if attention is None else attention
     if attention in FUSED_KERNELS:
-        if cache_dtype is not None and jnp.dtype(cache_dtype) != jnp.dtype(config.dtype):
-            raise ValueError(f"attention={attention!r} keeps the cache in the model's dtype {config.dtype}, got "
-                             f"cache_dtype={cache_dtype!r}")
         if branch_slots > 0:
             raise ValueError(f"attention={attention!r} decodes over a full cache per candidate: use "
                              "branch_slots=0 (share_prefix=False)")
