@@ -446,8 +446,6 @@ def test_bad_planner_config_is_an_error():
         make_gpt_planner(PlannerConfig(), MODEL, CENTERS, naive=True, cache_dtype="bfloat16")
     with pytest.raises(ValueError, match="naive=True decodes by a full forward per token: attention='fused'"):
         make_gpt_planner(PlannerConfig(attention="fused"), MODEL, CENTERS, naive=True)
-    with pytest.raises(ValueError, match="attention='fused' decodes over a full cache"):  # the field is used
-        make_gpt_planner(PlannerConfig(attention="fused"), MODEL, CENTERS, share_prefix=True)
     with pytest.raises(ValueError, match=r"unroll.*an integer >= 0 \(0: full\)"):
         PlannerConfig(unroll=-1)
     with pytest.raises(ValueError, match="attention"):
@@ -540,6 +538,21 @@ def test_fused_decode_reads_and_writes_a_bf16_cache(params, attention):
     plans = [jax.jit(make_gpt_planner(config, MODEL, CENTERS, attention=a, cache_dtype="bfloat16"))(
         noisy, tokens, length, jax.random.PRNGKey(3))[1].plan for a in ("reduce", attention)]
     np.testing.assert_array_equal(plans[1], plans[0])
+
+
+def test_planner_config_attention_reaches_the_decoder(params):
+    """PlannerConfig.attention (--plan-attention) picks the decode kernel: the Pallas one is in the traced plan
+    only when asked for, by the field or by the argument."""
+    tokens, length = _window(5)
+    config = PlannerConfig(method="embs", horizon=2, beam_width=2, n_expand=2)
+
+    def traced(cfg, **kw):
+        plan = make_gpt_planner(cfg, MODEL, CENTERS, **kw)
+        return str(jax.make_jaxpr(plan)(params, tokens, length, jax.random.PRNGKey(0)))
+
+    assert "pallas_call" not in traced(config)
+    assert "pallas_call" in traced(dataclasses.replace(config, attention="fused_layers"))
+    assert "pallas_call" not in traced(dataclasses.replace(config, attention="fused_layers"), attention="reduce")
 
 
 def test_planner_config_cache_dtype_is_the_planners(params):
