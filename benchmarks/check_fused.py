@@ -23,9 +23,9 @@ from wsts_jax.planning.planners import make_gpt_planner
 from wsts_jax.types import TokenLayout
 
 
-def check_case(name: str, dtype: str, batch: int, kernel: str = "blocks") -> dict:
+def check_case(name: str, dtype: str, batch: int, kernel: str = "blocks", cache_dtype: str | None = None) -> dict:
     """Agreement of the XLA decode and a fused one (``kernel``, as ``fused_decode.fused_blocks`` takes it) for
-    one config and compute dtype."""
+    one config, compute dtype and KV-cache dtype (``None``: the model's)."""
     attention = next(option for option, k in FUSED_KERNELS.items() if k == kernel)  # the planner's name for it
     cfg = dataclasses.replace(model_preset(CONFIGS[name]), dtype=dtype)
     layout = TokenLayout(cfg.obs_dim, cfg.act_dim, cfg.n_bins)
@@ -35,6 +35,8 @@ def check_case(name: str, dtype: str, batch: int, kernel: str = "blocks") -> dic
     window = 5 * T
     tokens = jax.random.randint(jax.random.PRNGKey(1), (n, window), 0, cfg.n_bins)
     _, cache = jax.jit(jax.vmap(lambda t: model.apply({"params": params}, t, method=GPT.forward)))(tokens)
+    if cache_dtype is not None:
+        cache = jax.tree_util.tree_map(lambda a: a.astype(jnp.dtype(cache_dtype)), cache)
     pos = jax.random.randint(jax.random.PRNGKey(2), (n,), T, window)
     # Not the token the cache was built from, so that a decode which fails to write its slot shows in the caches.
     tok = (tokens[jnp.arange(n), pos] + 1) % cfg.n_bins
@@ -46,7 +48,7 @@ def check_case(name: str, dtype: str, batch: int, kernel: str = "blocks") -> dic
     ref_logits, ref_cache = step(GPT.decode, "reduce")
     fus_logits, fus_cache = step(GPT.decode_fused, None, kernel)
     f32 = lambda a: a.astype(jnp.float32)  # noqa: E731
-    case = {"config": name, "dtype": dtype, "attention": attention,
+    case = {"config": name, "dtype": dtype, "cache_dtype": cache_dtype or dtype, "attention": attention,
             "max_logit_err": float(jnp.max(jnp.abs(ref_logits - fus_logits))),
             "max_logit": float(jnp.max(jnp.abs(ref_logits))),
             "max_k_err": float(jnp.max(jnp.abs(f32(ref_cache.k) - f32(fus_cache.k)))),
@@ -58,7 +60,7 @@ def check_case(name: str, dtype: str, batch: int, kernel: str = "blocks") -> dic
     keys = jax.random.split(jax.random.PRNGKey(4), batch)
     acts = {}
     for kind in ("reduce", attention):
-        plan = make_gpt_planner(plan_cfg, cfg, centers, share_prefix=False, attention=kind)
+        plan = make_gpt_planner(plan_cfg, cfg, centers, share_prefix=False, attention=kind, cache_dtype=cache_dtype)
         action, info = jax.jit(batched(plan))(params, ctx, lengths, keys)
         acts[kind] = (action, info.predicted_return)
     case["same_first_action"] = float(jnp.mean(jnp.all(acts["reduce"][0] == acts[attention][0], axis=-1)))
@@ -72,6 +74,7 @@ def main():
     parser.add_argument("--dtypes", default="float32,bfloat16")
     parser.add_argument("--batch", type=int, default=15)
     parser.add_argument("--kernels", default="blocks,layers", help="fused kernels to check (fused_blocks' kernel)")
+    parser.add_argument("--cache-dtypes", default="none", help="e.g. none,bfloat16 (none: the model's dtype)")
     parser.add_argument("--out", default="benchmarks/results/check_fused.json")
     args = parser.parse_args()
     results = {"device": device_info(), "cases": []}
@@ -79,10 +82,11 @@ def main():
     for name in args.configs.split(","):
         for dtype in args.dtypes.split(","):
             for kernel in args.kernels.split(","):
-                case = check_case(name, dtype, args.batch, kernel)
-                results["cases"].append(case)
-                write_json_atomic(args.out, results)
-                print(case, flush=True)
+                for cache_dtype in args.cache_dtypes.split(","):
+                    case = check_case(name, dtype, args.batch, kernel, None if cache_dtype == "none" else cache_dtype)
+                    results["cases"].append(case)
+                    write_json_atomic(args.out, results)
+                    print(case, flush=True)
 
 if __name__ == "__main__":
     main()

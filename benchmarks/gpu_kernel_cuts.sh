@@ -29,7 +29,7 @@ run new $B
   --unroll 0 --cache-dtype bfloat16 --tag layers_unroll_bf16cache
 # The Pallas layers against XLA on this GPU (logits, caches, plans), before more timings.
 [ "${CHECK:-1}" = 1 ] && run check python3 -m benchmarks.check_fused --configs hopper --dtypes float32 --batch 4 \
-  --kernels ${CHECK_KERNELS:-layers}
+  --kernels ${CHECK_KERNELS:-layers} --cache-dtypes ${CHECK_CACHE:-none,bfloat16}
 [ "${UNROLL:-1}" = 1 ] && CASE_S=200 run new_unroll $B --unroll 0 --tag unroll
 [ "${PREV:-1}" = 1 ] && (cd .bench_prev && PYTHONPATH=/tmp/site:$PWD run prev $B)
 # cuBLAS GEMMs instead of XLA's Triton ones: counted without a GPU at 48 instead of 53 kernels per obs token.
