@@ -156,6 +156,8 @@ def test_a_finished_evaluation_is_not_recomputed(tmp_path, monkeypatch):
     logs = []
     again = evaluate(model, TINY_PLAN, cfg, out, **{**kw, "log": logs.append})[0]
     assert again == first and "already complete" in logs[0]
+    other_kernels = dataclasses.replace(TINY_PLAN, attention="reduce", unroll=0)  # how it plans, not what
+    assert evaluate(model, other_kernels, cfg, out, **kw)[0] == first
     with pytest.raises(AssertionError, match="recomputed"):  # force, other settings, another model: recompute
         evaluate(model, TINY_PLAN, cfg, out, force=True, **kw)
     with pytest.raises(AssertionError, match="recomputed"):

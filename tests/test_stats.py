@@ -7,6 +7,7 @@ import statistics
 import numpy as np
 import pytest
 
+from wsts_jax.configs import PlannerConfig, to_dict
 from wsts_jax.evaluation import plots, report, stats
 
 HOPPER_RANDOM, HOPPER_EXPERT = -20.272305, 3234.3  # ANCHORS section 4
@@ -218,6 +219,14 @@ def test_results_of_one_cell_merge_only_when_disjoint_and_alike(tmp_path):
     shorter = dict(later, eval_config=dict(later["eval_config"], max_steps=10))
     with pytest.raises(ValueError, match=r"a.json and b.json differ in eval_config \['max_steps'\]"):
         report.select_results([first, shorter])
+    # Planner settings: a field an older file lacks counts as its default, the kernel choices do not count, the
+    # cache's rounding does.
+    old = dict(first, planner_config={"method": "embs", "beam_width": 128})
+    new = dict(later, planner_config=to_dict(PlannerConfig(method="embs", attention="fused_layers", unroll=0)))
+    assert len(report.select_results([old, new])[("hopper-medium", "embs")]["seeds"]) == 4
+    bf16 = dict(new, planner_config=dict(new["planner_config"], cache_dtype="bfloat16"))
+    with pytest.raises(ValueError, match=r"a.json and b.json differ in planner_config \['cache_dtype'\]"):
+        report.select_results([old, bf16])
 
 
 def test_load_results_skips_resume_state_and_names_binary_files(tmp_path):

@@ -154,9 +154,12 @@ class TrainConfig:
 class PlannerConfig:
     """Beam-search planning (TT's ``beam_plan``) and the WSTS risk-aware filter.
 
-    ``attention``, ``unroll`` and ``cache_dtype`` pick how the plan is computed, not what it is: XLA's ``"dot"`` or
-    ``"reduce"`` decode attention, or the Pallas ``"fused"`` (one kernel for all blocks) or ``"fused_layers"``
-    (two per block) decode; their speed is in ``benchmarks/RESULTS.md``."""
+    ``attention`` and ``unroll`` (:data:`PLANNER_COMPUTE_FIELDS`) pick how a plan is computed, not what it is:
+    XLA's ``"dot"`` or ``"reduce"`` decode attention or the Pallas ``"fused"`` (one kernel for all blocks) or
+    ``"fused_layers"`` (two per block) decode, and how far the token loops unroll. They give the same plans up to
+    float rounding (tested), so evaluation results record them but neither resuming nor merging tells them apart;
+    their speed is in ``benchmarks/RESULTS.md``. ``cache_dtype`` rounds the KV cache, and so is a setting of the
+    results."""
 
     method: Literal["embs", "wsts"] = "wsts"
     horizon: int = 15  # planning horizon H in transitions
@@ -179,7 +182,12 @@ class PlannerConfig:
                              "k_act": _POSITIVE_INT, "temperature": _POSITIVE,
                              "context_transitions": _POSITIVE_INT, "discount": _DISCOUNT,
                              "delta": _NON_NEGATIVE,
-                             "unroll": (lambda x: _positive_int(x) or x == 0, "an integer >= 0 (0: full)")})
+                             "unroll": (lambda x: _positive_int(x) or (type(x) is int and x == 0),
+                                        "an integer >= 0 (0: full)")})
+
+
+# PlannerConfig fields that choose how a plan is computed, not what it is (see its docstring)
+PLANNER_COMPUTE_FIELDS = ("attention", "unroll")
 
 
 @dataclasses.dataclass(frozen=True)

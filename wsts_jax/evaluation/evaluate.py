@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wsts_jax.configs import EvalConfig, PlannerConfig, to_dict
+from wsts_jax.configs import PLANNER_COMPUTE_FIELDS, EvalConfig, PlannerConfig, to_dict
 from wsts_jax.envs import make_env
 from wsts_jax.envs.registry import check_dataset_matches_env
 from wsts_jax.errors import InputError
@@ -139,7 +139,10 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
 
     make_plan(deltas[0])  # the planner's own checks (window vs block size, ...) before anything is compiled
 
-    settings = {"planner": to_dict(planner_cfg), "eval": to_dict(eval_cfg), "deltas": deltas,
+    # What the results depend on: not the planner's kernel choices (PLANNER_COMPUTE_FIELDS), so that a run resumes,
+    # and a finished one is found, whichever kernels plan it (and results from before those fields existed match).
+    planned = {k: v for k, v in to_dict(planner_cfg).items() if k not in PLANNER_COMPUTE_FIELDS}
+    settings = {"planner": planned, "eval": to_dict(eval_cfg), "deltas": deltas,
                 "model": to_dict(model.config), "temperature": model.temperature}
     fingerprint = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
     model_digest = content_digest(jax.tree_util.tree_leaves(model.params))  # report: which model

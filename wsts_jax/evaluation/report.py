@@ -17,7 +17,7 @@ from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from wsts_jax.configs import WSTS_DELTA, json_changes
+from wsts_jax.configs import PLANNER_COMPUTE_FIELDS, WSTS_DELTA, EvalConfig, PlannerConfig, json_changes, to_dict
 from wsts_jax.errors import InputError
 from wsts_jax.evaluation import plots, stats
 from wsts_jax.io import write_json_atomic, write_text_atomic
@@ -77,7 +77,9 @@ def load_results(paths: Iterable[str | os.PathLike]) -> list[dict]:
 
 
 #: Settings that may differ between result files merged into one table cell (a run split over seed ranges).
-_MERGE_FREE = {"eval_config": ("seed", "n_seeds", "chunk_steps"), "planner_config": ("delta",)}
+_MERGE_FREE = {"eval_config": ("seed", "n_seeds", "chunk_steps"), "planner_config": ("delta", *PLANNER_COMPUTE_FIELDS)}
+# Each section's defaults, for the fields a result written before they existed lacks.
+_DEFAULTS = {"eval_config": EvalConfig, "planner_config": PlannerConfig}
 
 
 def _merge(into: dict, other: Mapping, key) -> dict:
@@ -96,7 +98,9 @@ def _merge(into: dict, other: Mapping, key) -> dict:
     for section, free in _MERGE_FREE.items():
         x, y = into.get(section), other.get(section)
         if isinstance(x, Mapping) and isinstance(y, Mapping):
-            diff = [change for change in json_changes(dict(x), dict(y)) if change[0] not in free]
+            defaults = to_dict(_DEFAULTS[section]())
+            x, y = {**defaults, **x}, {**defaults, **y}
+            diff = [change for change in json_changes(x, y) if change[0] not in free]
             if diff:
                 raise InputError(f"{key}: {a} and {b} differ in {section} {[k for k, _, _ in diff]} "
                                  f"({[old for _, old, _ in diff]} vs {[new for _, _, new in diff]}); "
