@@ -1,6 +1,7 @@
 """GPT: the KV-cached decode equals the full forward; the mask hides value columns."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -332,6 +333,23 @@ def test_fused_decode_with_unbatched_arguments(params, kernel):
     np.testing.assert_allclose(got_cache.v, ref_cache.v, atol=2e-5)
 
 
+def _pallas_calls(fn, *args):
+    """``(name, grid, scan lengths inside the kernel)`` of every Pallas call ``fn(*args)`` traces."""
+    def lengths(jaxpr, found):
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "scan":
+                found.append(eqn.params["length"])
+            for p in eqn.params.values():
+                inner = getattr(p, "jaxpr", p)
+                if hasattr(inner, "eqns"):
+                    lengths(inner, found)
+        return found
+
+    eqns = jax.make_jaxpr(fn)(*args).jaxpr.eqns
+    return [(e.params["name"], e.params["grid_mapping"].grid, lengths(e.params["jaxpr"], []))
+            for e in eqns if e.primitive.name == "pallas_call"]
+
+
 def test_layered_kernels_sum_their_partials(params):
     """The two-kernels-per-block decode over several MLP chunks and a padded last row block (37 rows, 8 and 16
     per program): each program's partial sums add up to the one-kernel decode's residual stream."""
@@ -359,6 +377,12 @@ def test_layered_kernels_sum_their_partials(params):
     with pytest.raises(ValueError, match="kernel must be 'blocks' or 'layers'"):
         fused_decode.fused_blocks(x[0], pos[0], ck[0], cv[0], weights, transition_dim=T, value_col=T - 1,
                                   kernel="rows")
+    # The tiling asked for is the one launched: 37 rows in 5 programs of 8 (3 of the default 16), 4 MLP chunks.
+    static = dict(transition_dim=T, value_col=T - 1, **tiles)
+    layered = _pallas_calls(functools.partial(fused_decode.layered_rows, rows=8, **static), x, pos, ck, cv, weights)
+    assert [grid for _, grid, _ in layered] == [(5, CFG.n_head), (5, 4)] * CFG.n_layer
+    (_, grid, loops), = _pallas_calls(functools.partial(fused_decode.fused_rows, **static), x, pos, ck, cv, weights)
+    assert grid == (3,) and loops[-1] == 4  # the last loop in the kernel: the MLP's chunks
 
 
 def test_fused_decode_rejects_what_it_cannot_build():
@@ -415,9 +439,25 @@ def test_fused_decode_errors_and_empty_batches(params):
         jax.jvp(lambda x: f(x, 3, cache, cache)[0], (x,), (x,))
 
 
-def test_interpret_mode_overrides_the_backend_default_within_its_block():
+def test_interpret_mode_overrides_the_backend_default_within_its_block(params):
     from wsts_jax.model import fused_decode
 
+    weights = fused_decode.stack_weights(params, CFG.n_layer, jnp.float32)
+    T, head = CFG.transition_dim, CFG.n_embd // CFG.n_head
+    args = (jnp.zeros((16, CFG.n_embd)), jnp.zeros((16,), jnp.int32),
+            jnp.zeros((16, CFG.n_layer, CFG.n_head, 20, head)), jnp.zeros((16, CFG.n_layer, CFG.n_head, 20, head)),
+            weights)
+    def kernel():  # a fresh function each time: JAX's trace cache does not know the mode (see its docstring)
+        return functools.partial(fused_decode.layered_rows, transition_dim=T, value_col=T - 1)
+
+    with fused_decode.interpret_mode(True):  # a kernel traced in the block takes its mode
+        assert all(e.params["interpret"] for e in jax.make_jaxpr(kernel())(*args).jaxpr.eqns
+                   if e.primitive.name == "pallas_call")
+    with pytest.raises(ValueError, match="on GPU"), fused_decode.interpret_mode(False):
+        jax.make_jaxpr(kernel())(*args)  # lowered for a GPU: the test model's head size 8 is refused
+    with pytest.raises(TypeError, match="True, False or None"):
+        with fused_decode.interpret_mode(0):
+            pass
     backend_default = jax.default_backend() != "gpu"
     assert fused_decode.default_interpret() is backend_default
     with fused_decode.interpret_mode(not backend_default):

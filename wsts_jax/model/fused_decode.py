@@ -98,12 +98,12 @@ def stack_weights(params: dict, n_layer: int, dtype) -> BlockWeights:
     )
 
 
-def check_supported(n_embd: int, n_head: int, n_slots: int, hidden: int | None = None, gpu: bool = True,
+def check_supported(n_embd: int, n_head: int, n_slots: int, hidden: int | None = None, gpu: bool = True, *,
                     mlp_chunk: int = MLP_CHUNK, rows: int = ROWS) -> None:
     """Raise ``ValueError`` unless the kernel can be built for these sizes: at least ``SLOT_CHUNK`` cache slots,
     an MLP width (``hidden``, when given) that is a multiple of ``mlp_chunk`` or below it, and for the GPU
-    (``gpu``) a power-of-two width and head size of at least 16, a power-of-two number of MLP chunks and of
-    ``rows`` per program, at least 16 (Triton's block shapes)."""
+    (``gpu``) a power-of-two width and head size of at least 16, a power-of-two number of MLP chunks of at least
+    16 units, and a power-of-two number of ``rows`` per program, at least 16 (Triton's block shapes)."""
     head = n_embd // n_head
     pow2 = lambda n: n > 0 and (n & (n - 1)) == 0  # noqa: E731
     problems = []
@@ -116,6 +116,8 @@ def check_supported(n_embd: int, n_head: int, n_slots: int, hidden: int | None =
     elif gpu and hidden is not None and not pow2(hidden // min(mlp_chunk, hidden)):
         problems.append(f"a power-of-two number of {mlp_chunk}-unit MLP chunks on GPU "
                         f"(got {hidden // min(mlp_chunk, hidden)})")
+    elif gpu and hidden is not None and min(mlp_chunk, hidden) < 16:
+        problems.append(f"MLP chunks of at least 16 units on GPU (got mlp_chunk={mlp_chunk})")
     if gpu and not (pow2(rows) and rows >= 16):
         problems.append(f"a power-of-two number of rows per program >= 16 on GPU (got {rows})")
     if gpu and not (pow2(n_embd) and pow2(head) and head >= 16):
@@ -136,11 +138,15 @@ def default_interpret() -> bool:
 
 
 @contextlib.contextmanager
-def interpret_mode(interpret: bool):
+def interpret_mode(interpret: bool | None):
     """Within the block, kernels traced without an explicit ``interpret`` use this one: ``False`` lowers them
-    for a GPU target from a host without a GPU (the compile-only kernel count, ``benchmarks/aot_kernels.py``).
-    It is read when a kernel is traced, so compile inside the block."""
-    token = _INTERPRET.set(bool(interpret))
+    for a GPU target from a host without a GPU (the compile-only kernel count, ``benchmarks/aot_kernels.py``);
+    ``None``: the backend's default. It is read when a kernel is traced, and JAX's trace caches do not know it:
+    a function already traced (jitted) outside the block keeps the mode it was traced with. Trace and compile
+    a fresh function inside the block."""
+    if interpret is not None and not isinstance(interpret, bool):
+        raise TypeError(f"interpret_mode takes True, False or None, got {interpret!r}")
+    token = _INTERPRET.set(interpret)
     try:
         yield
     finally:
@@ -240,11 +246,11 @@ def _kernel(x_ref, pos_ref, ck_ref, cv_ref, ln1s, ln1b, wq, bq, wk, bk, wv, bv, 
         x = x + jax.lax.fori_loop(0, n_head, one_head, jnp.zeros_like(x)) + bo[layer, :]
         h = _layer_norm(x, ln2s[layer, :], ln2b[layer, :])
 
-        def mlp_chunk(c, out):  # hidden units in chunks: each weight tile fits shared memory
+        def mlp_part(c, out):  # hidden units in chunks: each weight tile fits shared memory
             cols = pl.ds(c * mlp_step, mlp_step)
             return out + _dot(_gelu(_dot(h, w1[layer, :, cols]) + b1[layer, cols]), w2[layer, cols, :])
 
-        return x + jax.lax.fori_loop(0, hidden // mlp_step, mlp_chunk, jnp.zeros_like(x)) + b2[layer, :]
+        return x + jax.lax.fori_loop(0, hidden // mlp_step, mlp_part, jnp.zeros_like(x)) + b2[layer, :]
 
     x = jax.lax.fori_loop(0, n_layer, block, x_ref[...].astype(jnp.float32))  # [R, D]
     out_x_ref[...] = x.astype(out_x_ref.dtype)
@@ -499,24 +505,24 @@ def _single_stream(transition_dim: int, value_col: int, interpret: bool | None, 
     impl = KERNELS[kernel]
 
     @custom_vmap
-    def rows(x, position, cache_k, cache_v, weights):
+    def flat_rows(x, position, cache_k, cache_v, weights):
         return impl(x, position, cache_k, cache_v, weights, transition_dim=transition_dim, value_col=value_col,
                     interpret=interpret)
 
-    @rows.def_vmap
-    def rows_vmap(axis_size, in_batched, x, position, cache_k, cache_v, weights):
+    @flat_rows.def_vmap
+    def flat_rows_vmap(axis_size, in_batched, x, position, cache_k, cache_v, weights):
         # An outer vmap over already-batched rows: flatten [V, N, ...] to [V * N, ...].
         _check_shared_weights(in_batched[4])
         x, position, cache_k, cache_v = _broadcast_batched(axis_size, in_batched[:4],
                                                            (x, position, cache_k, cache_v))
         inner = x.shape[1]
         flat = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731
-        out = rows(flat(x), flat(position), flat(cache_k), flat(cache_v), weights)
+        out = flat_rows(flat(x), flat(position), flat(cache_k), flat(cache_v), weights)
         return tuple(o.reshape((axis_size, inner) + o.shape[1:]) for o in out), (True, True, True)
 
     @custom_vmap
     def one(x, position, cache_k, cache_v, weights):
-        out = rows(x[None], position[None], cache_k[None], cache_v[None], weights)
+        out = flat_rows(x[None], position[None], cache_k[None], cache_v[None], weights)
         return tuple(o[0] for o in out)
 
     @one.def_vmap
@@ -524,7 +530,7 @@ def _single_stream(transition_dim: int, value_col: int, interpret: bool | None, 
         # The innermost vmap: the streams become the kernel's rows.
         _check_shared_weights(in_batched[4])
         args = _broadcast_batched(axis_size, in_batched[:4], (x, position, cache_k, cache_v))
-        return rows(*args, weights), (True, True, True)
+        return flat_rows(*args, weights), (True, True, True)
 
     return _no_derivatives(one)
 
