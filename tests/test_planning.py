@@ -555,6 +555,38 @@ def test_planner_config_attention_reaches_the_decoder(params):
     assert "pallas_call" not in traced(dataclasses.replace(config, attention="fused_layers"), attention="reduce")
 
 
+def test_planner_unroll_reaches_the_token_loops(params):
+    """PlannerConfig.unroll (0: full) and the ``unroll`` argument, which overrides it, are the per-token scans'
+    unroll: 1 by default, their length when full."""
+    tokens, length = _window(5)
+    config = PlannerConfig(method="embs", horizon=2, beam_width=2, n_expand=2)
+
+    def token_scans(cfg, **kw):  # (length, unroll) of each scan over a transition's tokens
+        jaxpr = jax.make_jaxpr(make_gpt_planner(cfg, MODEL, CENTERS, **kw))(params, tokens, length,
+                                                                            jax.random.PRNGKey(0))
+        found = []
+
+        def walk(j):
+            for eqn in j.eqns:
+                if eqn.primitive.name == "scan" and eqn.params["length"] in (LAYOUT.act_dim, LAYOUT.obs_dim):
+                    found.append((eqn.params["length"], eqn.params["unroll"]))
+                for p in eqn.params.values():
+                    inner = getattr(p, "jaxpr", p)
+                    if hasattr(inner, "eqns"):
+                        walk(inner)
+
+        walk(jaxpr.jaxpr)
+        assert found, "no per-token scan found"
+        return found
+
+    assert all(u == 1 for _, u in token_scans(config))
+    assert all(u == n for n, u in token_scans(dataclasses.replace(config, unroll=0)))
+    assert all(u == 2 for _, u in token_scans(dataclasses.replace(config, unroll=2)))
+    assert all(u == n for n, u in token_scans(dataclasses.replace(config, unroll=2), unroll=True))
+    with pytest.raises(ValueError, match=r"unroll = False: expected an integer >= 0"):
+        PlannerConfig(unroll=False)
+
+
 def test_planner_config_cache_dtype_is_the_planners(params):
     """PlannerConfig.cache_dtype (the CLI's --plan-cache-dtype) plans as the explicit argument does, and differs
     from the float32 cache's plan only through the cache (same key)."""
