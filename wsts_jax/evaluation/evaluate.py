@@ -106,7 +106,9 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
       stop_after_chunks: stop (resumably) after this many chunks, for time-boxed runs and tests.
       n_devices: spread the batch (seeds x deltas) over this many devices with ``jax.sharding`` (default: all
         visible devices). The batch is padded to a multiple of the device count; padded episodes are dropped.
-        Results do not depend on the device count.
+        Results do not depend on the device count. The Pallas decodes (``planner_cfg.attention="fused*"``) have
+        no partitioning rule of their own and are untested on several devices: XLA may gather their operands
+        to every device there.
       force: recompute even if every result file is already complete for these settings and this model
         (otherwise such a run returns the files' contents without compiling anything).
 
