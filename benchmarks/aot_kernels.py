@@ -193,7 +193,7 @@ def abstract(tree, sharding):
 
 def main():
     from benchmarks.bench_planning import CONFIGS, batched, planner_inputs
-    from benchmarks.common import add_unroll_option, random_model, scan_unroll, write_json_atomic
+    from benchmarks.common import add_unroll_option, random_model, write_json_atomic
     from wsts_jax.configs import planner_preset
     from wsts_jax.model import fused_decode
     from wsts_jax.planning.planners import make_gpt_planner
@@ -228,7 +228,7 @@ def main():
         plan_cfg = planner_preset(preset, args.method)
         plan = make_gpt_planner(plan_cfg, model_cfg, centers, share_prefix=args.share_prefix,
                                 attention=args.attention, cache_dtype=args.cache_dtype,
-                                unroll=scan_unroll(args.unroll))
+                                unroll=args.unroll)
         tokens_per_call = plan_cfg.horizon * layout.transition_dim
         for batch in [int(b) for b in args.batches.split(",") if b]:
             inputs = abstract((params, *planner_inputs(layout, batch)), sharding)

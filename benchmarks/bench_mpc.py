@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import add_unroll_option, device_info, scan_unroll, write_json_atomic
+from benchmarks.common import add_unroll_option, device_info, write_json_atomic
 from wsts_jax.configs import model_preset, planner_preset
 from wsts_jax.data import fit
 from wsts_jax.envs import make_env
@@ -65,7 +65,7 @@ def main():
         def make_plan(delta, plan_cfg=plan_cfg):
             return make_gpt_planner(plan_cfg, model_cfg, centers, delta=delta, attention=args.attention,
                                     share_prefix=args.share_prefix, cache_dtype=args.cache_dtype,
-                                    unroll=scan_unroll(args.unroll))
+                                    unroll=args.unroll)
 
         run = jax.jit(make_rollout(env, layout, discretizer, make_plan, plan_cfg.context_transitions,
                                    args.chunk_steps))

@@ -18,7 +18,6 @@ from benchmarks.common import (
     add_unroll_option,
     device_info,
     random_model,
-    scan_unroll,
     time_compiled,
     write_json_atomic,
 )
@@ -72,7 +71,6 @@ def main():
     parser.add_argument("--out", default="benchmarks/results/planning.json")
     args = parser.parse_args()
 
-    unroll = scan_unroll(args.unroll)
     share = resolve_share_prefix(args.share_prefix, args.attention)
     start = time.time()
     results = {"device": device_info(), "cases": []}
@@ -91,7 +89,7 @@ def main():
                         return
                     plan = make_gpt_planner(plan_cfg, model_cfg, centers, naive=naive,
                                             share_prefix=share, attention=None if naive else args.attention,
-                                            unroll=unroll, cache_dtype=args.cache_dtype)
+                                            unroll=args.unroll, cache_dtype=args.cache_dtype)
                     timing = time_compiled(batched(plan), params, *planner_inputs(layout, batch),
                                            repeats=args.repeats)
                     case = {"config": name, "method": method, "naive": naive, "batch": batch,

@@ -47,13 +47,9 @@ def perturbed(params, key: jax.Array, scale: float = 0.1):
 
 
 def add_unroll_option(parser) -> None:
-    """``--unroll N``: the planner's per-token ``lax.scan`` unroll, 0 for full (:func:`scan_unroll`)."""
+    """``--unroll N``: the planner's per-token ``lax.scan`` unroll, 0 for full (``make_gpt_planner``'s
+    ``unroll``, passed as it is)."""
     parser.add_argument("--unroll", type=int, default=1, help="lax.scan unroll of the per-token loops (0: full)")
-
-
-def scan_unroll(value: int) -> int | bool:
-    """``--unroll``'s value as ``make_gpt_planner`` takes it: 0 -> ``True`` (fully unrolled)."""
-    return True if value == 0 else value
 
 
 def device_info() -> dict[str, Any]:

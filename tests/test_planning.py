@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from benchmarks.common import perturbed
+from tests.jaxprs import all_eqns
 from wsts_jax.configs import ModelConfig, PlannerConfig
 from wsts_jax.model.gpt import GPT, init_params
 from wsts_jax.planning.decoder import (
@@ -564,18 +565,8 @@ def test_planner_unroll_reaches_the_token_loops(params):
     def token_scans(cfg, **kw):  # (length, unroll) of each scan over a transition's tokens
         jaxpr = jax.make_jaxpr(make_gpt_planner(cfg, MODEL, CENTERS, **kw))(params, tokens, length,
                                                                             jax.random.PRNGKey(0))
-        found = []
-
-        def walk(j):
-            for eqn in j.eqns:
-                if eqn.primitive.name == "scan" and eqn.params["length"] in (LAYOUT.act_dim, LAYOUT.obs_dim):
-                    found.append((eqn.params["length"], eqn.params["unroll"]))
-                for p in eqn.params.values():
-                    inner = getattr(p, "jaxpr", p)
-                    if hasattr(inner, "eqns"):
-                        walk(inner)
-
-        walk(jaxpr.jaxpr)
+        found = [(e.params["length"], e.params["unroll"]) for e in all_eqns(jaxpr)
+                 if e.primitive.name == "scan" and e.params["length"] in (LAYOUT.act_dim, LAYOUT.obs_dim)]
         assert found, "no per-token scan found"
         return found
 
@@ -583,6 +574,7 @@ def test_planner_unroll_reaches_the_token_loops(params):
     assert all(u == n for n, u in token_scans(dataclasses.replace(config, unroll=0)))
     assert all(u == 2 for _, u in token_scans(dataclasses.replace(config, unroll=2)))
     assert all(u == n for n, u in token_scans(dataclasses.replace(config, unroll=2), unroll=True))
+    assert all(u == n for n, u in token_scans(dataclasses.replace(config, unroll=2), unroll=0))
     with pytest.raises(ValueError, match=r"unroll = False: expected an integer >= 0"):
         PlannerConfig(unroll=False)
 

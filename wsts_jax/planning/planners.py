@@ -40,8 +40,8 @@ def make_planner(config: PlannerConfig, layout: TokenLayout, centers: jax.Array,
       centers: ``[T, N]`` bin centres of every column (``Discretizer.centers``).
       decoder: the model callbacks (:func:`gpt_decoder` or :func:`naive_decoder`).
       delta: WSTS risk aversion, overriding ``config.delta``; may be traced (vmap over deltas).
-      unroll: ``lax.scan`` unroll of the per-token loops (fewer, larger kernels against a longer compile;
-        ``True``: fully unrolled), overriding ``config.unroll`` (whose 0 means fully unrolled).
+      unroll: ``lax.scan`` unroll of the per-token loops (fewer, larger kernels against a longer compile),
+        overriding ``config.unroll``; 0, as there, or ``True``: fully unrolled.
     """
     if config.horizon > 1 and config.context_transitions < 2:
         raise InputError(f"context_transitions={config.context_transitions} with horizon {config.horizon}: TT's "
@@ -52,8 +52,9 @@ def make_planner(config: PlannerConfig, layout: TokenLayout, centers: jax.Array,
         select = make_select_wsts(config.delta if delta is None else delta, config.covariance)
     else:
         raise InputError(f"unknown planner method {config.method!r}: expected 'embs' or 'wsts'")
+    unroll = config.unroll if unroll is None else unroll
     search = BeamSearch(layout=layout, config=config, decoder=decoder, centers=jnp.asarray(centers),
-                        select=select, unroll=(config.unroll or True) if unroll is None else unroll)
+                        select=select, unroll=True if type(unroll) is int and unroll == 0 else unroll)
 
     def plan(params, tokens, length, key):
         action_tokens, info = search(params, tokens, length, key)
