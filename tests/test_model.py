@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from benchmarks.common import perturbed
+from tests.jaxprs import all_eqns
 from wsts_jax.configs import ModelConfig
 from wsts_jax.model.gpt import (
     GPT,
@@ -335,18 +336,9 @@ def test_fused_decode_with_unbatched_arguments(params, kernel):
 
 def _pallas_calls(fn, *args):
     """``(name, grid, scan lengths inside the kernel)`` of every Pallas call ``fn(*args)`` traces."""
-    def lengths(jaxpr, found):
-        for eqn in jaxpr.eqns:
-            if eqn.primitive.name == "scan":
-                found.append(eqn.params["length"])
-            for p in eqn.params.values():
-                inner = getattr(p, "jaxpr", p)
-                if hasattr(inner, "eqns"):
-                    lengths(inner, found)
-        return found
-
     eqns = jax.make_jaxpr(fn)(*args).jaxpr.eqns
-    return [(e.params["name"], e.params["grid_mapping"].grid, lengths(e.params["jaxpr"], []))
+    return [(e.params["name"], e.params["grid_mapping"].grid,
+             [inner.params["length"] for inner in all_eqns(e.params["jaxpr"]) if inner.primitive.name == "scan"])
             for e in eqns if e.primitive.name == "pallas_call"]
 
 
