@@ -7,7 +7,7 @@ import sys
 import textwrap
 
 SCRIPT = textwrap.dedent("""
-    import json, sys
+    import dataclasses, json, sys
     import jax
     assert jax.device_count() == 8, jax.devices()
     from tests.test_rollout import TINY_PLAN, toy_model
@@ -16,10 +16,12 @@ SCRIPT = textwrap.dedent("""
     model = toy_model()
     cfg = EvalConfig(env="toy", physics=None, n_seeds=3, max_steps=8, chunk_steps=4)
     out = {}
-    for n in (1, 8):
-        res = evaluate(model, TINY_PLAN, cfg, f"{sys.argv[1]}/r{n}.json", deltas=[0.5, 2.0], ref_returns=(0.0, 8.0),
-                       progress=False, log=lambda *_: None, n_devices=n)
-        out[n] = [[s["return"] for s in r["seeds"]] for r in res] + [[r["n_devices"] for r in res]]
+    # the Pallas layers (interpreted on CPU) on every device as on one
+    for n, attention in ((1, None), (8, None), (8, "fused_layers")):
+        plan = dataclasses.replace(TINY_PLAN, attention=attention)
+        res = evaluate(model, plan, cfg, f"{sys.argv[1]}/r{n}{attention}.json", deltas=[0.5, 2.0],
+                       ref_returns=(0.0, 8.0), progress=False, log=lambda *_: None, n_devices=n)
+        out[f"{n}{attention}"] = [[s["return"] for s in r["seeds"]] for r in res] + [[r["n_devices"] for r in res]]
     print(json.dumps(out))
 """)
 
@@ -31,11 +33,45 @@ def test_sharded_evaluation_equals_single_device(tmp_path):
                           text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
-    one, eight = out["1"], out["8"]
-    assert one[-1] == [1, 1] and eight[-1] == [8, 8]
+    one = out["1None"]
+    assert one[-1] == [1, 1] and out["8None"][-1] == out["8fused_layers"][-1] == [8, 8]
     assert len(one[0]) == 3 and len(one[1]) == 3  # 2 deltas x 3 seeds = 6 episodes, padded to 8 and dropped
-    for a, b in zip(one[:-1], eight[:-1], strict=True):
-        assert all(abs(x - y) <= 1e-4 * max(1.0, abs(x)) for x, y in zip(a, b, strict=True)), (a, b)
+    for eight in (out["8None"], out["8fused_layers"]):
+        for a, b in zip(one[:-1], eight[:-1], strict=True):
+            assert all(abs(x - y) <= 1e-4 * max(1.0, abs(x)) for x, y in zip(a, b, strict=True)), (a, b)
+
+
+MAP_SCRIPT = textwrap.dedent("""
+    import json
+    import jax, jax.numpy as jnp
+    from wsts_jax.sharding import batch_mesh, map_over_batch, replicate, shard_batch
+    mesh = batch_mesh(4)
+    seen = []
+    def fn(shared, batched):  # records the batch it was traced for
+        seen.append(batched["x"].shape[0])
+        return {"x": batched["x"] * shared + jnp.arange(batched["x"].shape[0])}
+    x = jnp.arange(8.0)
+    y = jax.jit(map_over_batch(fn, mesh))(replicate(jnp.float32(2.0), mesh), shard_batch({"x": x}, mesh))
+    print(json.dumps({"seen": seen, "y": [float(v) for v in y["x"]],
+                      "sharding": str(y["x"].sharding.spec), "hlo_collectives": any(
+                          op in jax.jit(map_over_batch(fn, mesh)).lower(jnp.float32(2.0), {"x": x}).compile()
+                          .as_text() for op in ("all-gather", "all-reduce", "all-to-all"))}))
+""")
+
+
+def test_map_over_batch_runs_each_devices_slice_alone():
+    """Every device traces ``fn`` for its own 2 of the 8 rows (so a per-row arange restarts on each), the result
+    stays split over the batch axis, and the compiled program has no collective."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.run([sys.executable, "-c", MAP_SCRIPT], env=env, cwd=root, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert set(out["seen"]) == {2}
+    assert out["y"] == [2.0 * i + i % 2 for i in range(8)]
+    assert "batch" in out["sharding"]
+    assert not out["hlo_collectives"]
 
 
 TRAIN_SCRIPT = textwrap.dedent("""

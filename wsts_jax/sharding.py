@@ -1,9 +1,11 @@
 """Spreading a batch of independent episodes (or training examples) over devices with ``jax.sharding``.
 
-The MPC evaluation's batch axis (seeds x deltas) is embarrassingly parallel: placing the rollout carry with a
-``NamedSharding`` over a 1-D ``("batch",)`` mesh lets ``jit`` partition the whole compiled rollout, with no
-collective inside it. Multi-host runs call :func:`initialize_distributed` first (JAX's own runtime, configured by
-the usual ``JAX_COORDINATOR_ADDRESS`` / process-id environment or cluster auto-detection).
+The MPC evaluation's batch axis (seeds x deltas) is embarrassingly parallel: the rollout carry is placed with a
+``NamedSharding`` over a 1-D ``("batch",)`` mesh, and :func:`map_over_batch` runs the compiled rollout on every
+device over its own episodes, with no collective inside it. (Training instead lets ``jit`` partition its step
+from the shardings, with the gradient's all-reduce.) Multi-host runs call :func:`initialize_distributed` first
+(JAX's own runtime, configured by the usual ``JAX_COORDINATOR_ADDRESS`` / process-id environment or cluster
+auto-detection).
 """
 
 from __future__ import annotations
@@ -56,3 +58,17 @@ def shard_batch(tree: Any, mesh: Mesh) -> Any:
 def replicate(tree: Any, mesh: Mesh) -> Any:
     """Place a tree (e.g. model parameters) fully replicated on every device of the mesh."""
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+
+
+def map_over_batch(fn, mesh: Mesh):
+    """``fn(shared, batched) -> batched`` run by every device on its own slice of the batch (``jax.shard_map``).
+
+    ``shared`` (e.g. the model parameters) is replicated; every leaf of ``batched`` and of the result is split
+    along axis 0 over the mesh's ``"batch"`` axis. ``fn`` must treat the rows of its batch independently (a
+    ``vmap``ped single-stream function does): each device then runs ``fn`` as compiled for one device, so
+    kernels with no partitioning rule of their own (the Pallas decodes) run unchanged, and nothing is gathered.
+    """
+    # check_vma=False: with no collective inside, every value is per device anyway, and the check would make
+    # each scan carry built from constants (empty caches, zero returns) be cast to "varying" by hand.
+    return jax.shard_map(fn, mesh=mesh, in_specs=(PartitionSpec(), PartitionSpec("batch")),
+                         out_specs=PartitionSpec("batch"), check_vma=False)

@@ -31,7 +31,7 @@ from wsts_jax.evaluation.stats import normalized_score
 from wsts_jax.io import content_digest, write_bytes_atomic, write_json_atomic
 from wsts_jax.model.checkpoint import TrainedModel
 from wsts_jax.planning.planners import make_gpt_planner
-from wsts_jax.sharding import batch_mesh, padded_size, replicate, shard_batch
+from wsts_jax.sharding import batch_mesh, map_over_batch, padded_size, replicate, shard_batch
 
 
 def _device_name() -> str:
@@ -106,9 +106,8 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
       stop_after_chunks: stop (resumably) after this many chunks, for time-boxed runs and tests.
       n_devices: spread the batch (seeds x deltas) over this many devices with ``jax.sharding`` (default: all
         visible devices). The batch is padded to a multiple of the device count; padded episodes are dropped.
-        Results do not depend on the device count. The Pallas decodes (``planner_cfg.attention="fused*"``) have
-        no partitioning rule of their own and are untested on several devices: XLA may gather their operands
-        to every device there.
+        Results do not depend on the device count. Each device runs the rollout of its own episodes
+        (``jax.shard_map``), so the Pallas decodes (``planner_cfg.attention="fused*"``) run there as on one.
       force: recompute even if every result file is already complete for these settings and this model
         (otherwise such a run returns the files' contents without compiling anything).
 
@@ -158,9 +157,10 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
             log(f"[evaluate] {', '.join(paths)}: already complete for these settings and this model; "
                 f"nothing to do (force=True, the CLI's --force, recomputes)")
             return finished
-    run_chunk = jax.jit(make_rollout(env, layout, model.discretizer, make_plan, planner_cfg.context_transitions,
-                                     eval_cfg.chunk_steps))
     mesh = batch_mesh(n_devices)
+    # each device runs the rollout on its own episodes, as compiled for one device (no collective, no gather)
+    run_chunk = jax.jit(map_over_batch(make_rollout(env, layout, model.discretizer, make_plan,
+                                                    planner_cfg.context_transitions, eval_cfg.chunk_steps), mesh))
     total = n_seeds * n_deltas
     pad = padded_size(total, mesh) - total
     seeds = np.tile(np.arange(eval_cfg.seed, eval_cfg.seed + n_seeds), n_deltas)
