@@ -11,7 +11,7 @@
 # STEP (one decode step alone, XLA against the Pallas kernels and a sweep of their settings), LAYERS,
 # LAYERS_UNROLL, LAYERS_BF16 (the same over a bf16 cache), CHECK (the Pallas layers' agreement with XLA),
 # UNROLL, PREV (default 1); CUBLAS (the current planner with cuBLAS GEMMs), MEMORY (the bf16 cache and the
-# shared prefix at 15 contexts), PROFILE (default 0).
+# shared prefix at 15 contexts), PROFILE, PROFILE_LAYERS (default 0).
 set -u
 source benchmarks/gpu_env.sh
 BATCHES=${BATCHES:-1,15}
@@ -41,4 +41,7 @@ if [ "${MEMORY:-0}" = 1 ]; then
   run new_share $B --batches 15 --share-prefix 1 --tag share
 fi
 [ "${PROFILE:-0}" = 1 ] && run profile python3 -m benchmarks.profile_planning --configs hopper --batches $BATCHES --attention reduce --top 25
+# Where the time goes in the candidate for the 15-context target: the unrolled Pallas layers over a bf16 cache.
+[ "${PROFILE_LAYERS:-0}" = 1 ] && run profile_layers python3 -m benchmarks.profile_planning --configs hopper \
+  --batches ${PROFILE_BATCHES:-15} --attention fused_layers --unroll 0 --cache-dtype bfloat16 --top 25 --tag layers_unroll_bf16cache
 echo "done ($(( $(date +%s) - t0 )) s)"

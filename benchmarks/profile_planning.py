@@ -18,7 +18,15 @@ import tempfile
 import jax
 
 from benchmarks.bench_planning import CONFIGS, batched, planner_inputs
-from benchmarks.common import block, compile_timed, device_info, random_model, time_runs, write_json_atomic
+from benchmarks.common import (
+    add_unroll_option,
+    block,
+    compile_timed,
+    device_info,
+    random_model,
+    time_runs,
+    write_json_atomic,
+)
 from wsts_jax.configs import planner_preset
 from wsts_jax.planning.decoder import resolve_share_prefix
 from wsts_jax.planning.planners import make_gpt_planner
@@ -85,6 +93,8 @@ def main():
     parser.add_argument("--dtype", default="float32")
     parser.add_argument("--share-prefix", type=lambda s: bool(int(s)), default=None)
     parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused", "fused_layers"))
+    parser.add_argument("--cache-dtype", default=None, help="KV-cache storage type (default: the model's)")
+    add_unroll_option(parser)
     parser.add_argument("--calls", type=int, default=2)
     parser.add_argument("--top", type=int, default=30)
     parser.add_argument("--tag", default="")
@@ -99,7 +109,8 @@ def main():
         model_cfg, layout, params, centers = random_model(preset, args.dtype)
         plan_cfg = planner_preset(preset, args.method)
         share = resolve_share_prefix(args.share_prefix, args.attention)
-        plan = make_gpt_planner(plan_cfg, model_cfg, centers, share_prefix=share, attention=args.attention)
+        plan = make_gpt_planner(plan_cfg, model_cfg, centers, share_prefix=share, attention=args.attention,
+                                unroll=args.unroll, cache_dtype=args.cache_dtype)
         for batch in [int(b) for b in args.batches.split(",") if b]:
             inputs = (params, *planner_inputs(layout, batch))
             fn, compile_s = compile_timed(batched(plan), *inputs)
@@ -114,7 +125,8 @@ def main():
                         block(fn(*inputs))
                 events, lines = kernel_events(trace_dir)
             case = {"config": name, "batch": batch, "method": args.method, "dtype": args.dtype,
-                    "share_prefix": share, "attention": args.attention, "tag": args.tag,
+                    "share_prefix": share, "attention": args.attention, "unroll": args.unroll,
+                    "cache_dtype": args.cache_dtype or args.dtype, "tag": args.tag,
                     "xla_flags": os.environ.get("XLA_FLAGS", ""), "compile_s": compile_s,
                     "wall_ms": wall_ms, "device_lines": sorted(set(lines)),
                     **summarise(events, args.calls, args.top)}
