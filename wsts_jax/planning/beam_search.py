@@ -138,46 +138,50 @@ class BeamSearch:
         var = jnp.sum(probs * (centers - mean) ** 2)
         return mean, var
 
-    def _append(self, params, state_one, token, position):
-        """Decode one token for one beam: (tokens [C+1], cache) -> (tokens, logits, cache)."""
-        tokens, cache = state_one
-        logits, cache = self.decoder.decode(params, token, position, cache)
-        return tokens.at[position].set(token), logits, cache
+    def _append(self, params, cache, token, position):
+        """Decode one token for one beam: (cache, token [], position []) -> (logits [K], cache)."""
+        return self.decoder.decode(params, token, position, cache)
 
-    def _append_branch(self, params, tokens, base, branch, token, position):
+    def _append_branch(self, params, base, branch, token, position):
         """Decode one token for every candidate over its beam's shared state.
 
-        tokens ``[M, C+1]``, base ``[B, ...]``, branch ``[M, ...]`` (candidate ``e * B + b`` of beam ``b``),
-        token ``[M]`` -> (tokens, logits ``[M, K]``, branch).
+        base ``[B, ...]``, branch ``[M, ...]`` (candidate ``e * B + b`` of beam ``b``), token ``[M]`` ->
+        (logits ``[M, K]``, branch). The window tokens are the caller's to write.
         """
-        n_cand, n_beams = tokens.shape[0], jax.tree_util.tree_leaves(base)[0].shape[0]
+        n_cand, n_beams = token.shape[0], jax.tree_util.tree_leaves(base)[0].shape[0]
         split = lambda x: x.reshape((n_cand // n_beams, n_beams) + x.shape[1:])  # noqa: E731  [M] -> [E, B]
         merge = lambda x: x.reshape((n_cand,) + x.shape[2:])  # noqa: E731
         step = lambda tok, st, br: self.decoder.step_branch(params, tok, position, st, br)  # noqa: E731
         logits, branch = jax.vmap(jax.vmap(step), in_axes=(0, None, 0))(
             split(token), base, jax.tree_util.tree_map(split, branch))
-        return tokens.at[:, position].set(token), merge(logits), jax.tree_util.tree_map(merge, branch)
+        return merge(logits), jax.tree_util.tree_map(merge, branch)
+
+    @staticmethod
+    def _write(state: BeamState, new: jax.Array, step: jax.Array, column: int) -> BeamState:
+        """Write ``new [M, n]``, the tokens a phase decoded, into every window at ``length`` and into the plan's
+        transition ``step`` from ``column``: two writes per phase rather than two per token."""
+        tokens = jax.lax.dynamic_update_slice(state.tokens, new, (0, state.length))
+        plan = jax.lax.dynamic_update_slice(state.plan, new[:, None, :], (0, step, column))
+        return state.replace(tokens=tokens, plan=plan)
 
     # ---- the step's phases, over all candidates --------------------------------------------------------------
     def _sample_actions(self, params, state: BeamState, key: jax.Array, step: jax.Array) -> BeamState:
         cfg, lay = self.config, self.layout
         n_cand = state.tokens.shape[0]
 
-        def one_token(carry, inputs):
-            tokens, logits, branch, length, plan = carry
-            key_i, i = inputs
+        def one_token(carry, key_i):
+            logits, branch, length = carry
             keys = jax.random.split(key_i, n_cand)
             token = jax.vmap(lambda k, lg: sample_token(k, lg, cfg.cdf_act, cfg.k_act, cfg.temperature))(
                 keys, logits)
-            tokens, logits, branch = self._append_branch(params, tokens, state.cache, branch, token, length)
-            plan = plan.at[:, step, lay.obs_dim + i].set(token)
-            return (tokens, logits, branch, length + 1, plan), None
+            logits, branch = self._append_branch(params, state.cache, branch, token, length)
+            return (logits, branch, length + 1), token
 
         keys = jax.random.split(key, lay.act_dim)
-        carry = (state.tokens, state.logits, state.branch, state.length, state.plan)
-        (tokens, logits, branch, length, plan), _ = jax.lax.scan(
-            one_token, carry, (keys, jnp.arange(lay.act_dim)), unroll=self.unroll)
-        return state.replace(tokens=tokens, logits=logits, branch=branch, length=length, plan=plan)
+        (logits, branch, length), new = jax.lax.scan(
+            one_token, (state.logits, state.branch, state.length), keys, unroll=self.unroll)
+        state = self._write(state, new.T, step, lay.obs_dim)
+        return state.replace(logits=logits, branch=branch, length=length)
 
     def _reward_and_value(self, params, state: BeamState, step: jax.Array) -> BeamState:
         """Greedy reward then value token; record their moments. The value token is only written: as a key it
@@ -185,16 +189,15 @@ class BeamSearch:
         lay = self.layout
         r_mean, r_var = jax.vmap(self._moments, in_axes=(0, None))(state.logits, lay.reward_col)
         r_token = jnp.argmax(state.logits, axis=-1).astype(jnp.int32)
-        tokens, logits, branch = self._append_branch(params, state.tokens, state.cache, state.branch, r_token,
-                                                     state.length)
+        logits, branch = self._append_branch(params, state.cache, state.branch, r_token, state.length)
         v_mean, v_var = jax.vmap(self._moments, in_axes=(0, None))(logits, lay.value_col)
         v_token = jnp.argmax(logits, axis=-1).astype(jnp.int32)
-        tokens = tokens.at[:, state.length + 1].set(v_token)
-        plan = state.plan.at[:, step, lay.reward_col].set(r_token).at[:, step, lay.value_col].set(v_token)
-        reward_mean = state.reward_mean.at[:, step].set(r_mean).at[:, step + 1].set(v_mean)
-        reward_var = state.reward_var.at[:, step].set(r_var).at[:, step + 1].set(v_var)
-        return state.replace(tokens=tokens, logits=logits, branch=branch, length=state.length + 2, plan=plan,
-                             reward_mean=reward_mean, reward_var=reward_var)
+        state = self._write(state, jnp.stack([r_token, v_token], axis=1), step, lay.reward_col)  # value_col next
+        # TT's rewards array: E[r_k] at k, E[V_k] at k + 1 (overwritten by E[r_(k+1)] at the next step)
+        moments = lambda old, r, v: jax.lax.dynamic_update_slice(old, jnp.stack([r, v], axis=1), (0, step))  # noqa: E731
+        return state.replace(logits=logits, branch=branch, length=state.length + 2,
+                             reward_mean=moments(state.reward_mean, r_mean, v_mean),
+                             reward_var=moments(state.reward_var, r_var, v_var))
 
     def candidate_moments(self, state: BeamState, step: jax.Array) -> tuple[jax.Array, jax.Array]:
         """WSTS's asset model for every candidate after step ``k``:
@@ -221,18 +224,16 @@ class BeamSearch:
         encode = lambda p, t, n: self.decoder.encode_within(p, t, n, n_tokens)  # noqa: E731
         logits, cache = jax.vmap(encode, in_axes=(None, 0, None))(params, tokens, length)
 
-        def one_token(carry, i):
-            tokens, logits, cache, length, plan = carry
+        def one_token(carry, _):
+            logits, cache, length = carry
             token = jnp.argmax(logits, axis=-1).astype(jnp.int32)
-            tokens, logits, cache = jax.vmap(self._append, in_axes=(None, 0, 0, None))(
-                params, (tokens, cache), token, length)
-            plan = plan.at[:, step + 1, i].set(token)
-            return (tokens, logits, cache, length + 1, plan), None
+            logits, cache = jax.vmap(self._append, in_axes=(None, 0, 0, None))(params, cache, token, length)
+            return (logits, cache, length + 1), token
 
-        carry = (tokens, logits, cache, length, state.plan)
-        (tokens, logits, cache, length, plan), _ = jax.lax.scan(one_token, carry, jnp.arange(lay.obs_dim),
-                                                                unroll=self.unroll)
-        return state.replace(tokens=tokens, logits=logits, cache=cache, length=length, plan=plan)
+        (logits, cache, _), new = jax.lax.scan(one_token, (logits, cache, length), None, length=lay.obs_dim,
+                                               unroll=self.unroll)
+        state = self._write(state.replace(tokens=tokens, length=length), new.T, step + 1, 0)
+        return state.replace(logits=logits, cache=cache, length=length + lay.obs_dim)
 
     def _expand_and_select(self, params, state: BeamState, key: jax.Array, step: jax.Array):
         cfg = self.config
