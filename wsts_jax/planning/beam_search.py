@@ -159,7 +159,9 @@ class BeamSearch:
     @staticmethod
     def _write(state: BeamState, new: jax.Array, step: jax.Array, column: int) -> BeamState:
         """Write ``new [M, n]``, the tokens a phase decoded, into every window at ``length`` and into the plan's
-        transition ``step`` from ``column``: two writes per phase rather than two per token."""
+        transition ``step`` from ``column``: two writes per phase rather than two per token. A phase always fits
+        its window (TT's crop leaves at most ``C + 1 - T`` tokens before the next transition's ``T``); a write past
+        the end would be clamped by ``dynamic_update_slice``, not dropped."""
         tokens = jax.lax.dynamic_update_slice(state.tokens, new, (0, state.length))
         plan = jax.lax.dynamic_update_slice(state.plan, new[:, None, :], (0, step, column))
         return state.replace(tokens=tokens, plan=plan)
