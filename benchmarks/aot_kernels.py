@@ -193,7 +193,7 @@ def abstract(tree, sharding):
 
 def main():
     from benchmarks.bench_planning import CONFIGS, batched, planner_inputs
-    from benchmarks.common import add_unroll_option, random_model, write_json_atomic
+    from benchmarks.common import add_cache_dtype_option, add_unroll_option, random_model, write_json_atomic
     from wsts_jax.configs import planner_preset
     from wsts_jax.model import fused_decode
     from wsts_jax.planning.planners import make_gpt_planner
@@ -207,7 +207,7 @@ def main():
                         help="the GPU default is reduce (the CPU's default is not what a GPU runs)")
     parser.add_argument("--share-prefix", type=lambda s: bool(int(s)), default=False,
                         help="0 (the GPU default): a cache copy per candidate")
-    parser.add_argument("--cache-dtype", default=None)
+    add_cache_dtype_option(parser)
     add_unroll_option(parser)
     parser.add_argument("--target", default="h100", choices=sorted(TARGETS))
     parser.add_argument("--tag", default="")

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import add_unroll_option, device_info, write_json_atomic
+from benchmarks.common import add_cache_dtype_option, add_unroll_option, device_info, write_json_atomic
 from wsts_jax.configs import model_preset, planner_preset
 from wsts_jax.data import fit
 from wsts_jax.envs import make_env
@@ -41,7 +41,7 @@ def main():
     parser.add_argument("--dtype", default="float32", help="model compute dtype (float32 / bfloat16)")
     parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused", "fused_layers"),
                         help="decode attention (default: the backend's)")
-    parser.add_argument("--cache-dtype", default=None, help="KV-cache storage type (default: the model's)")
+    add_cache_dtype_option(parser)
     add_unroll_option(parser)
     parser.add_argument("--share-prefix", type=lambda v: bool(int(v)), default=None,
                         help="1: candidates share their beam's KV cache, 0: a copy each (default: the backend's)")

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks.common import (
+    add_cache_dtype_option,
     add_unroll_option,
     device_info,
     random_model,
@@ -63,7 +64,7 @@ def main():
                         help="1: candidates share their beam's KV cache, 0: a copy each (default: the backend's)")
     parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused", "fused_layers"),
                         help="decode attention (default: the backend's)")
-    parser.add_argument("--cache-dtype", default=None, help="KV-cache storage type (default: the model's)")
+    add_cache_dtype_option(parser)
     add_unroll_option(parser)
     parser.add_argument("--tag", default="", help="a label stored with every case (e.g. an XLA flag set)")
     parser.add_argument("--repeats", type=int, default=10)

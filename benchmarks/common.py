@@ -46,6 +46,11 @@ def perturbed(params, key: jax.Array, scale: float = 0.1):
                for leaf, k in zip(leaves, keys, strict=True)])
 
 
+def add_cache_dtype_option(parser) -> None:
+    """``--cache-dtype D``: the planner's KV-cache storage type (``make_gpt_planner``'s ``cache_dtype``)."""
+    parser.add_argument("--cache-dtype", default=None, help="KV-cache storage type (default: the model's)")
+
+
 def add_unroll_option(parser) -> None:
     """``--unroll N``: the planner's per-token ``lax.scan`` unroll, 0 for full (``make_gpt_planner``'s
     ``unroll``, passed as it is)."""

@@ -19,6 +19,7 @@ import jax
 
 from benchmarks.bench_planning import CONFIGS, batched, planner_inputs
 from benchmarks.common import (
+    add_cache_dtype_option,
     add_unroll_option,
     block,
     compile_timed,
@@ -93,7 +94,7 @@ def main():
     parser.add_argument("--dtype", default="float32")
     parser.add_argument("--share-prefix", type=lambda s: bool(int(s)), default=None)
     parser.add_argument("--attention", default=None, choices=("dot", "reduce", "fused", "fused_layers"))
-    parser.add_argument("--cache-dtype", default=None, help="KV-cache storage type (default: the model's)")
+    add_cache_dtype_option(parser)
     add_unroll_option(parser)
     parser.add_argument("--calls", type=int, default=2)
     parser.add_argument("--top", type=int, default=30)

@@ -6,6 +6,18 @@ import subprocess
 import sys
 import textwrap
 
+
+def run_on_cpu_devices(script: str, n_devices: int, *args: str, timeout: int = 600):
+    """Run ``script`` in a fresh interpreter with ``n_devices`` forced CPU devices (the flag must be set before
+    jax starts) from the repository root; its last stdout line, parsed as JSON."""
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n_devices}", JAX_PLATFORMS="cpu")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.run([sys.executable, "-c", script, *args], env=env, cwd=root, capture_output=True, text=True,
+                          timeout=timeout)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 SCRIPT = textwrap.dedent("""
     import dataclasses, json, sys
     import jax
@@ -27,12 +39,7 @@ SCRIPT = textwrap.dedent("""
 
 
 def test_sharded_evaluation_equals_single_device(tmp_path):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path)], env=env, cwd=root, capture_output=True,
-                          text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out = run_on_cpu_devices(SCRIPT, 8, str(tmp_path))
     one = out["1None"]
     assert one[-1] == [1, 1] and out["8None"][-1] == out["8fused_layers"][-1] == [8, 8]
     assert len(one[0]) == 3 and len(one[1]) == 3  # 2 deltas x 3 seeds = 6 episodes, padded to 8 and dropped
@@ -62,12 +69,7 @@ MAP_SCRIPT = textwrap.dedent("""
 def test_map_over_batch_runs_each_devices_slice_alone():
     """Every device traces ``fn`` for its own 2 of the 8 rows (so a per-row arange restarts on each), the result
     stays split over the batch axis, and the compiled program has no collective."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    proc = subprocess.run([sys.executable, "-c", MAP_SCRIPT], env=env, cwd=root, capture_output=True, text=True,
-                          timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out = run_on_cpu_devices(MAP_SCRIPT, 4, timeout=300)
     assert set(out["seen"]) == {2}
     assert out["y"] == [2.0 * i + i % 2 for i in range(8)]
     assert "batch" in out["sharding"]
@@ -93,12 +95,7 @@ TRAIN_SCRIPT = textwrap.dedent("""
 
 
 def test_data_parallel_training_matches_one_device(tmp_path):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    proc = subprocess.run([sys.executable, "-c", TRAIN_SCRIPT, str(tmp_path)], env=env, cwd=root,
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    losses = json.loads(proc.stdout.strip().splitlines()[-1])
+    losses = run_on_cpu_devices(TRAIN_SCRIPT, 8, str(tmp_path))
     one, eight = losses["1"], losses["8"]
     assert len(one) == len(eight) == 2
     # same batches and dropout keys; only the reduction order of the gradient all-reduce differs
