@@ -15,6 +15,11 @@ count is the quantity to cut there, and it can be iterated on here on the CPU. W
 Checked against the GPU: for the planner an H100 profiled on 2026-12-16 (18,157 / 15,310 kernels per call at
 1 / 15 contexts, jax 0.11.2, autotuned), this count with jax 0.11.2 gives 18,270 / 15,199 (within 0.7%).
 
+``--physics gym`` (or ``gym-fast``, ``brax``) also counts, per batch, one MPC step of the config's task (the
+planner, the MJX step and the context update: ``make_rollout`` with one step per call) and the environment step
+alone (``vmap(env.step)``). MJX's solver loops stop on convergence, so their trip count is unknown and each counts
+as one iteration: for the physics, the count is a floor.
+
 XLA flags apply as usual (``XLA_FLAGS=--xla_gpu_triton_gemm_any=true``); each case records them. Cases are
 appended to ``--out`` if it exists, so one file can hold several runs (tell them apart with ``--tag``).
 """
@@ -191,10 +196,26 @@ def abstract(tree, sharding):
                                                                   sharding=sharding), tree)
 
 
+def initial_carries(env, layout, plan_cfg, batch: int):
+    """``batch`` episodes' rollout carries at reset (``PRNGKey(0)``'s split)."""
+    from wsts_jax.evaluation.rollout import init_carry
+
+    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    return jax.vmap(lambda k: init_carry(env, layout, plan_cfg.context_transitions, k, plan_cfg.delta))(keys)
+
+
 def main():
     from benchmarks.bench_planning import CONFIGS, batched, planner_inputs
-    from benchmarks.common import add_cache_dtype_option, add_unroll_option, random_model, write_json_atomic
+    from benchmarks.common import (
+        add_cache_dtype_option,
+        add_unroll_option,
+        random_discretizer,
+        random_model,
+        write_json_atomic,
+    )
     from wsts_jax.configs import planner_preset
+    from wsts_jax.envs import make_env
+    from wsts_jax.evaluation.rollout import make_rollout
     from wsts_jax.model import fused_decode
     from wsts_jax.planning.planners import make_gpt_planner
 
@@ -211,6 +232,8 @@ def main():
     add_unroll_option(parser)
     parser.add_argument("--target", default="h100", choices=sorted(TARGETS))
     parser.add_argument("--tag", default="")
+    parser.add_argument("--physics", default="", help="also count one MPC step and the env step in this physics "
+                        "variant (gym, gym-fast, brax; default: the planner alone)")
     parser.add_argument("--hlo-dir", default="", help="write each case's optimized HLO text here")
     parser.add_argument("--out", default="benchmarks/results/aot_kernels.json")
     args = parser.parse_args()
@@ -222,43 +245,62 @@ def main():
     if os.path.exists(args.out):
         with open(args.out) as f:
             results["cases"] = json.load(f).get("cases", [])
+
+    def count(what: str, fn, args_tree, hlo_name: str) -> dict:
+        """Compile ``fn`` over abstract ``args_tree`` for the target; its kernels per call and device memory."""
+        t0 = time.perf_counter()
+        # Pallas' Triton lowering asks the abstract mesh for the GPU, and must not fall back to the interpreter
+        with jax.sharding.use_abstract_mesh(mesh.abstract_mesh), fused_decode.interpret_mode(False):
+            compiled = jax.jit(fn).lower(*abstract(args_tree, sharding)).compile()
+        compile_s = time.perf_counter() - t0
+        text = compiled.as_text()
+        if args.hlo_dir:
+            os.makedirs(args.hlo_dir, exist_ok=True)
+            with open(os.path.join(args.hlo_dir, f"{hlo_name}.hlo.txt"), "w") as f:
+                f.write(text)
+        counts = count_launches(parse_hlo(text))
+        memory = memory_bytes(compiled)
+        print(f"{hlo_name}: {counts['kernels_per_call']} kernels/call, device memory "
+              f"{memory.get('total_gib', 0):.2f} GiB, compiled in {compile_s:.1f} s", flush=True)
+        for row in counts["loops"][:8]:
+            print(f"    {row['per_call']:7d}  = {row['trip_count']} x {row['per_iter_nested']:5d}  "
+                  f"(own {row['per_iter']:3d})  {row['body'][:60]}")
+        return {"what": what, "compile_s": compile_s, "memory": memory, **counts}
+
     for name in args.configs.split(","):
         preset = CONFIGS[name]
         model_cfg, layout, params, centers = random_model(preset, args.dtype)
         plan_cfg = planner_preset(preset, args.method)
-        plan = make_gpt_planner(plan_cfg, model_cfg, centers, share_prefix=args.share_prefix,
-                                attention=args.attention, cache_dtype=args.cache_dtype,
-                                unroll=args.unroll)
+
+        def make_plan(delta, plan_cfg=plan_cfg, centers=centers, model_cfg=model_cfg):
+            return make_gpt_planner(plan_cfg, model_cfg, centers, delta=delta, share_prefix=args.share_prefix,
+                                    attention=args.attention, cache_dtype=args.cache_dtype, unroll=args.unroll)
+
+        plan = make_plan(None)
         tokens_per_call = plan_cfg.horizon * layout.transition_dim
         for batch in [int(b) for b in args.batches.split(",") if b]:
-            inputs = abstract((params, *planner_inputs(layout, batch)), sharding)
-            t0 = time.perf_counter()
-            # Pallas' Triton lowering asks the abstract mesh for the GPU, and must not fall back to the interpreter
-            with jax.sharding.use_abstract_mesh(mesh.abstract_mesh), fused_decode.interpret_mode(False):
-                compiled = jax.jit(batched(plan)).lower(*inputs).compile()
-            compile_s = time.perf_counter() - t0
-            text = compiled.as_text()
-            if args.hlo_dir:
-                os.makedirs(args.hlo_dir, exist_ok=True)
-                with open(os.path.join(args.hlo_dir, f"{name}_b{batch}_{args.method}{args.tag}.hlo.txt"), "w") as f:
-                    f.write(text)
-            counts = count_launches(parse_hlo(text))
-            memory = memory_bytes(compiled)
-            case = {"config": name, "batch": batch, "method": args.method, "dtype": args.dtype,
-                    "attention": args.attention, "share_prefix": args.share_prefix,
-                    "cache_dtype": args.cache_dtype, "unroll": args.unroll, "tag": args.tag,
-                    "xla_flags": os.environ.get("XLA_FLAGS", ""),
-                    "compile_s": compile_s, "tokens_per_call": tokens_per_call,
-                    "kernels_per_token": counts["kernels_per_call"] / tokens_per_call, "memory": memory,
-                    **counts}
+            common = {"config": name, "batch": batch, "method": args.method, "dtype": args.dtype,
+                      "attention": args.attention, "share_prefix": args.share_prefix,
+                      "cache_dtype": args.cache_dtype, "unroll": args.unroll, "tag": args.tag,
+                      "xla_flags": os.environ.get("XLA_FLAGS", "")}
+            case = {**common, "tokens_per_call": tokens_per_call,
+                    **count("planner", batched(plan), (params, *planner_inputs(layout, batch)),
+                            f"{name}_b{batch}_{args.method}{args.tag}")}
+            case["kernels_per_token"] = case["kernels_per_call"] / tokens_per_call
             results["cases"].append(case)
             write_json_atomic(args.out, results)
-            print(f"{name} batch {batch} {args.method} {args.tag}: {counts['kernels_per_call']} kernels/call, "
-                  f"{case['kernels_per_token']:.1f} per token, device memory {memory.get('total_gib', 0):.2f} GiB, "
-                  f"compiled in {compile_s:.1f} s", flush=True)
-            for row in counts["loops"][:8]:
-                print(f"    {row['per_call']:7d}  = {row['trip_count']} x {row['per_iter_nested']:5d}  "
-                      f"(own {row['per_iter']:3d})  {row['body'][:60]}")
+            print(f"    {case['kernels_per_token']:.1f} kernels per token")
+            if not args.physics:
+                continue
+            env = make_env(preset.split("-")[0], args.physics)
+            carry = initial_carries(env, layout, plan_cfg, batch)
+            step = make_rollout(env, layout, random_discretizer(layout), make_plan, plan_cfg.context_transitions, 1)
+            action = jnp.zeros((batch, layout.act_dim), jnp.float32)
+            for what, fn, fn_args in (("mpc_step", step, (params, carry)),
+                                      ("env_step", jax.vmap(env.step), (carry.env, action))):
+                results["cases"].append({**common, "physics": args.physics, **count(
+                    what, fn, fn_args, f"{name}_b{batch}_{what}_{args.physics}{args.tag}")})
+                write_json_atomic(args.out, results)
 
 
 if __name__ == "__main__":

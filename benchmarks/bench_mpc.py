@@ -16,11 +16,15 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from benchmarks.common import add_cache_dtype_option, add_unroll_option, device_info, write_json_atomic
+from benchmarks.common import (
+    add_cache_dtype_option,
+    add_unroll_option,
+    device_info,
+    random_discretizer,
+    write_json_atomic,
+)
 from wsts_jax.configs import model_preset, planner_preset
-from wsts_jax.data import fit
 from wsts_jax.envs import make_env
 from wsts_jax.evaluation.rollout import init_carry, make_rollout
 from wsts_jax.model.gpt import init_params
@@ -54,9 +58,7 @@ def main():
     model_cfg = dataclasses.replace(model_preset(args.preset), dtype=args.dtype)
     layout = TokenLayout(model_cfg.obs_dim, model_cfg.act_dim, model_cfg.n_bins)
     params = init_params(model_cfg, jax.random.PRNGKey(0))
-    rows = np.random.default_rng(0).normal(size=(20_000, layout.transition_dim)).astype(np.float32)
-    rows[:, layout.act_slice] = np.clip(rows[:, layout.act_slice], -1.0, 1.0)  # inside the env's action bounds
-    discretizer = fit(rows, model_cfg.n_bins)
+    discretizer = random_discretizer(layout)
     centers = jnp.asarray(discretizer.centers)
     env = make_env(env_name, args.physics, max_steps=args.steps)
     for method in args.methods.split(","):

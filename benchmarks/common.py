@@ -36,6 +36,18 @@ def random_model(preset: str, dtype: str = "float32") -> RandomModel:
     return RandomModel(config, layout, init_params(config, jax.random.PRNGKey(0)), centers)
 
 
+def random_discretizer(layout: TokenLayout, n_rows: int = 20_000, seed: int = 0):
+    """A quantile discretizer fitted on ``n_rows`` standard-normal transitions, actions clipped to [-1, 1] (inside
+    every task's action bounds), for the MPC benchmarks: the rollout's cost does not depend on where the bins lie."""
+    import numpy as np
+
+    from wsts_jax.data import fit
+
+    rows = np.random.default_rng(seed).normal(size=(n_rows, layout.transition_dim)).astype(np.float32)
+    rows[:, layout.act_slice] = np.clip(rows[:, layout.act_slice], -1.0, 1.0)
+    return fit(rows, layout.n_bins)
+
+
 def perturbed(params, key: jax.Array, scale: float = 0.1):
     """``params`` with ``scale`` x standard-normal noise on every leaf: non-zero biases and LayerNorm weights
     (freshly initialised ones are 0 and 1, under which a kernel that drops or mixes up one would still agree)."""

@@ -1,4 +1,5 @@
-"""The benchmark scripts' own logic that needs no GPU: counting the kernels of an optimized HLO module."""
+"""The benchmark scripts' own logic that needs no GPU: counting the kernels of an optimized HLO module, the
+MPC benchmarks' random discretizer."""
 
 import jax
 import jax.numpy as jnp
@@ -103,3 +104,15 @@ def test_kernel_count_finds_a_compiled_scan():
     (loop,) = counts["loops"]
     assert loop["trip_count"] == 7 and loop["per_iter"] >= 1
     assert counts["kernels_per_call"] >= 7 * loop["per_iter"] + counts["entry_kernels"]
+
+
+def test_random_discretizer_keeps_actions_inside_their_bounds():
+    """The MPC benchmarks' discretizer: every column binned, action bins (what the planner executes) in [-1, 1]."""
+    from benchmarks.common import random_discretizer
+    from wsts_jax.types import TokenLayout
+
+    layout = TokenLayout(obs_dim=3, act_dim=2, n_bins=16)
+    centers = jnp.asarray(random_discretizer(layout, n_rows=2_000).centers)
+    assert centers.shape == (layout.transition_dim, layout.n_bins)
+    assert bool(jnp.all(jnp.abs(centers[layout.act_slice]) <= 1.0))
+    assert float(jnp.max(jnp.abs(centers[: layout.obs_dim]))) > 1.0  # observations are not clipped
