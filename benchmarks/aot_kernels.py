@@ -17,8 +17,9 @@ Checked against the GPU: for the planner an H100 profiled on 2026-12-16 (18,157 
 
 ``--physics gym`` (or ``gym-fast``, ``brax``) also counts, per batch, one MPC step of the config's task (the
 planner, the MJX step and the context update: ``make_rollout`` with one step per call) and the environment step
-alone (``vmap(env.step)``). MJX's solver loops stop on convergence, so their trip count is unknown and each counts
-as one iteration: for the physics, the count is a floor.
+alone (``vmap(env.step)``). MJX's Newton loop stops on convergence, so its trip count is unknown and it counts as
+one iteration: for the physics, the count is a floor. (The rollout's discretizer is not the planner's bin table
+here; kernel counts depend on neither.)
 
 XLA flags apply as usual (``XLA_FLAGS=--xla_gpu_triton_gemm_any=true``); each case records them. Cases are
 appended to ``--out`` if it exists, so one file can hold several runs (tell them apart with ``--tag``).

@@ -12,8 +12,10 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from wsts_jax.configs import ModelConfig, model_preset
+from wsts_jax.data import fit
 from wsts_jax.io import write_json_atomic  # noqa: F401  (re-exported for the scripts)
 from wsts_jax.model.gpt import init_params, layout_of
 from wsts_jax.types import TokenLayout
@@ -39,10 +41,6 @@ def random_model(preset: str, dtype: str = "float32") -> RandomModel:
 def random_discretizer(layout: TokenLayout, n_rows: int = 20_000, seed: int = 0):
     """A quantile discretizer fitted on ``n_rows`` standard-normal transitions, actions clipped to [-1, 1] (inside
     every task's action bounds), for the MPC benchmarks: the rollout's cost does not depend on where the bins lie."""
-    import numpy as np
-
-    from wsts_jax.data import fit
-
     rows = np.random.default_rng(seed).normal(size=(n_rows, layout.transition_dim)).astype(np.float32)
     rows[:, layout.act_slice] = np.clip(rows[:, layout.act_slice], -1.0, 1.0)
     return fit(rows, layout.n_bins)
