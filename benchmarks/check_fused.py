@@ -3,6 +3,11 @@
 TT-size random weights. Reports the largest logit and cache differences of one decoded token for 256 streams,
 and how often EM-BS plans with the two decoders pick the same first action (same key, same contexts).
 
+Whole plans are chaotic: a rounding-sized change of the logits flips some of a plan's ~11,500 sampled tokens,
+and the search then follows other beams. So each case also plans with XLA's decode over weights perturbed by
+``--baseline-noise`` (relative, default 5e-4, about TF32's rounding) and reports the same two figures for that
+pair (``baseline_*``): the divergence that rounding alone causes, to read the fused decode's against.
+
     python -m benchmarks.check_fused --out check_fused.json
 """
 
@@ -23,9 +28,11 @@ from wsts_jax.planning.planners import make_gpt_planner
 from wsts_jax.types import TokenLayout
 
 
-def check_case(name: str, dtype: str, batch: int, kernel: str = "blocks", cache_dtype: str | None = None) -> dict:
+def check_case(name: str, dtype: str, batch: int, kernel: str = "blocks", cache_dtype: str | None = None,
+               baseline_noise: float = 5e-4) -> dict:
     """Agreement of the XLA decode and a fused one (``kernel``, as ``fused_decode.fused_blocks`` takes it) for
-    one config, compute dtype and KV-cache dtype (``None``: the model's)."""
+    one config, compute dtype and KV-cache dtype (``None``: the model's), beside the plans' divergence under
+    ``baseline_noise`` (see the module docstring; 0 skips it)."""
     attention = next(option for option, k in FUSED_KERNELS.items() if k == kernel)  # the planner's name for it
     cfg = dataclasses.replace(model_preset(CONFIGS[name]), dtype=dtype)
     layout = TokenLayout(cfg.obs_dim, cfg.act_dim, cfg.n_bins)
@@ -58,13 +65,21 @@ def check_case(name: str, dtype: str, batch: int, kernel: str = "blocks", cache_
     plan_cfg = planner_preset(CONFIGS[name], "embs")
     ctx, lengths = contexts(layout, batch, jax.random.PRNGKey(3))
     keys = jax.random.split(jax.random.PRNGKey(4), batch)
+    runs = [("reduce", "reduce", params), (attention, attention, params)]
+    if baseline_noise:
+        runs.append(("baseline", "reduce", perturbed(params, jax.random.PRNGKey(9), baseline_noise, relative=True)))
     acts = {}
-    for kind in ("reduce", attention):
+    for label, kind, weights in runs:
         plan = make_gpt_planner(plan_cfg, cfg, centers, share_prefix=False, attention=kind, cache_dtype=cache_dtype)
-        action, info = jax.jit(batched(plan))(params, ctx, lengths, keys)
-        acts[kind] = (action, info.predicted_return)
-    case["same_first_action"] = float(jnp.mean(jnp.all(acts["reduce"][0] == acts[attention][0], axis=-1)))
-    case["max_predicted_return_err"] = float(jnp.max(jnp.abs(acts["reduce"][1] - acts[attention][1])))
+        action, info = jax.jit(batched(plan))(weights, ctx, lengths, keys)
+        acts[label] = (action, info.predicted_return)
+    case["max_predicted_return"] = float(jnp.max(jnp.abs(acts["reduce"][1])))
+    for label, prefix in ((attention, ""), ("baseline", "baseline_")):
+        if label in acts:
+            case[f"{prefix}same_first_action"] = float(jnp.mean(jnp.all(acts["reduce"][0] == acts[label][0], -1)))
+            case[f"{prefix}max_predicted_return_err"] = float(jnp.max(jnp.abs(acts["reduce"][1] - acts[label][1])))
+    if baseline_noise:
+        case["baseline_noise"] = baseline_noise
     return case
 
 
@@ -75,6 +90,8 @@ def main():
     parser.add_argument("--batch", type=int, default=15)
     parser.add_argument("--kernels", default="blocks,layers", help="fused kernels to check (fused_blocks' kernel)")
     parser.add_argument("--cache-dtypes", default="none", help="e.g. none,bfloat16 (none: the model's dtype)")
+    parser.add_argument("--baseline-noise", type=float, default=5e-4,
+                        help="relative weight noise of the XLA-against-XLA plan baseline (0: none)")
     parser.add_argument("--out", default="benchmarks/results/check_fused.json")
     args = parser.parse_args()
     results = {"device": device_info(), "cases": []}
@@ -83,7 +100,8 @@ def main():
         for dtype in args.dtypes.split(","):
             for kernel in args.kernels.split(","):
                 for cache_dtype in args.cache_dtypes.split(","):
-                    case = check_case(name, dtype, args.batch, kernel, None if cache_dtype == "none" else cache_dtype)
+                    case = check_case(name, dtype, args.batch, kernel, None if cache_dtype == "none" else cache_dtype,
+                                      args.baseline_noise)
                     results["cases"].append(case)
                     write_json_atomic(args.out, results)
                     print(case, flush=True)
