@@ -197,19 +197,12 @@ def abstract(tree, sharding):
                                                                   sharding=sharding), tree)
 
 
-def initial_carries(env, layout, plan_cfg, batch: int):
-    """``batch`` episodes' rollout carries at reset (``PRNGKey(0)``'s split)."""
-    from wsts_jax.evaluation.rollout import init_carry
-
-    keys = jax.random.split(jax.random.PRNGKey(0), batch)
-    return jax.vmap(lambda k: init_carry(env, layout, plan_cfg.context_transitions, k, plan_cfg.delta))(keys)
-
-
 def main():
     from benchmarks.bench_planning import CONFIGS, batched, planner_inputs
     from benchmarks.common import (
         add_cache_dtype_option,
         add_unroll_option,
+        initial_carries,
         random_discretizer,
         random_model,
         write_json_atomic,
@@ -279,6 +272,9 @@ def main():
 
         plan = make_plan(None)
         tokens_per_call = plan_cfg.horizon * layout.transition_dim
+        if args.physics:
+            env = make_env(preset.split("-")[0], args.physics)
+            step = make_rollout(env, layout, random_discretizer(layout), make_plan, plan_cfg.context_transitions, 1)
         for batch in [int(b) for b in args.batches.split(",") if b]:
             common = {"config": name, "batch": batch, "method": args.method, "dtype": args.dtype,
                       "attention": args.attention, "share_prefix": args.share_prefix,
@@ -293,9 +289,7 @@ def main():
             print(f"    {case['kernels_per_token']:.1f} kernels per token")
             if not args.physics:
                 continue
-            env = make_env(preset.split("-")[0], args.physics)
             carry = initial_carries(env, layout, plan_cfg, batch)
-            step = make_rollout(env, layout, random_discretizer(layout), make_plan, plan_cfg.context_transitions, 1)
             action = jnp.zeros((batch, layout.act_dim), jnp.float32)
             for what, fn, fn_args in (("mpc_step", step, (params, carry)),
                                       ("env_step", jax.vmap(env.step), (carry.env, action))):

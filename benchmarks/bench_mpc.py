@@ -21,12 +21,13 @@ from benchmarks.common import (
     add_cache_dtype_option,
     add_unroll_option,
     device_info,
+    initial_carries,
     random_discretizer,
     write_json_atomic,
 )
 from wsts_jax.configs import model_preset, planner_preset
 from wsts_jax.envs import make_env
-from wsts_jax.evaluation.rollout import init_carry, make_rollout
+from wsts_jax.evaluation.rollout import make_rollout
 from wsts_jax.model.gpt import init_params
 from wsts_jax.planning.decoder import resolve_share_prefix
 from wsts_jax.planning.planners import make_gpt_planner
@@ -76,9 +77,7 @@ def main():
                 print("deadline reached; stopping", flush=True)
                 write_json_atomic(args.out, results)
                 return
-            keys = jax.random.split(jax.random.PRNGKey(batch), batch)
-            carry = jax.vmap(lambda k, plan_cfg=plan_cfg: init_carry(env, layout, plan_cfg.context_transitions, k,
-                                                                     plan_cfg.delta))(keys)
+            carry = initial_carries(env, layout, plan_cfg, batch)
             print(f"compiling {method} batch {batch} ...", flush=True)
             t0 = time.perf_counter()
             compiled = run.lower(params, carry).compile()

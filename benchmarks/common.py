@@ -16,6 +16,7 @@ import numpy as np
 
 from wsts_jax.configs import ModelConfig, model_preset
 from wsts_jax.data import fit
+from wsts_jax.evaluation.rollout import init_carry
 from wsts_jax.io import write_json_atomic  # noqa: F401  (re-exported for the scripts)
 from wsts_jax.model.gpt import init_params, layout_of
 from wsts_jax.types import TokenLayout
@@ -44,6 +45,12 @@ def random_discretizer(layout: TokenLayout, n_rows: int = 20_000, seed: int = 0)
     rows = np.random.default_rng(seed).normal(size=(n_rows, layout.transition_dim)).astype(np.float32)
     rows[:, layout.act_slice] = np.clip(rows[:, layout.act_slice], -1.0, 1.0)
     return fit(rows, layout.n_bins)
+
+
+def initial_carries(env, layout: TokenLayout, plan_cfg, batch: int):
+    """``batch`` episodes' rollout carries at reset, keys split from ``PRNGKey(batch)`` (the MPC benchmarks')."""
+    keys = jax.random.split(jax.random.PRNGKey(batch), batch)
+    return jax.vmap(lambda k: init_carry(env, layout, plan_cfg.context_transitions, k, plan_cfg.delta))(keys)
 
 
 def perturbed(params, key: jax.Array, scale: float = 0.1, relative: bool = False):
