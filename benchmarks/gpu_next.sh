@@ -7,16 +7,14 @@
 # 3. the Pallas layers' one-step sweep (warps, rows per program, MLP chunk) beside XLA's decode step: why they
 #    took 41.3 ms against XLA's 37.0 at one context with 2.6x fewer kernels;
 # 4. the Pallas layers' agreement with XLA, now beside the XLA-against-XLA divergence under TF32-sized noise.
-# Results: $OUT/next.json (one entry per case, merged after each). Switches (1 = run, default 1): PHYSICS, MPC,
+# Results: $OUT/next.json (one entry per case, merged after each), the MPC rates in $OUT/mpc_rate_*.json. Switches (1 = run, default 1): PHYSICS, MPC,
 # STEP, CHECK.
 set -u
 source benchmarks/gpu_env.sh
 CASES_DIR=/tmp/next CASES_OUT=$OUT/next.json CASE_DEFAULT_S=150
 source benchmarks/gpu_cases.sh
-MPC="python3 -m benchmarks.bench_mpc --preset hopper-medium --physics gym-fast --steps 100 --chunk-steps 100 --methods embs"
 [ "${PHYSICS:-1}" = 1 ] && CASE_S=120 run physics python3 -m benchmarks.bench_physics --env hopper --envs 15 --steps 100
-[ "${MPC:-1}" = 1 ] && run mpc1_gymfast $MPC --batches 1 --deadline-s 140
-[ "${MPC:-1}" = 1 ] && run mpc15_gymfast $MPC --batches 15 --deadline-s 140
+[ "${MPC:-1}" = 1 ] && CASES="embs1F embs15F" bash benchmarks/gpu_mpc_rates.sh   # -> $OUT/mpc_rate_embs{1,15}F.json
 [ "${STEP:-1}" = 1 ] && CASE_S=90 run step python3 -m benchmarks.time_fused_step --rows 256,3840 \
   --variants ${STEP_VARIANTS:-xla,layers4,layers2,layers8,layers4c64,layers4r32,layers2c64}
 [ "${CHECK:-1}" = 1 ] && run check python3 -m benchmarks.check_fused --configs hopper --dtypes float32 --batch 4 \
