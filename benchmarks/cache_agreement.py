@@ -1,4 +1,6 @@
-"""Does a bf16 KV cache change the plans? The same contexts and keys planned with a float32 and a bf16 cache.
+"""Does a bf16 KV cache, or bf16 compute, change the plans? The same contexts and keys planned with a float32
+model and cache, with a bf16 cache, and with the float32 model computing in bf16 (``--compute-dtype``; its cache
+in bf16 too).
 
 Random weights at TT's size (the hardest case for agreement: near-flat logits put many tokens near a sampling
 boundary) with random contexts, or a trained model (``--model DIR``, from ``wsts-jax train``) with contexts cut
@@ -77,6 +79,8 @@ def main():
     parser.add_argument("--methods", default="embs,wsts")
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--cache-dtype", default="bfloat16")
+    parser.add_argument("--compute-dtype", default="bfloat16",
+                        help="also plan with the model computing in this dtype (the cache in it too)")
     parser.add_argument("--model", help="trained model directory (default: random weights at TT's size)")
     parser.add_argument("--dataset", help="with --model: the dataset to cut contexts from (hdf5 / Minari)")
     parser.add_argument("--out", default="benchmarks/results/cache_agreement.json")
@@ -107,6 +111,8 @@ def main():
 
         ref = run(attention="reduce")
         for name, low in ((f"cache {args.cache_dtype}", run(attention="reduce", cache_dtype=args.cache_dtype)),
+                          (f"compute {args.compute_dtype}, cache alike",
+                           run(attention="reduce", compute_dtype=args.compute_dtype)),
                           ("float32, dot attention", run(attention="dot")),
                           ("float32, unfolded weights", run(attention="reduce", fold_weights=False))):
             results["cases"].append(compare(layout, method, name, ref, low))

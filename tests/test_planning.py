@@ -640,3 +640,27 @@ def test_decoder_callbacks_get_what_prepare_returned():
     jax.make_jaxpr(plan)({"raw": jnp.zeros(())}, tokens, length, jax.random.PRNGKey(0))
     assert {name for name, _ in seen} == {"encode", "decode"}
     assert all(keys == ["prepared"] for _, keys in seen)
+
+
+def test_planner_config_compute_dtype_plans_the_model_in_that_dtype(params):
+    """PlannerConfig.compute_dtype (the CLI's --plan-compute-dtype) plans a float32 model as the same model
+    configured in bf16 would, through the argument and the config alike; the cache follows unless set."""
+    tokens, length = _window(5)
+    config = PlannerConfig(method="embs", horizon=3, beam_width=4, n_expand=2)
+    key = jax.random.PRNGKey(3)
+    run = lambda cfg, model=MODEL, **kw: jax.jit(make_gpt_planner(cfg, model, CENTERS, **kw))(  # noqa: E731
+        params, tokens, length, key)
+    want = run(config, dataclasses.replace(MODEL, dtype="bfloat16"))
+    bf16 = dataclasses.replace(config, compute_dtype="bfloat16")
+    for got in (run(config, compute_dtype="bfloat16"), run(bf16)):
+        jax.tree_util.tree_map(np.testing.assert_array_equal, got, want)
+    fp32 = run(config)
+    assert not np.allclose(np.asarray(fp32[1].mu), np.asarray(want[1].mu), rtol=0, atol=1e-7)  # bf16 rounding
+    np.testing.assert_allclose(np.asarray(fp32[1].mu), np.asarray(want[1].mu), rtol=0.05, atol=0.05)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, run(bf16, compute_dtype="float32"), fp32)  # arg wins
+    # bf16 compute over a float32 cache is its own setting
+    mixed = run(bf16, cache_dtype="float32")
+    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(mixed),
+                                                       jax.tree_util.tree_leaves(want), strict=True))
+    with pytest.raises(ValueError, match="compute_dtype = 'float16'"):
+        PlannerConfig(compute_dtype="float16")

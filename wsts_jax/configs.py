@@ -158,8 +158,9 @@ class PlannerConfig:
     XLA's ``"dot"`` or ``"reduce"`` decode attention or the Pallas ``"fused"`` (one kernel for all blocks) or
     ``"fused_layers"`` (two per block) decode, and how far the token loops unroll. They give the same plans up to
     float rounding (tested), so evaluation results record them but neither resuming nor merging tells them apart;
-    their speed is in ``benchmarks/RESULTS.md``. ``cache_dtype`` rounds the KV cache, and so is a setting of the
-    results."""
+    their speed is in ``benchmarks/RESULTS.md``. ``cache_dtype`` rounds the KV cache and ``compute_dtype`` the
+    model's activations and matmuls (a float32-trained model planned in bf16; its weights stay float32), so both
+    are settings of the results."""
 
     method: Literal["embs", "wsts"] = "wsts"
     horizon: int = 15  # planning horizon H in transitions
@@ -172,7 +173,8 @@ class PlannerConfig:
     discount: float = 0.99
     delta: float = 1.0  # WSTS risk aversion; 0 = greedy argmax of the mean
     covariance: Literal["diagonal", "qp"] = "diagonal"  # closed form, or jaxopt's OSQP on the same problem
-    cache_dtype: Literal["float32", "bfloat16"] | None = None  # KV-cache storage (none: the model's dtype)
+    cache_dtype: Literal["float32", "bfloat16"] | None = None  # KV-cache storage (none: the compute dtype)
+    compute_dtype: Literal["float32", "bfloat16"] | None = None  # model compute while planning (none: the model's)
     attention: Literal["dot", "reduce", "fused", "fused_layers"] | None = None  # decode kernel (none: backend's)
     unroll: int = 1  # lax.scan unroll of the per-token loops (0: fully unrolled; fewer kernels, longer compile)
 

@@ -7,6 +7,7 @@ where it is used (the MPC rollout compiles it inside its scan).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import jax
@@ -67,7 +68,8 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
                      temperature: float | jax.Array = 1.0, naive: bool = False,
                      delta: float | jax.Array | None = None, share_prefix: bool | None = None,
                      attention: str | None = None, unroll: int | bool | None = None,
-                     cache_dtype: str | None = None, fold_weights: bool = True) -> PlanFn:
+                     cache_dtype: str | None = None, compute_dtype: str | None = None,
+                     fold_weights: bool = True) -> PlanFn:
     """A planner over the GPT, KV-cached (default) or with a full forward per token (``naive=True``).
 
     Args:
@@ -80,10 +82,16 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
       unroll: see :func:`make_planner`.
       cache_dtype: KV-cache storage type, overriding ``config.cache_dtype`` (both ``None``: the model's dtype;
         see :func:`~wsts_jax.planning.decoder.gpt_decoder`). The naive planner has no cache and rejects it.
+      compute_dtype: the model's compute dtype while planning (``"bfloat16"``: a float32-trained model's
+        activations and matmuls in bf16, its weights kept in float32), overriding ``config.compute_dtype`` (both
+        ``None``: ``model_config.dtype``). The KV cache follows it unless ``cache_dtype`` says otherwise.
       fold_weights: see :func:`~wsts_jax.planning.decoder.gpt_decoder` (the naive planner always uses the
         model's own weights).
     """
     cache_dtype = config.cache_dtype if cache_dtype is None else cache_dtype
+    compute_dtype = config.compute_dtype if compute_dtype is None else compute_dtype
+    if compute_dtype is not None:
+        model_config = dataclasses.replace(model_config, dtype=compute_dtype)  # validated by ModelConfig
     attention = config.attention if attention is None else attention
     if naive and cache_dtype is not None:
         raise InputError(f"naive=True keeps no KV cache: cache_dtype={cache_dtype!r} does not apply")
