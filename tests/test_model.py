@@ -146,15 +146,27 @@ def test_folded_layernorm_matmul_with_a_large_mean(params):
             np.testing.assert_allclose(got, want, atol=1e-4 * scale, err_msg=f"{name}, mean {mean}")
 
 
-def test_bfloat16_models_fuse_qkv_but_keep_their_layernorms(params):
-    """A bf16 model's matmul of the uncentred input would lose too much to the fold's subtraction, so its
-    decoder prepares the fused QKV weights only; with them it decodes like the plain bf16 model."""
+def test_bfloat16_models_fold_their_layernorms_in_float32(params):
+    """A bf16 model's decoder folds its LayerNorms too, with the fold's matmul in float32: against the float32
+    LayerNorm matmul it is at least as close as the plain bf16 path, also at mean 30 std (where a bf16 matmul of
+    the uncentred input lost everything to the fold's subtraction), and the whole model decodes like the plain one."""
     from wsts_jax.planning.decoder import gpt_decoder
 
     cfg = dataclasses.replace(CFG, dtype="bfloat16")
+    params = _with_random_layernorms(params, jax.random.PRNGKey(24))
     prepared = gpt_decoder(cfg).prepared(params)
-    assert "qkv_kernel" in prepared["block_0"] and "ln2_fc_kernel" not in prepared["block_0"]
-    assert "ln1_qkv_kernel" in gpt_decoder(CFG).prepared(params)["block_0"]
+    assert {"qkv_kernel", "ln1_qkv_kernel", "ln2_fc_kernel"} <= set(prepared["block_0"])
+    exact, half = Block(CFG), Block(cfg)
+    plain = lambda m, x: m.fc(m.ln2(x))  # noqa: E731
+    for mean in (0.0, 3.0, 30.0):
+        x = (mean + jax.random.normal(jax.random.PRNGKey(4), (64, CFG.n_embd))).astype(jnp.bfloat16)
+        want = exact.apply({"params": params["block_0"]}, x.astype(jnp.float32), method=plain)
+        got = half.apply({"params": prepared["block_0"]}, x, method=lambda m, x: m._ln_matmul(x, "ln2_fc"))
+        ref = half.apply({"params": params["block_0"]}, x, method=plain)
+        assert got.dtype == jnp.bfloat16
+        err, ref_err = (float(jnp.abs(a.astype(jnp.float32) - want).max()) for a in (got, ref))
+        assert err <= ref_err + 1e-6, (mean, err, ref_err)
+        assert err <= 1e-2 * float(jnp.abs(want).max()), (mean, err)
     tokens = _random_tokens(jax.random.PRNGKey(23), (12,))
     model = GPT(cfg)
     np.testing.assert_allclose(model.apply({"params": prepared}, tokens), model.apply({"params": params}, tokens),

@@ -169,15 +169,17 @@ class Block(nn.Module):
         With ``W' = diag(scale) W``, ``c = 1ᵀW'`` and ``b' = bias_ln W + b``:
         ``LN(x) W + b = rsqrt(var + eps) * (x W' - mean * c) + b'``. The normalisation becomes an epilogue of
         the matmul that XLA fuses with it, instead of a kernel of its own before it. The same function up to
-        rounding: the subtraction after the matmul loses ``~|mean| / std`` times more relative precision.
-        x ``[..., D]`` -> ``[..., N]``.
+        rounding: the subtraction after the matmul loses ``~|mean| / std`` times more relative precision. So the
+        matmul, the statistics and the epilogue run in float32 whatever the model's dtype (a bf16 model's input
+        is exact in float32, and only the output is rounded to bf16; a bf16 matmul of the uncentred input would
+        lose too much to the subtraction). x ``[..., D]`` -> ``[..., N]``.
         """
         f32 = jnp.float32
-        w = self.get_variable("params", f"{name}_kernel").astype(x.dtype)
+        w = self.get_variable("params", f"{name}_kernel").astype(f32)
         xf = x.astype(f32)  # statistics and epilogue in float32, as flax's LayerNorm computes its statistics
         mean = jnp.mean(xf, axis=-1, keepdims=True)
         var = jnp.maximum(jnp.mean(jnp.square(xf), axis=-1, keepdims=True) - jnp.square(mean), 0.0)
-        y = jnp.matmul(x, w, preferred_element_type=f32) - mean * self.get_variable("params", f"{name}_colsum")
+        y = jnp.matmul(xf, w) - mean * self.get_variable("params", f"{name}_colsum")
         out = jax.lax.rsqrt(var + LN_EPS) * y + self.get_variable("params", f"{name}_bias")
         return out.astype(x.dtype)
 
@@ -447,7 +449,7 @@ def init_params(config: ModelConfig, key: jax.Array):
     return model.init({"params": key}, tokens)["params"]
 
 
-def prepare_decode(params, n_layer: int, fold_layernorm: bool = True):
+def prepare_decode(params, n_layer: int):
     """``params`` with what the decode fast path uses added to every block (the input is not modified):
 
     - ``qkv_kernel [D, 3D]``, ``qkv_bias [3D]``: the query, key and value projections side by side, one matmul
@@ -456,8 +458,7 @@ def prepare_decode(params, n_layer: int, fold_layernorm: bool = True):
       :meth:`Block._ln_matmul`), so that a decoded token's normalisation costs no kernel of its own.
 
     Run it once per plan, outside the planner's loops (the decoder's ``prepare``). The blocks then compute the
-    same function up to rounding. ``fold_layernorm=False`` adds the fused QKV weights only (the decoder's choice
-    for bfloat16 models, whose matmul of the uncentred input would lose too much to the fold's subtraction).
+    same function up to rounding (the decoder's ``fold_weights=False`` decodes without them).
     """
     out = dict(params)
     for i in range(n_layer):
@@ -466,7 +467,7 @@ def prepare_decode(params, n_layer: int, fold_layernorm: bool = True):
         block["qkv_kernel"] = jnp.concatenate([p["kernel"] for p in parts], axis=-1)
         block["qkv_bias"] = jnp.concatenate([p["bias"] for p in parts], axis=-1)
         folds = (("ln1_qkv", "ln1", block["qkv_kernel"], block["qkv_bias"]),
-                 ("ln2_fc", "ln2", block["fc"]["kernel"], block["fc"]["bias"])) if fold_layernorm else ()
+                 ("ln2_fc", "ln2", block["fc"]["kernel"], block["fc"]["bias"]))
         for name, ln, w, b in folds:
             folded = block[ln]["scale"][:, None] * w
             block[f"{name}_kernel"] = folded

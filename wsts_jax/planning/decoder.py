@@ -164,10 +164,8 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
     if attention in FUSED_KERNELS:
         return Decoder(encode=encode_fused, decode=decode_fused, prepare=prepare, encode_prefix=encode_prefix_fused)
 
-    fold_layernorm = jnp.dtype(config.dtype) == jnp.float32  # see prepare_decode
-
     def fuse(params):  # fused QKV and folded LayerNorm weights, made once per plan, not once per token
-        return prepare_decode(params, config.n_layer, fold_layernorm)
+        return prepare_decode(params, config.n_layer)
 
     prepare_weights = fuse if fold_weights else None
 
