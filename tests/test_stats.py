@@ -227,6 +227,9 @@ def test_results_of_one_cell_merge_only_when_disjoint_and_alike(tmp_path):
     bf16 = dict(new, planner_config=dict(new["planner_config"], cache_dtype="bfloat16"))
     with pytest.raises(ValueError, match=r"a.json and b.json differ in planner_config \['cache_dtype'\]"):
         report.select_results([old, bf16])
+    half = dict(new, planner_config=dict(new["planner_config"], compute_dtype="bfloat16"))
+    with pytest.raises(ValueError, match=r"a.json and b.json differ in planner_config \['compute_dtype'\]"):
+        report.select_results([old, half])
 
 
 def test_load_results_skips_resume_state_and_names_binary_files(tmp_path):
