@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One device call: MPC env-steps/s (planning included) for 15, 1 and 64 seeds, both planners at 15, gym-physics
-# hopper, TT's hopper planning config, fp32, random weights; one 100-step chunk per case (a rate, not a whole
+# hopper, TT's hopper planning config, fp32 unless a suffix says otherwise, random weights; one 100-step chunk per case (a rate, not a whole
 # episode: every step of the rollout has the same fixed-shape cost). Compile timed apart. Results under $OUT.
 # CASES picks and orders the cases (default: embs15 wsts15 embs1 embs64), e.g. CASES="wsts15 embs1". Suffixes,
 # in any combination after the seed count: "bf" stores the KV cache in bf16 (embs15bf), "L" plans with the Pallas
@@ -12,6 +12,8 @@ source benchmarks/gpu_env.sh
 M="python3 -m benchmarks.bench_mpc --preset hopper-medium --steps 100 --chunk-steps 100"
 for case in ${CASES:-embs15 wsts15 embs1 embs64}; do
   method=${case%%[0-9]*}; rest=${case#$method}; seeds=${rest%%[a-zA-Z]*}; flags=${rest#$seeds}; extra=()
+  [[ $method =~ ^(embs|wsts)$ && $seeds =~ ^[0-9]+$ && $flags =~ ^(bf|H|L|F)*$ ]] || {
+    echo "bad case '$case': expected embs|wsts, a seed count, then any of the suffixes bf, H, L, F" >&2; exit 2; }
   case $flags in *bf*) extra+=(--cache-dtype bfloat16) ;; esac
   case $flags in *H*) extra+=(--dtype bfloat16) ;; esac
   case $flags in *L*) extra+=(--attention fused_layers --unroll 0) ;; esac

@@ -2,6 +2,7 @@
 
 import dataclasses
 import functools
+import itertools
 
 import jax
 import jax.numpy as jnp
@@ -157,16 +158,17 @@ def test_bfloat16_models_fold_their_layernorms_in_float32(params):
     prepared = gpt_decoder(cfg).prepared(params)
     assert {"qkv_kernel", "ln1_qkv_kernel", "ln2_fc_kernel"} <= set(prepared["block_0"])
     exact, half = Block(CFG), Block(cfg)
-    plain = lambda m, x: m.fc(m.ln2(x))  # noqa: E731
-    for mean in (0.0, 3.0, 30.0):
+    plains = (("ln2_fc", lambda m, x: m.fc(m.ln2(x))),
+              ("ln1_qkv", lambda m, x: jnp.concatenate([f(m.ln1(x)) for f in (m.query, m.key, m.value)], axis=-1)))
+    for (name, plain), mean in itertools.product(plains, (0.0, 3.0, 30.0)):
         x = (mean + jax.random.normal(jax.random.PRNGKey(4), (64, CFG.n_embd))).astype(jnp.bfloat16)
         want = exact.apply({"params": params["block_0"]}, x.astype(jnp.float32), method=plain)
-        got = half.apply({"params": prepared["block_0"]}, x, method=lambda m, x: m._ln_matmul(x, "ln2_fc"))
+        got = half.apply({"params": prepared["block_0"]}, x, method=lambda m, x, name=name: m._ln_matmul(x, name))
         ref = half.apply({"params": params["block_0"]}, x, method=plain)
         assert got.dtype == jnp.bfloat16
         err, ref_err = (float(jnp.abs(a.astype(jnp.float32) - want).max()) for a in (got, ref))
-        assert err <= ref_err + 1e-6, (mean, err, ref_err)
-        assert err <= 1e-2 * float(jnp.abs(want).max()), (mean, err)
+        assert err <= ref_err + 1e-6, (name, mean, err, ref_err)
+        assert err <= 1e-2 * float(jnp.abs(want).max()), (name, mean, err)
     tokens = _random_tokens(jax.random.PRNGKey(23), (12,))
     model = GPT(cfg)
     np.testing.assert_allclose(model.apply({"params": prepared}, tokens), model.apply({"params": params}, tokens),

@@ -158,6 +158,12 @@ def test_a_finished_evaluation_is_not_recomputed(tmp_path, monkeypatch):
     assert again == first and "already complete" in logs[0]
     other_kernels = dataclasses.replace(TINY_PLAN, attention="reduce", unroll=0)  # how it plans, not what
     assert evaluate(model, other_kernels, cfg, out, **kw)[0] == first
+    named_defaults = dataclasses.replace(TINY_PLAN, compute_dtype="float32", cache_dtype="float32")  # the same
+    assert evaluate(model, named_defaults, cfg, out, **kw)[0] == first
+    with pytest.raises(AssertionError, match="recomputed"):  # bf16 compute plans otherwise
+        evaluate(model, dataclasses.replace(TINY_PLAN, compute_dtype="bfloat16"), cfg, out, **kw)
+    with pytest.raises(AssertionError, match="recomputed"):
+        evaluate(model, dataclasses.replace(TINY_PLAN, cache_dtype="bfloat16"), cfg, out, **kw)
     with pytest.raises(AssertionError, match="recomputed"):  # force, other settings, another model: recompute
         evaluate(model, TINY_PLAN, cfg, out, force=True, **kw)
     with pytest.raises(AssertionError, match="recomputed"):

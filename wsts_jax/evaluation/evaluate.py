@@ -141,8 +141,12 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     make_plan(deltas[0])  # the planner's own checks (window vs block size, ...) before anything is compiled
 
     # What the results depend on: not the planner's kernel choices (PLANNER_COMPUTE_FIELDS), so that a run resumes,
-    # and a finished one is found, whichever kernels plan it (and results from before those fields existed match).
-    planned = {k: v for k, v in to_dict(planner_cfg).items() if k not in PLANNER_COMPUTE_FIELDS}
+    # and a finished one is found, whichever kernels plan it (and results from before those fields existed match);
+    # nor a dtype that only names the default (the model's compute dtype; the cache in the compute dtype).
+    compute = planner_cfg.compute_dtype or model.config.dtype
+    implied = {"compute_dtype": (None, model.config.dtype), "cache_dtype": (None, compute)}
+    planned = {k: v for k, v in to_dict(planner_cfg).items()
+               if k not in PLANNER_COMPUTE_FIELDS and v not in implied.get(k, ())}
     settings = {"planner": planned, "eval": to_dict(eval_cfg), "deltas": deltas,
                 "model": to_dict(model.config), "temperature": model.temperature}
     fingerprint = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]

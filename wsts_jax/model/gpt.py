@@ -172,7 +172,10 @@ class Block(nn.Module):
         rounding: the subtraction after the matmul loses ``~|mean| / std`` times more relative precision. So the
         matmul, the statistics and the epilogue run in float32 whatever the model's dtype (a bf16 model's input
         is exact in float32, and only the output is rounded to bf16; a bf16 matmul of the uncentred input would
-        lose too much to the subtraction). x ``[..., D]`` -> ``[..., N]``.
+        lose too much to the subtraction). Where the device runs float32 matmuls in TF32 (GPUs, by default) the
+        weights are rounded to 10 bits there, for float32 and bf16 models alike. A split of the weights into two
+        bf16 parts would avoid that, but it doubled the re-encode's matmul outputs (+0.15 GiB at 15 hopper
+        contexts), so it was not kept. x ``[..., D]`` -> ``[..., N]``.
         """
         f32 = jnp.float32
         w = self.get_variable("params", f"{name}_kernel").astype(f32)

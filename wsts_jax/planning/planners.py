@@ -80,7 +80,7 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
         blocks) / ``"fused_layers"`` (two per block), overriding ``config.attention``; the fused ones imply
         ``share_prefix=False``. Both ``None``: the backend's default. The naive planner rejects it.
       unroll: see :func:`make_planner`.
-      cache_dtype: KV-cache storage type, overriding ``config.cache_dtype`` (both ``None``: the model's dtype;
+      cache_dtype: KV-cache storage type, overriding ``config.cache_dtype`` (both ``None``: the compute dtype;
         see :func:`~wsts_jax.planning.decoder.gpt_decoder`). The naive planner has no cache and rejects it.
       compute_dtype: the model's compute dtype while planning (``"bfloat16"``: a float32-trained model's
         activations and matmuls in bf16, its weights kept in float32), overriding ``config.compute_dtype`` (both
