@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One device call: MPC env-steps/s (planning included) for 15, 1 and 64 seeds, both planners at 15, gym-physics
-# hopper, TT's hopper planning config, fp32 unless a suffix says otherwise, random weights; one 100-step chunk per case (a rate, not a whole
-# episode: every step of the rollout has the same fixed-shape cost). Compile timed apart. Results under $OUT.
+# hopper, TT's hopper planning config, fp32 unless a suffix says otherwise, random weights; one 100-step chunk per
+# case (a rate, not a whole episode: every step of the rollout has the same fixed-shape cost). Compile timed apart.
+# Results under $OUT.
 # CASES picks and orders the cases (default: embs15 wsts15 embs1 embs64), e.g. CASES="wsts15 embs1". Suffixes,
 # in any combination after the seed count: "bf" stores the KV cache in bf16 (embs15bf), "L" plans with the Pallas
 # layers and unrolled token loops (embs15L: --attention fused_layers --unroll 0), "F" steps the gym-fast physics

@@ -7,8 +7,8 @@
 # 3. the Pallas layers' one-step sweep (warps, rows per program, MLP chunk) beside XLA's decode step: why they
 #    took 41.3 ms against XLA's 37.0 at one context with 2.6x fewer kernels;
 # 4. the Pallas layers' agreement with XLA, now beside the XLA-against-XLA divergence under TF32-sized noise.
-# Results: $OUT/next.json (one entry per case, merged after each), the MPC rates in $OUT/mpc_rate_*.json. Switches (1 = run, default 1): PHYSICS, MPC,
-# STEP, CHECK.
+# Results: $OUT/next.json (one entry per case, merged after each), the MPC rates in $OUT/mpc_rate_*.json.
+# Switches (1 = run, default 1): PHYSICS, MPC, STEP, CHECK.
 set -u
 source benchmarks/gpu_env.sh
 CASES_DIR=/tmp/next CASES_OUT=$OUT/next.json CASE_DEFAULT_S=150

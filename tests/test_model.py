@@ -129,6 +129,13 @@ def test_prepared_decode_params_give_the_same_model(params, attention):
         assert not np.allclose(moved, reference, atol=1e-3), name
 
 
+# The two matmuls a LayerNorm is folded into, computed the plain way: name -> (block, x) -> LN(x) @ W + b.
+PLAIN_LN_MATMULS = (
+    ("ln2_fc", lambda m, x: m.fc(m.ln2(x))),
+    ("ln1_qkv", lambda m, x: jnp.concatenate([f(m.ln1(x)) for f in (m.query, m.key, m.value)], axis=-1)),
+)
+
+
 def test_folded_layernorm_matmul_with_a_large_mean(params):
     """The folded LayerNorm matmul is the plain one up to rounding, also for inputs whose mean is far from 0
     (the case where the fold's subtraction after the matmul loses precision): within 1e-4 at mean 30 std."""
@@ -138,9 +145,7 @@ def test_folded_layernorm_matmul_with_a_large_mean(params):
     key = jax.random.PRNGKey(3)
     for mean in (0.0, 3.0, 30.0):
         x = mean + jax.random.normal(key, (64, CFG.n_embd))
-        for name, plain in (("ln2_fc", lambda m, x: m.fc(m.ln2(x))),
-                            ("ln1_qkv", lambda m, x: jnp.concatenate([f(m.ln1(x)) for f in (m.query, m.key, m.value)],
-                                                                     axis=-1))):
+        for name, plain in PLAIN_LN_MATMULS:
             want = block.apply({"params": params["block_0"]}, x, method=plain)
             got = block.apply({"params": prepared}, x, method=lambda m, x, name=name: m._ln_matmul(x, name))
             scale = float(jnp.abs(want).max())
@@ -158,9 +163,7 @@ def test_bfloat16_models_fold_their_layernorms_in_float32(params):
     prepared = gpt_decoder(cfg).prepared(params)
     assert {"qkv_kernel", "ln1_qkv_kernel", "ln2_fc_kernel"} <= set(prepared["block_0"])
     exact, half = Block(CFG), Block(cfg)
-    plains = (("ln2_fc", lambda m, x: m.fc(m.ln2(x))),
-              ("ln1_qkv", lambda m, x: jnp.concatenate([f(m.ln1(x)) for f in (m.query, m.key, m.value)], axis=-1)))
-    for (name, plain), mean in itertools.product(plains, (0.0, 3.0, 30.0)):
+    for (name, plain), mean in itertools.product(PLAIN_LN_MATMULS, (0.0, 3.0, 30.0)):
         x = (mean + jax.random.normal(jax.random.PRNGKey(4), (64, CFG.n_embd))).astype(jnp.bfloat16)
         want = exact.apply({"params": params["block_0"]}, x.astype(jnp.float32), method=plain)
         got = half.apply({"params": prepared["block_0"]}, x, method=lambda m, x, name=name: m._ln_matmul(x, name))
