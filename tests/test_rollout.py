@@ -181,6 +181,25 @@ def test_a_finished_evaluation_is_not_recomputed(tmp_path, monkeypatch):
         evaluate(model, TINY_PLAN, cfg, out, **kw)
 
 
+def test_result_files_record_an_implied_dtype_as_the_default_so_they_merge(tmp_path):
+    from wsts_jax.evaluation.report import select_results
+
+    model = toy_model()
+    cfg = EvalConfig(env="toy", physics=None, n_seeds=2, max_steps=3, chunk_steps=3)
+    kw = dict(ref_returns=(0.0, 3.0), progress=False, log=lambda *_: None)
+    plain = evaluate(model, TINY_PLAN, cfg, str(tmp_path / "a.json"), **kw)[0]
+    named = dataclasses.replace(TINY_PLAN, compute_dtype="float32", cache_dtype="float32")
+    more = evaluate(model, named, dataclasses.replace(cfg, seed=2), str(tmp_path / "b.json"), **kw)[0]
+    assert more["planner_config"]["compute_dtype"] is None and more["planner_config"]["cache_dtype"] is None
+    merged = select_results([plain | {"source": "a"}, more | {"source": "b"}])
+    assert [s["seed"] for s in merged[("toy", "wsts")]["seeds"]] == [0, 1, 2, 3]
+    half = dataclasses.replace(TINY_PLAN, compute_dtype="bfloat16", cache_dtype="bfloat16")
+    bf16 = evaluate(model, half, dataclasses.replace(cfg, seed=4), str(tmp_path / "c.json"), **kw)[0]
+    assert bf16["planner_config"]["compute_dtype"] == "bfloat16" and bf16["planner_config"]["cache_dtype"] is None
+    with pytest.raises(ValueError, match="differ in planner_config"):
+        select_results([plain | {"source": "a"}, bf16 | {"source": "c"}])
+
+
 def test_steps_done_stops_at_the_episode_limit(tmp_path):
     cfg = EvalConfig(env="toy", physics=None, n_seeds=1, max_steps=5, chunk_steps=3)
     result = evaluate(toy_model(), TINY_PLAN, cfg, str(tmp_path / "r.json"), ref_returns=(0.0, 5.0),

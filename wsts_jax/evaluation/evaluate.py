@@ -145,6 +145,9 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     # nor a dtype that only names the default (the model's compute dtype; the cache in the compute dtype).
     compute = planner_cfg.compute_dtype or model.config.dtype
     implied = {"compute_dtype": (None, model.config.dtype), "cache_dtype": (None, compute)}
+    # Written to the result files the same way (an implied dtype as None), so that `wsts-jax report` merges a
+    # run that named float32 with one that did not.
+    recorded = {k: None if v in implied.get(k, ()) else v for k, v in to_dict(planner_cfg).items()}
     planned = {k: v for k, v in to_dict(planner_cfg).items()
                if k not in PLANNER_COMPUTE_FIELDS and v not in implied.get(k, ())}
     settings = {"planner": planned, "eval": to_dict(eval_cfg), "deltas": deltas,
@@ -211,7 +214,7 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
                 "dataset": dataset, "env": eval_cfg.env, "physics": eval_cfg.physics,
                 "planner": planner_cfg.method, "delta": delta if planner_cfg.method == "wsts" else None,
                 "seeds": rows, "device": _device_name(), "complete": complete, "steps_done": steps_done,
-                "reference_returns": list(ref_returns), "planner_config": to_dict(planner_cfg),
+                "reference_returns": list(ref_returns), "planner_config": recorded,
                 "eval_config": to_dict(eval_cfg), "temperature": model.temperature, "model_digest": model_digest,
                 "settings_fingerprint": fingerprint, "timing": dict(timing),
                 "n_devices": int(mesh.devices.size),
