@@ -122,7 +122,7 @@ def test_evaluate_resumes_after_interruption(tmp_path):
     partial = evaluate(model, TINY_PLAN, cfg, out, ref_returns=ref, progress=False, log=lambda *_: None,
                        stop_after_chunks=1)[0]
     assert not partial["complete"] and partial["steps_done"] == 4
-    assert os.path.exists(out + ".state.npz")
+    assert os.path.exists(out + ".state.npz") and not os.path.exists(out + ".state.json")  # one file, atomic
     on_disk = json.load(open(out))
     assert on_disk["complete"] is False and len(on_disk["seeds"]) == 3
     resumed = evaluate(model, TINY_PLAN, cfg, out, ref_returns=ref, progress=False, log=lambda *_: None)[0]
@@ -137,6 +137,34 @@ def test_evaluate_resumes_after_interruption(tmp_path):
     with pytest.raises(ValueError, match="other settings"):
         evaluate(model, PlannerConfig(method="embs", horizon=2, beam_width=2, n_expand=2), cfg, out,
                  ref_returns=ref, progress=False, log=lambda *_: None)
+
+
+def test_a_state_saved_with_its_metadata_beside_it_still_resumes(tmp_path):
+    from wsts_jax.evaluation.evaluate import load_carry, save_carry
+
+    model = toy_model()
+    cfg = EvalConfig(env="toy", physics=None, n_seeds=2, max_steps=8, chunk_steps=4)
+    kw = dict(ref_returns=(0.0, 8.0), progress=False, log=lambda *_: None)
+    full = evaluate(model, TINY_PLAN, cfg, str(tmp_path / "full.json"), **kw)[0]
+    out = str(tmp_path / "old.json")
+    evaluate(model, TINY_PLAN, cfg, out, stop_after_chunks=1, **kw)
+    carry, meta = load_carry(out + ".state.npz", jax.tree_util.tree_map(np.asarray, _saved_tree(out)))
+    assert meta["steps_done"] == 4
+    save_carry(out + ".state.npz", carry)  # the layout of older versions: arrays only, metadata in a JSON beside
+    with pytest.raises(ValueError, match="without its metadata"):
+        evaluate(model, TINY_PLAN, cfg, out, **kw)
+    with open(out + ".state.json", "w") as f:
+        json.dump(meta, f)
+    resumed = evaluate(model, TINY_PLAN, cfg, out, **kw)[0]
+    assert resumed["complete"] and not os.path.exists(out + ".state.json")
+    np.testing.assert_allclose([s["return"] for s in resumed["seeds"]], [s["return"] for s in full["seeds"]],
+                               rtol=1e-5)
+
+
+def _saved_tree(out):
+    """The arrays of ``<out>.state.npz`` as a flat list (a template of their own shapes for load_carry)."""
+    with np.load(out + ".state.npz") as data:
+        return [data[name] for name in sorted(data.files) if name.startswith("leaf_")]
 
 
 def test_a_finished_evaluation_is_not_recomputed(tmp_path, monkeypatch):

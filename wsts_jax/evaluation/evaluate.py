@@ -16,6 +16,7 @@ import hashlib
 import json
 import os
 import time
+from collections.abc import Mapping
 from typing import Any
 
 import jax
@@ -38,22 +39,32 @@ def _device_name() -> str:
     return jax.devices()[0].device_kind
 
 
-def save_carry(path: str, carry: Any) -> None:
-    """Write every array leaf of a pytree to an ``.npz`` (no pickle), atomically."""
+_META = "meta_json"  # the npz entry holding save_carry's ``meta`` (JSON as uint8 bytes)
+
+
+def save_carry(path: str, carry: Any, meta: Mapping | None = None) -> None:
+    """Write every array leaf of a pytree, and ``meta`` (JSON-able) beside them, to one ``.npz`` (no pickle),
+    atomically: the state and what describes it (the step it is at) cannot come from different chunks."""
     import io
 
     leaves = jax.tree_util.tree_leaves(jax.device_get(carry))
+    arrays = {f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves)}
+    if meta is not None:
+        arrays[_META] = np.frombuffer(json.dumps(dict(meta), sort_keys=True).encode(), np.uint8)
     buffer = io.BytesIO()
-    np.savez(buffer, **{f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves)})
+    np.savez(buffer, **arrays)
     write_bytes_atomic(path, buffer.getvalue())
 
 
-def load_carry(path: str, template: Any) -> Any:
-    """Inverse of :func:`save_carry`, checked leaf by leaf against ``template``'s shapes and dtypes."""
+def load_carry(path: str, template: Any) -> tuple[Any, dict | None]:
+    """Inverse of :func:`save_carry`: ``(carry, meta)`` (``meta`` None if none was saved), the carry checked leaf
+    by leaf against ``template``'s shapes and dtypes."""
     leaves, treedef = jax.tree_util.tree_flatten(template)
     with np.load(path, allow_pickle=False) as data:
-        if len(data.files) != len(leaves):
-            raise InputError(f"{path}: {len(data.files)} arrays saved, the rollout state has {len(leaves)}")
+        names = [name for name in data.files if name != _META]
+        if len(names) != len(leaves):
+            raise InputError(f"{path}: {len(names)} arrays saved, the rollout state has {len(leaves)}")
+        meta = json.loads(data[_META].tobytes().decode()) if _META in data.files else None
         restored = []
         for i, want in enumerate(leaves):
             got = data[f"leaf_{i:05d}"]
@@ -61,7 +72,7 @@ def load_carry(path: str, template: Any) -> Any:
                 raise InputError(f"{path}: array {i} is {got.dtype}{list(got.shape)}, expected "
                                  f"{np.asarray(want).dtype}{list(np.shape(want))}")
             restored.append(jnp.asarray(got))
-    return jax.tree_util.tree_unflatten(treedef, restored)
+    return jax.tree_util.tree_unflatten(treedef, restored), meta
 
 
 def result_paths(out: str, deltas: list[float] | None) -> list[str]:
@@ -155,7 +166,7 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     fingerprint = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
     model_digest = content_digest(jax.tree_util.tree_leaves(model.params))  # report: which model
     state_path = out + ".state.npz"
-    meta_path = out + ".state.json"
+    meta_path = out + ".state.json"  # where states saved before their metadata moved into the npz kept it
     paths = result_paths(out, deltas if n_deltas > 1 else None)
     if not force and not os.path.exists(state_path):
         finished = _finished_results(paths, {"settings_fingerprint": fingerprint, "model_digest": model_digest,
@@ -181,13 +192,18 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     params = replicate(model.params, mesh)
 
     steps_done, timing = 0, {"compile_s": 0.0, "run_s": 0.0, "run_steps": 0}
-    if os.path.exists(state_path) and os.path.exists(meta_path):
-        with open(meta_path) as f:
-            meta = json.load(f)
+    if os.path.exists(state_path):
+        restored, meta = load_carry(state_path, carry)
+        if meta is None:  # a state saved before its metadata moved into the npz: beside it, as <out>.state.json
+            if not os.path.exists(meta_path):
+                raise InputError(f"{state_path}: a saved state without its metadata (the step it is at; "
+                                 f"expected inside it or in {meta_path}); delete it to start again")
+            with open(meta_path) as f:
+                meta = json.load(f)
         if meta.get("fingerprint") != fingerprint:
             raise InputError(f"{state_path}: saved by an evaluation with other settings; delete it or use the "
                              f"same settings (saved {meta.get('settings')}, now {settings})")
-        carry = shard_batch(load_carry(state_path, carry), mesh)
+        carry = shard_batch(restored, mesh)
         steps_done, timing = meta["steps_done"], meta["timing"]
         # a state saved before run_steps was recorded: every chunk after the first was a run chunk
         timing.setdefault("run_steps", max(steps_done - eval_cfg.chunk_steps, 0))
@@ -236,9 +252,8 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
         steps_done = min(steps_done + eval_cfg.chunk_steps, eval_cfg.max_steps)  # the env stops at max_steps
         chunks += 1
         timing["env_steps_per_s"] = timing["run_steps"] * total / max(timing["run_s"], 1e-9)
-        save_carry(state_path, carry)
-        write_json_atomic(meta_path, {"fingerprint": fingerprint, "settings": settings, "steps_done": steps_done,
-                                      "timing": timing})
+        save_carry(state_path, carry, {"fingerprint": fingerprint, "settings": settings, "steps_done": steps_done,
+                                       "timing": timing})
         for path, result in zip(paths, results(False), strict=True):
             write_json_atomic(path, result)
         mean_return = float(jnp.mean(carry.episode_return[:total]))
