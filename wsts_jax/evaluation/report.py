@@ -53,9 +53,9 @@ def validate_result(result: Mapping, source: str = "<result>") -> dict:
 def load_results(paths: Iterable[str | os.PathLike]) -> list[dict]:
     """Read and validate result files; ValueError names the file and the problem (bad JSON, missing key).
 
-    An evaluation's resume metadata (``<out>.state.json``, present while a run is unfinished) is skipped, so a
-    glob such as ``results/*.json`` works during a run. Each result gets a ``"source"`` key (its path) unless it
-    has one.
+    An evaluation's resume metadata as older versions wrote it (``<out>.state.json``, beside an unfinished run's
+    state; it now lives inside ``<out>.state.npz``) is skipped, so a glob such as ``results/*.json`` works. Each
+    result gets a ``"source"`` key (its path) unless it has one.
     """
     out = []
     for path in paths:
