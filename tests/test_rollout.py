@@ -140,7 +140,7 @@ def test_evaluate_resumes_after_interruption(tmp_path):
 
 
 def test_a_state_saved_with_its_metadata_beside_it_still_resumes(tmp_path):
-    from wsts_jax.evaluation.evaluate import load_carry, save_carry
+    from wsts_jax.evaluation.evaluate import load_carry, load_carry_meta, save_carry
 
     model = toy_model()
     cfg = EvalConfig(env="toy", physics=None, n_seeds=2, max_steps=8, chunk_steps=4)
@@ -148,8 +148,10 @@ def test_a_state_saved_with_its_metadata_beside_it_still_resumes(tmp_path):
     full = evaluate(model, TINY_PLAN, cfg, str(tmp_path / "full.json"), **kw)[0]
     out = str(tmp_path / "old.json")
     evaluate(model, TINY_PLAN, cfg, out, stop_after_chunks=1, **kw)
-    carry, meta = load_carry(out + ".state.npz", jax.tree_util.tree_map(np.asarray, _saved_tree(out)))
+    carry, meta = load_carry(out + ".state.npz", _saved_tree(out)), load_carry_meta(out + ".state.npz")
     assert meta["steps_done"] == 4
+    with pytest.raises(ValueError, match="other settings"):  # named as such before the arrays' shapes are checked
+        evaluate(model, TINY_PLAN, dataclasses.replace(cfg, n_seeds=3), out, **kw)
     save_carry(out + ".state.npz", carry)  # the layout of older versions: arrays only, metadata in a JSON beside
     with pytest.raises(ValueError, match="without its metadata"):
         evaluate(model, TINY_PLAN, cfg, out, **kw)

@@ -56,15 +56,20 @@ def save_carry(path: str, carry: Any, meta: Mapping | None = None) -> None:
     write_bytes_atomic(path, buffer.getvalue())
 
 
-def load_carry(path: str, template: Any) -> tuple[Any, dict | None]:
-    """Inverse of :func:`save_carry`: ``(carry, meta)`` (``meta`` None if none was saved), the carry checked leaf
-    by leaf against ``template``'s shapes and dtypes."""
+def load_carry_meta(path: str) -> dict | None:
+    """The ``meta`` that :func:`save_carry` wrote into ``path`` (None if none was), without reading the arrays."""
+    with np.load(path, allow_pickle=False) as data:
+        return json.loads(data[_META].tobytes().decode()) if _META in data.files else None
+
+
+def load_carry(path: str, template: Any) -> Any:
+    """Inverse of :func:`save_carry` (the carry; its meta: :func:`load_carry_meta`), checked leaf by leaf against
+    ``template``'s shapes and dtypes."""
     leaves, treedef = jax.tree_util.tree_flatten(template)
     with np.load(path, allow_pickle=False) as data:
         names = [name for name in data.files if name != _META]
         if len(names) != len(leaves):
             raise InputError(f"{path}: {len(names)} arrays saved, the rollout state has {len(leaves)}")
-        meta = json.loads(data[_META].tobytes().decode()) if _META in data.files else None
         restored = []
         for i, want in enumerate(leaves):
             got = data[f"leaf_{i:05d}"]
@@ -72,7 +77,7 @@ def load_carry(path: str, template: Any) -> tuple[Any, dict | None]:
                 raise InputError(f"{path}: array {i} is {got.dtype}{list(got.shape)}, expected "
                                  f"{np.asarray(want).dtype}{list(np.shape(want))}")
             restored.append(jnp.asarray(got))
-    return jax.tree_util.tree_unflatten(treedef, restored), meta
+    return jax.tree_util.tree_unflatten(treedef, restored)
 
 
 def result_paths(out: str, deltas: list[float] | None) -> list[str]:
@@ -193,7 +198,7 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
 
     steps_done, timing = 0, {"compile_s": 0.0, "run_s": 0.0, "run_steps": 0}
     if os.path.exists(state_path):
-        restored, meta = load_carry(state_path, carry)
+        meta = load_carry_meta(state_path)
         if meta is None:  # a state saved before its metadata moved into the npz: beside it, as <out>.state.json
             if not os.path.exists(meta_path):
                 raise InputError(f"{state_path}: a saved state without its metadata (the step it is at; "
@@ -203,7 +208,7 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
         if meta.get("fingerprint") != fingerprint:
             raise InputError(f"{state_path}: saved by an evaluation with other settings; delete it or use the "
                              f"same settings (saved {meta.get('settings')}, now {settings})")
-        carry = shard_batch(restored, mesh)
+        carry = shard_batch(load_carry(state_path, carry), mesh)
         steps_done, timing = meta["steps_done"], meta["timing"]
         # a state saved before run_steps was recorded: every chunk after the first was a run chunk
         timing.setdefault("run_steps", max(steps_done - eval_cfg.chunk_steps, 0))
