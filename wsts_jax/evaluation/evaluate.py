@@ -161,11 +161,12 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     # nor a dtype that only names the default (the model's compute dtype; the cache in the compute dtype).
     compute = planner_cfg.compute_dtype or model.config.dtype
     implied = {"compute_dtype": (None, model.config.dtype), "cache_dtype": (None, compute)}
-    # Written to the result files the same way (an implied dtype as None), so that `wsts-jax report` merges a
-    # run that named float32 with one that did not.
-    recorded = {k: None if v in implied.get(k, ()) else v for k, v in to_dict(planner_cfg).items()}
-    planned = {k: v for k, v in to_dict(planner_cfg).items()
-               if k not in PLANNER_COMPUTE_FIELDS and v not in implied.get(k, ())}
+    planner_dict = to_dict(planner_cfg)
+    defaults = {k for k, v in planner_dict.items() if v in implied.get(k, ())}
+    planned = {k: v for k, v in planner_dict.items() if k not in PLANNER_COMPUTE_FIELDS and k not in defaults}
+    # The result files record those dtypes as None, so that `wsts-jax report` merges a run that named float32
+    # with one that did not.
+    recorded = {**planner_dict, **dict.fromkeys(defaults)}
     settings = {"planner": planned, "eval": to_dict(eval_cfg), "deltas": deltas,
                 "model": to_dict(model.config), "temperature": model.temperature}
     fingerprint = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]

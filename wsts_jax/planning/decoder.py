@@ -121,8 +121,8 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
         ``None``: the model's dtype.
       fold_weights: decode with :func:`~wsts_jax.model.gpt.prepare_decode`'s weights (one QKV matmul per
         block, and LayerNorms folded into the matmuls after them: fewer kernels per token, the same function
-        up to rounding), made once per plan. ``False``: the model's own weights, the
-        reference to check them against.
+        up to rounding), made once per plan. ``False``: the model's own weights, the reference to check them
+        against.
     """
     model = GPT(config)
     attention = default_attention() if attention is None else attention
