@@ -11,6 +11,7 @@ from benchmarks.common import perturbed
 from tests.jaxprs import all_eqns
 from wsts_jax.configs import ModelConfig, PlannerConfig
 from wsts_jax.model.gpt import GPT, init_params
+from wsts_jax.planning.beam_search import make_select_wsts
 from wsts_jax.planning.decoder import (
     Decoder,
     crop_window,
@@ -56,7 +57,7 @@ def _numpy_cdf_filter(logits, threshold):
             drop_upto = p[i]
         else:
             break
-    return np.where(p <= drop_upto, FILTERED_LOGIT, logits)
+    return np.where((p <= drop_upto) & (p < p.max()), FILTERED_LOGIT, logits)
 
 
 @pytest.mark.parametrize("threshold", [0.05, 0.3, 0.6, 0.9])
@@ -64,6 +65,23 @@ def test_cdf_filter_matches_numpy(threshold):
     logits = np.asarray(jax.random.normal(jax.random.PRNGKey(int(threshold * 100)), (11,)) * 2.0)
     np.testing.assert_allclose(cdf_filter(jnp.asarray(logits), threshold), _numpy_cdf_filter(logits, threshold),
                                rtol=1e-6)
+
+
+def test_cdf_filter_never_drops_the_most_likely_classes():
+    # TT's rule would drop every class here: the two tied top classes at 0.6, and at a threshold of 1 whenever
+    # the float cumulative sum ends just under 1 (it does for many random rows).
+    tied = np.asarray(cdf_filter(jnp.log(jnp.array([0.5, 0.5, 1e-9])), 0.6))
+    assert tied[2] == FILTERED_LOGIT and (tied[:2] != FILTERED_LOGIT).all()
+    rows = jax.random.normal(jax.random.PRNGKey(3), (500, 101)) * 3.0
+    out = np.asarray(jax.vmap(lambda r: cdf_filter(r, 1.0))(rows))
+    kept = out != FILTERED_LOGIT
+    assert kept.any(axis=1).all()
+    np.testing.assert_array_equal(kept[np.arange(500), np.argmax(np.asarray(rows), axis=1)], True)
+
+
+def test_an_unknown_covariance_is_an_error_not_the_qp():
+    with pytest.raises(ValueError, match="covariance must be 'diagonal' or 'qp', got 'full'"):
+        make_select_wsts(1.0, covariance="full")
 
 
 def test_top_k_filter():

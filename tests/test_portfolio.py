@@ -179,6 +179,30 @@ def test_large_delta_inverse_variance():
     np.testing.assert_allclose(mean_variance_weights(mu, var, 1e7), inv_var, atol=1e-5)
 
 
+def test_huge_and_infinite_delta_give_the_minimum_variance_portfolio():
+    mu = jnp.array([1.0, 2.0, 3.0, 0.5])
+    var = jnp.array([1.0, 0.5, 2.0, 0.1])
+    a = 1.0 / np.asarray(var)
+    for delta in [1e30, 1e38, jnp.inf]:
+        w = mean_variance_weights(mu, var, delta)
+        check_simplex(w)
+        np.testing.assert_allclose(w, a / a.sum(), atol=1e-6)
+    # a dead candidate still gets nothing, the live ones the minimum-variance weights
+    w = mean_variance_weights(mu.at[0].set(-jnp.inf), var, jnp.inf)
+    np.testing.assert_allclose(w, np.r_[0.0, a[1:] / a[1:].sum()], atol=1e-6)
+    # infinite variance (clamped to VAR_CEIL) with a large delta
+    check_simplex(mean_variance_weights(jnp.array([2.0, 1.0]), jnp.array([jnp.inf, jnp.inf]), 1e10))
+
+
+def test_half_precision_inputs_are_solved_in_float32():
+    mu, var = jnp.array([1.0, 1.0, 0.5]), jnp.array([0.0, 1.0, 1.0])
+    for dtype in [jnp.float16, jnp.bfloat16]:
+        w = mean_variance_weights(mu.astype(dtype), var.astype(dtype), 1.0)
+        assert w.dtype == dtype
+        # the zero variance is floored to VAR_FLOOR, not to a half type's 0: that candidate takes everything
+        np.testing.assert_allclose(np.asarray(w, np.float32), [1.0, 0.0, 0.0], atol=1e-3)
+
+
 def test_single_candidate():
     for d in [0.0, 1.0]:
         np.testing.assert_allclose(mean_variance_weights(jnp.array([5.0]), jnp.array([2.0]), d), [1.0])

@@ -172,7 +172,7 @@ class PlannerConfig:
     context_transitions: int = 5  # TT's window: at most this many transitions minus one token
     discount: float = 0.99
     delta: float = 1.0  # WSTS risk aversion; 0 = greedy argmax of the mean
-    covariance: Literal["diagonal", "qp"] = "diagonal"  # closed form, or jaxopt's OSQP on the same problem
+    covariance: Literal["diagonal", "qp"] = "diagonal"  # closed form, or jaxopt's projected-gradient QP
     cache_dtype: Literal["float32", "bfloat16"] | None = None  # KV-cache storage (none: the compute dtype)
     compute_dtype: Literal["float32", "bfloat16"] | None = None  # model compute while planning (none: the model's)
     attention: Literal["dot", "reduce", "fused", "fused_layers"] | None = None  # decode kernel (none: backend's)

@@ -119,7 +119,7 @@ class Discretizer:
         renormalising, as TT does for reward and value expectations.
         """
         probs, centers = self._probs_and_centers(probs, column)
-        return (probs * centers).sum(-1)
+        return bin_moments(probs, centers)[0]
 
     def variance(self, probs: Any, column: Any) -> Any:
         """``Var = sum_i p_i (c_i - E)^2`` with ``E = expectation(probs, column)``; ``probs [..., N] -> [...]``.
@@ -127,8 +127,7 @@ class Discretizer:
         Same convention as :meth:`expectation` (p used as given, stop class dropped, no renormalising).
         """
         probs, centers = self._probs_and_centers(probs, column)
-        mean = (probs * centers).sum(-1)
-        return (probs * (centers - mean[..., None]) ** 2).sum(-1)
+        return bin_moments(probs, centers)[1]
 
     def _probs_and_centers(self, probs: Any, column: Any) -> tuple[Any, Any]:
         n = self.n_bins
@@ -278,6 +277,14 @@ def _encode(edges: Any, x: Any) -> Any:
     search = jax.vmap(lambda e, v: jnp.searchsorted(e, v, side="right"), in_axes=(0, 1), out_axes=1)
     idx = search(jnp.asarray(edges), flat) - 1  # [M, k]
     return jnp.clip(idx, 0, n_bins - 1).astype(jnp.int32).reshape(x.shape)
+
+
+def bin_moments(probs: Any, centers: Any) -> tuple[Any, Any]:
+    """Mean and variance of a value that is ``centers[i]`` with probability ``probs[..., i]``, the probabilities
+    used as given (TT's convention: no renormalising); ``probs [..., N]``, ``centers [N]`` -> ``([...], [...])``.
+    numpy in, numpy out; jax in, jax out (the planner's moments use it under jit)."""
+    mean = (probs * centers).sum(-1)
+    return mean, (probs * (centers - mean[..., None]) ** 2).sum(-1)
 
 
 def _decode(centers: Any, tokens: Any, n_bins: int) -> Any:

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from wsts_jax.configs import PlannerConfig
+from wsts_jax.data.discretizer import bin_moments
 from wsts_jax.planning import portfolio
 from wsts_jax.planning.decoder import Decoder, crop_window
 from wsts_jax.planning.filters import sample_token
@@ -72,7 +73,8 @@ class PlanInfo:
       plan: ``[H, T]`` raw tokens of the executed (best) trajectory.
       predicted_return: ``[]`` its mean ``mu`` (discounted rewards plus discounted terminal value).
       predicted_std: ``[]`` its risk-scaled standard deviation ``sigma`` (WSTS's variance model).
-      weights: ``[M]`` selection probabilities of the final step's candidates (EM-BS: one-hot top-B mask / B).
+      weights: ``[M]`` selection probabilities of the final step's candidates (EM-BS: ``1/B`` on each of the
+        top B, 0 elsewhere).
       mu: ``[M]`` final-step candidate means; var: ``[M]`` their variances.
       n_distinct: ``[H]`` distinct candidates kept at each step (the practical beam width).
     """
@@ -101,12 +103,18 @@ def select_top_b(key: jax.Array, mu: jax.Array, var: jax.Array, n_keep: int):
 
 
 def make_select_wsts(delta: float | jax.Array, covariance: str = "diagonal") -> SelectFn:
-    """WSTS: mean-variance weights on the simplex, then ``n_keep`` draws with replacement from them."""
+    """WSTS: mean-variance weights on the simplex, then ``n_keep`` draws with replacement from them.
+
+    ``covariance``: ``"diagonal"`` (the closed form) or ``"qp"`` (jaxopt's projected gradient on the same
+    diagonal problem, the cross-check; its variances floored as the closed form floors them)."""
+    if covariance not in ("diagonal", "qp"):
+        raise ValueError(f"covariance must be 'diagonal' or 'qp', got {covariance!r}")
 
     def select(key, mu, var, n_keep):
         if covariance == "diagonal":
             weights = portfolio.mean_variance_weights(mu, var, delta)
         else:
+            var = jnp.clip(jnp.nan_to_num(var, nan=portfolio.VAR_FLOOR), portfolio.VAR_FLOOR, portfolio.VAR_CEIL)
             weights = portfolio.mean_variance_weights_qp(mu, jnp.diag(var), delta)
         idx = portfolio.sample_beams(key, weights, n_keep)
         return idx, weights, weights
@@ -132,11 +140,7 @@ class BeamSearch:
     def _moments(self, logits: jax.Array, column: int) -> tuple[jax.Array, jax.Array]:
         """Mean and variance of a column's value under the unfiltered softmax; the stop class is dropped
         without renormalising (TT's ``value_expectation``). logits ``[K]`` -> ``([], [])``."""
-        probs = jax.nn.softmax(logits)[: self.layout.n_bins]
-        centers = self.centers[column]
-        mean = jnp.sum(probs * centers)
-        var = jnp.sum(probs * (centers - mean) ** 2)
-        return mean, var
+        return bin_moments(jax.nn.softmax(logits)[: self.layout.n_bins], self.centers[column])
 
     def _append(self, params, cache, token, position):
         """Decode one token for one beam: (cache, token [], position []) -> (logits [K], cache)."""
@@ -269,7 +273,9 @@ class BeamSearch:
         Returns:
           (first action tokens ``[act_dim]``, :class:`PlanInfo`). The executed trajectory is the final-step
           candidate with the highest rank score: EM-BS's highest expected return (TT's argmax), WSTS's
-          largest portfolio weight (the highest risk-adjusted value; for ``delta = 0`` the highest mean).
+          largest portfolio weight, the candidate the mean-variance portfolio invests most in (weight
+          proportional to ``(mu_j - lambda) / var_j``, so not always the largest ``mu_j - delta/2 var_j``; for
+          ``delta = 0`` the highest mean).
         """
         cfg, lay = self.config, self.layout
         H, B, T = cfg.horizon, cfg.beam_width, lay.transition_dim

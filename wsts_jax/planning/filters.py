@@ -17,14 +17,19 @@ def cdf_filter(logits: jax.Array, threshold: float) -> jax.Array:
 
     With probabilities sorted ascending, ``p_(1) <= ... <= p_(K)`` and cumulative sums ``c_i``, let ``m`` be the
     largest index with ``c_m < threshold`` (0 if there is none); every class with ``p <= p_(m)`` is filtered.
-    Like TT, when no prefix is below the threshold the least likely class(es) are still dropped. The most
-    likely class is never dropped (``c_K = 1 >= threshold``).
+    Like TT, when no prefix is below the threshold the least likely class(es) are still dropped.
+
+    One departure from TT: the most likely class(es) are never dropped. TT relies on ``c_K = 1 >= threshold``
+    for that, which fails when float rounding leaves ``c_K`` just under a threshold of 1, or when the top
+    classes tie (0.5, 0.5 at 0.6): TT then drops every class, and sampling from all ``-1000`` logits is uniform
+    over every class, stop included. Wherever TT keeps a class the two agree.
     """
     probs = jax.nn.softmax(logits)
     sorted_probs = jnp.sort(probs)
     below = jnp.cumsum(sorted_probs) < threshold
     last_below = jnp.argmax(below * jnp.arange(probs.shape[-1]))
-    return jnp.where(probs <= sorted_probs[last_below], FILTERED_LOGIT, logits)
+    drop = (probs <= sorted_probs[last_below]) & (probs < sorted_probs[-1])
+    return jnp.where(drop, FILTERED_LOGIT, logits)
 
 
 def top_k_filter(logits: jax.Array, k: int) -> jax.Array:

@@ -35,6 +35,8 @@ import optax
 #: A zero-variance candidate thus gets a very large but finite weight per unit of excess mean.
 VAR_FLOOR = 1e-12
 VAR_CEIL = 1e30
+#: The cap on ``delta * min(var)`` in the water-filling (see :func:`mean_variance_weights`).
+DC_MAX = 1e30
 
 
 def _even_split(mask: jax.Array) -> jax.Array:
@@ -56,12 +58,14 @@ def mean_variance_weights(
         negative values become ``var_floor``.
       delta: scalar risk aversion (may be traced, e.g. vmapped over). ``delta <= 0`` or NaN gives the
         argmax of ``mu``, ties split evenly; ``delta > 0`` gives the water-filling solution
-        ``w_j = max(0, (mu_j - lam) / (delta var_j))``.
+        ``w_j = max(0, (mu_j - lam) / (delta var_j))``, and ``delta = inf`` its limit, the minimum-variance
+        portfolio.
       var_floor: the lower clamp of ``var`` (default ``VAR_FLOOR = 1e-12``).
 
     Returns:
-      w: [M] float32 (or mu's float dtype), finite, ``w >= 0``, ``sum(w) == 1`` up to rounding. If every
-      candidate is dead (all ``mu`` are ``-inf``/NaN) the weights are uniform.
+      w: [M] float32 (or mu's float dtype; half types are computed in float32), finite, ``w >= 0``,
+      ``sum(w) == 1`` up to rounding. If every candidate is dead (all ``mu`` are ``-inf``/NaN) the weights are
+      uniform.
 
     As ``delta -> 0`` the weights tend to the argmax; as ``delta -> inf`` every candidate becomes active and
     ``w_j -> (1/var_j) / sum_i (1/var_i)`` (the minimum-variance portfolio); once all are active the
@@ -70,9 +74,10 @@ def mean_variance_weights(
     """
     mu = jnp.asarray(mu)
     dtype = mu.dtype if jnp.issubdtype(mu.dtype, jnp.floating) else jnp.float32
-    mu = mu.astype(dtype)
-    var = jnp.asarray(var, dtype)
-    delta = jnp.asarray(delta, dtype)
+    work = jnp.promote_types(dtype, jnp.float32)  # half types would round VAR_FLOOR to 0 and VAR_CEIL to inf
+    mu = mu.astype(work)
+    var = jnp.asarray(var, work)
+    delta = jnp.asarray(delta, work)
 
     mu = jnp.where(jnp.isnan(mu), -jnp.inf, mu)
     alive = jnp.isfinite(mu)  # [M]; +inf handled by its own branch below
@@ -95,7 +100,10 @@ def mean_variance_weights(
     order = jnp.argsort(jnp.where(alive, -x, jnp.inf))  # [M]
     x_s, a_s, alive_s = x[order], a[order], alive[order]
     delta_pos = delta > 0  # NaN -> False
-    dc = jnp.where(delta_pos, delta, 1.0) * c  # safe in the unused branch
+    # Safe in the unused branch; capped so that a huge (or infinite) delta gives the minimum-variance limit, which
+    # it reaches to float precision long before the cap, instead of an overflow or a total whose reciprocal
+    # flushes to zero.
+    dc = jnp.minimum(jnp.where(delta_pos, delta, 1.0) * c, DC_MAX)
     cum_a = jnp.cumsum(a_s)  # [M]
     cum_ax = jnp.cumsum(a_s * x_s)  # [M]
     lam_k = (cum_ax - dc) / jnp.where(cum_a > 0, cum_a, 1.0)  # [M], lam if the top k+1 are active
@@ -104,7 +112,7 @@ def mean_variance_weights(
     lam = lam_k[k_star - 1]
     w_mv = a * jnp.maximum(x - lam, 0.0)  # [M], proportional to (mu - lam)/(delta var)
     total = jnp.sum(w_mv)
-    ok = total > 0  # False only if delta * c underflows relative to the spread of mu
+    ok = jnp.isfinite(total) & (total > 0)  # False only if delta * c underflows relative to the spread of mu
     w_mv = w_mv / jnp.where(ok, total, 1.0)
 
     w_argmax = _even_split(alive & (x == 0.0))
