@@ -163,6 +163,47 @@ def test_a_state_saved_with_its_metadata_beside_it_still_resumes(tmp_path):
                                rtol=1e-5)
 
 
+def test_resume_checks_the_model_and_counts_a_resumed_compile_as_compile(tmp_path):
+    model = toy_model()
+    cfg = EvalConfig(env="toy", physics=None, n_seeds=2, max_steps=8, chunk_steps=4)
+    kw = dict(ref_returns=(0.0, 8.0), progress=False, log=lambda *_: None)
+    out = str(tmp_path / "r.json")
+    evaluate(model, TINY_PLAN, cfg, out, stop_after_chunks=1, **kw)
+    with pytest.raises(ValueError, match="saved by an evaluation of another model"):
+        evaluate(toy_model(seed=1), TINY_PLAN, cfg, out, **kw)
+    import wsts_jax.data.discretizer as disc
+
+    edges = np.array(model.discretizer.edges)
+    edges[model.layout.reward_col] *= 2.0  # same weights, other reward bins (the action bounds unchanged)
+    other_bins = dataclasses.replace(model, discretizer=disc.Discretizer(edges, model.discretizer.kind))
+    with pytest.raises(ValueError, match="another model"):
+        evaluate(other_bins, TINY_PLAN, cfg, out, **kw)
+    resumed = evaluate(model, TINY_PLAN, cfg, out, **kw)[0]
+    # each process's first chunk compiled: the resumed one ran no chunk it did not also compile
+    assert resumed["complete"] and resumed["timing"]["run_steps"] == 0 and resumed["timing"]["run_s"] == 0.0
+
+
+def test_a_seed_names_the_same_episode_in_any_run(tmp_path):
+    model = toy_model()
+    cfg = EvalConfig(env="toy", physics=None, n_seeds=3, max_steps=6, chunk_steps=6)
+    kw = dict(ref_returns=(0.0, 6.0), progress=False, log=lambda *_: None)
+    wide = evaluate(model, TINY_PLAN, cfg, str(tmp_path / "a.json"), **kw)[0]["seeds"]
+    late = evaluate(model, TINY_PLAN, dataclasses.replace(cfg, seed=1, n_seeds=2), str(tmp_path / "b.json"),
+                    **kw)[0]["seeds"]
+    assert [s["seed"] for s in late] == [1, 2]
+    np.testing.assert_allclose([s["return"] for s in late], [s["return"] for s in wide[1:]], rtol=1e-6)
+
+
+def test_delta_sweep_files_never_share_a_name():
+    from wsts_jax.evaluation.evaluate import result_paths
+
+    assert result_paths("r.json", [0.5, 2.0]) == ["r.delta-0.5.json", "r.delta-2.json"]
+    close = result_paths("r.json", [0.1234567, 0.1234568])
+    assert len(set(close)) == 2 and close[0] == "r.delta-0.1234567.json"
+    with pytest.raises(ValueError, match="each delta of a sweep must be given once"):
+        result_paths("r.json", [1.0, 1.0])
+
+
 def _saved_tree(out):
     """The arrays of ``<out>.state.npz`` as a flat list (a template of their own shapes for load_carry)."""
     with np.load(out + ".state.npz") as data:

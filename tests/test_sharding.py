@@ -1,4 +1,5 @@
-"""The evaluation batch sharded over 8 forced CPU devices gives the same results as one device."""
+"""The evaluation batch sharded over 8 forced CPU devices gives the same results as one device, and a run cut on 8
+devices resumes on one."""
 
 import json
 import os
@@ -34,6 +35,11 @@ SCRIPT = textwrap.dedent("""
         res = evaluate(model, plan, cfg, f"{sys.argv[1]}/r{n}{attention}.json", deltas=[0.5, 2.0],
                        ref_returns=(0.0, 8.0), progress=False, log=lambda *_: None, n_devices=n)
         out[f"{n}{attention}"] = [[s["return"] for s in r["seeds"]] for r in res] + [[r["n_devices"] for r in res]]
+    # cut on 8 devices (6 episodes padded to 8), resumed on 1
+    kw = dict(deltas=[0.5, 2.0], ref_returns=(0.0, 8.0), progress=False, log=lambda *_: None)
+    evaluate(model, TINY_PLAN, cfg, f"{sys.argv[1]}/cut.json", n_devices=8, stop_after_chunks=1, **kw)
+    res = evaluate(model, TINY_PLAN, cfg, f"{sys.argv[1]}/cut.json", n_devices=1, **kw)
+    out["resumed"] = [[s["return"] for s in r["seeds"]] for r in res] + [[r["n_devices"] for r in res]]
     print(json.dumps(out))
 """)
 
@@ -43,7 +49,8 @@ def test_sharded_evaluation_equals_single_device(tmp_path):
     one = out["1None"]
     assert one[-1] == [1, 1] and out["8None"][-1] == out["8fused_layers"][-1] == [8, 8]
     assert len(one[0]) == 3 and len(one[1]) == 3  # 2 deltas x 3 seeds = 6 episodes, padded to 8 and dropped
-    for eight in (out["8None"], out["8fused_layers"]):
+    assert out["resumed"][-1] == [1, 1]
+    for eight in (out["8None"], out["8fused_layers"], out["resumed"]):
         for a, b in zip(one[:-1], eight[:-1], strict=True):
             assert all(abs(x - y) <= 1e-4 * max(1.0, abs(x)) for x, y in zip(a, b, strict=True)), (a, b)
 

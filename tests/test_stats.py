@@ -199,6 +199,12 @@ def test_load_results_and_errors(tmp_path):
     (tmp_path / "wrong.json").write_text(json.dumps(wrong))
     with pytest.raises(ValueError, match=r"wrong\.json: key 'planner'"):
         report.load_results([tmp_path / "wrong.json"])
+    for value in (None, "80", float("nan"), True):
+        nulled = json.loads(json.dumps(SYNTHETIC[0]))
+        nulled["seeds"][2]["score"] = value
+        (tmp_path / "null.json").write_text(json.dumps(nulled))
+        with pytest.raises(ValueError, match=r"null\.json: seeds\[2\]\['score'\] must be a finite number"):
+            report.load_results([tmp_path / "null.json"])
 
 
 def test_results_of_one_cell_merge_only_when_disjoint_and_alike(tmp_path):
@@ -247,6 +253,13 @@ def test_load_results_skips_resume_state_and_names_binary_files(tmp_path):
 def test_bootstrap_needs_replicates(reps):
     with pytest.raises(ValueError, match=f"reps = {reps}: expected an integer >= 1"):
         stats.stratified_bootstrap_ci({"a": [1.0, 2.0]}, stats.aggregate_mean, reps=reps)
+
+
+def test_bootstrap_names_a_bad_shape_or_chunk():
+    with pytest.raises(ValueError, match=r"scores of shape \[3\]: expected a \[n_runs, n_tasks\] matrix"):
+        stats.stratified_bootstrap_ci(np.array([1.0, 2.0, 3.0]), stats.aggregate_mean, reps=10)
+    with pytest.raises(ValueError, match="chunk = 0: expected an integer >= 1"):
+        stats.stratified_bootstrap_ci({"a": [1.0, 2.0]}, stats.aggregate_mean, reps=10, chunk=0)
 
 
 def _is_png(path):

@@ -62,9 +62,12 @@ def load_carry_meta(path: str) -> dict | None:
         return json.loads(data[_META].tobytes().decode()) if _META in data.files else None
 
 
-def load_carry(path: str, template: Any) -> Any:
+def load_carry(path: str, template: Any, batch: int | None = None) -> Any:
     """Inverse of :func:`save_carry` (the carry; its meta: :func:`load_carry_meta`), checked leaf by leaf against
-    ``template``'s shapes and dtypes."""
+    ``template``'s shapes and dtypes.
+
+    ``batch``: the template's leading (episode) axis; saved arrays with more rows than that are cut to it (states
+    that older versions saved with the padding episodes of their device count)."""
     leaves, treedef = jax.tree_util.tree_flatten(template)
     with np.load(path, allow_pickle=False) as data:
         names = [name for name in data.files if name != _META]
@@ -73,6 +76,8 @@ def load_carry(path: str, template: Any) -> Any:
         restored = []
         for i, want in enumerate(leaves):
             got = data[f"leaf_{i:05d}"]
+            if batch is not None and got.ndim and got.shape[0] > batch and got.shape[1:] == np.shape(want)[1:]:
+                got = got[:batch]
             if got.shape != np.shape(want) or got.dtype != np.asarray(want).dtype:
                 raise InputError(f"{path}: array {i} is {got.dtype}{list(got.shape)}, expected "
                                  f"{np.asarray(want).dtype}{list(np.shape(want))}")
@@ -81,10 +86,15 @@ def load_carry(path: str, template: Any) -> Any:
 
 
 def result_paths(out: str, deltas: list[float] | None) -> list[str]:
+    """``[out]``, or for a sweep of several deltas one file per delta, ``<stem>.delta-<d>.json``: ``d`` as ``%g``
+    where that reads back as the same number, else in full (``repr``), so two deltas never share a file."""
     if not deltas or len(deltas) == 1:
         return [out]
     stem = out[:-5] if out.endswith(".json") else out
-    return [f"{stem}.delta-{d:g}.json" for d in deltas]
+    paths = [f"{stem}.delta-{d:g}.json" if float(f"{d:g}") == d else f"{stem}.delta-{d!r}.json" for d in deltas]
+    if len(set(paths)) != len(paths):
+        raise InputError(f"deltas {deltas}: each delta of a sweep must be given once")
+    return paths
 
 
 def _finished_results(paths: list[str], expected: dict[str, Any]) -> list[dict] | None:
@@ -167,10 +177,14 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     # The result files record those dtypes as None, so that `wsts-jax report` merges a run that named float32
     # with one that did not.
     recorded = {**planner_dict, **dict.fromkeys(defaults)}
+    # An episode's keys come from its seed alone (jax.random.PRNGKey(seed)), so a seed names the same episode
+    # whichever run it is in; "episode_keys" keeps states and results of the older derivation (fold_in of the
+    # run's first seed) from being mixed with these.
     settings = {"planner": planned, "eval": to_dict(eval_cfg), "deltas": deltas,
-                "model": to_dict(model.config), "temperature": model.temperature}
+                "model": to_dict(model.config), "temperature": model.temperature, "episode_keys": "PRNGKey(seed)"}
     fingerprint = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
-    model_digest = content_digest(jax.tree_util.tree_leaves(model.params))  # report: which model
+    # which model (report, resume): its weights and its discretizer's edges
+    model_digest = content_digest([*jax.tree_util.tree_leaves(model.params), np.asarray(model.discretizer.edges)])
     state_path = out + ".state.npz"
     meta_path = out + ".state.json"  # where states saved before their metadata moved into the npz kept it
     paths = result_paths(out, deltas if n_deltas > 1 else None)
@@ -191,9 +205,13 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     seeds = np.concatenate([seeds, eval_cfg.seed + n_seeds + np.arange(pad)])  # padding episodes, dropped later
     batch_deltas = np.concatenate([np.repeat(np.asarray(deltas, np.float32), n_seeds),
                                    np.full(pad, deltas[0], np.float32)])
-    keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(eval_cfg.seed), s))(jnp.asarray(seeds))
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
     carry = jax.vmap(lambda k, d: init_carry(env, layout, planner_cfg.context_transitions, k, d))(
         keys, jnp.asarray(batch_deltas))
+    # A state holds the real episodes only ([total] rows), so a run resumes on another number of devices: the
+    # padding episodes (whose results are dropped) start afresh.
+    episodes = lambda tree: jax.tree_util.tree_map(lambda x: x[:total], tree)  # noqa: E731
+    fresh = carry
     carry = shard_batch(carry, mesh)
     params = replicate(model.params, mesh)
 
@@ -209,7 +227,12 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
         if meta.get("fingerprint") != fingerprint:
             raise InputError(f"{state_path}: saved by an evaluation with other settings; delete it or use the "
                              f"same settings (saved {meta.get('settings')}, now {settings})")
-        carry = shard_batch(load_carry(state_path, carry), mesh)
+        if meta.get("model_digest", model_digest) != model_digest:  # (states of older versions record none)
+            raise InputError(f"{state_path}: saved by an evaluation of another model (digest "
+                             f"{meta['model_digest']}, this one {model_digest}); delete it or evaluate that model")
+        restored = load_carry(state_path, episodes(fresh), batch=total)
+        carry = shard_batch(jax.tree_util.tree_map(lambda r, f: jnp.concatenate([r, f[total:]]), restored, fresh),
+                            mesh)
         steps_done, timing = meta["steps_done"], meta["timing"]
         # a state saved before run_steps was recorded: every chunk after the first was a run chunk
         timing.setdefault("run_steps", max(steps_done - eval_cfg.chunk_steps, 0))
@@ -250,16 +273,17 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
         carry = run_chunk(params, carry)
         carry.episode_return.block_until_ready()
         seconds = time.perf_counter() - t0
-        # the first chunk of a process includes the compile; it is recorded apart from the run time
-        compiling = chunks == 0 and timing["run_s"] == 0.0
+        # the first chunk of a process (a resumed one too) includes the compile; recorded apart from the run time
+        compiling = chunks == 0
         timing["compile_s" if compiling else "run_s"] += seconds
         if not compiling:
             timing["run_steps"] += eval_cfg.chunk_steps  # steps the scan computed
         steps_done = min(steps_done + eval_cfg.chunk_steps, eval_cfg.max_steps)  # the env stops at max_steps
         chunks += 1
         timing["env_steps_per_s"] = timing["run_steps"] * total / max(timing["run_s"], 1e-9)
-        save_carry(state_path, carry, {"fingerprint": fingerprint, "settings": settings, "steps_done": steps_done,
-                                       "timing": timing})
+        save_carry(state_path, episodes(carry), {"fingerprint": fingerprint, "settings": settings,
+                                                 "model_digest": model_digest, "steps_done": steps_done,
+                                                 "timing": timing})
         for path, result in zip(paths, results(False), strict=True):
             write_json_atomic(path, result)
         mean_return = float(jnp.mean(carry.episode_return[:total]))

@@ -12,6 +12,7 @@ Extra keys are kept. ``score`` is the D4RL normalized score (``stats.normalized_
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Iterable, Mapping, Sequence
 
@@ -47,6 +48,9 @@ def validate_result(result: Mapping, source: str = "<result>") -> dict:
         for key in REQUIRED_SEED_KEYS:
             if not isinstance(s, Mapping) or key not in s:
                 raise InputError(f"{source}: seeds[{i}] missing key {key!r}")
+            value = s[key]
+            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+                raise InputError(f"{source}: seeds[{i}][{key!r}] must be a finite number, got {value!r}")
     return dict(result)
 
 

@@ -3,8 +3,10 @@
 Written for ONE episode (one seed); :func:`make_rollout` vmaps it over a batch of seeds (and deltas). An
 episode that ends early keeps stepping with frozen state and masked return, so the batch never changes shape.
 
-The context is TT's: the last ``K = context_transitions`` real transitions ``[obs, action, reward, value
-placeholder]`` discretized (the executed action, the observed reward), plus the current observation.
+The context is TT's: a buffer of the last ``K = context_transitions`` real transitions ``[obs, action, reward,
+value placeholder]`` discretized (the executed action, the observed reward), then the current observation,
+cropped like TT's to at most ``K * T - 1`` tokens by whole transitions: the planner sees the last ``K - 1``
+transitions and the current observation.
 """
 
 from __future__ import annotations

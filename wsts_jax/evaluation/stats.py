@@ -129,7 +129,12 @@ def stratified_bootstrap_ci(
         raise InputError(f"reps = {reps!r}: expected an integer >= 1 (bootstrap replicates)")
     if not 0 < ci < 1:
         raise InputError(f"ci = {ci!r}: expected a coverage in (0, 1)")
+    if not (isinstance(chunk, int | np.integer) and chunk >= 1):
+        raise InputError(f"chunk = {chunk!r}: expected an integer >= 1 (replicates per batch)")
     scores = _as_matrix(score_dict)  # [n_runs, n_tasks]
+    if scores.ndim != 2 or 0 in scores.shape:
+        raise InputError(f"scores of shape {list(scores.shape)}: expected a [n_runs, n_tasks] matrix (or a dict of "
+                         "task -> runs), both positive")
     n_runs, n_tasks = scores.shape
     rng = np.random.default_rng(seed)
     task_cols = np.arange(n_tasks)
