@@ -92,7 +92,7 @@ class Discretizer:
         Ids outside ``[0, N-1]`` (e.g. the stop token ``N``) are clipped into range.
         """
         k = tokens.shape[-1]
-        return _decode(self.centers[start : start + k], tokens, self.n_bins)
+        return decode_bins(self.centers[start : start + k], tokens, self.n_bins)
 
     def encode_column(self, x: Any, column: Any) -> Any:
         """Values ``[...]`` of one column -> bin ids ``int32 [...]`` (``column`` static or traced)."""
@@ -287,8 +287,9 @@ def bin_moments(probs: Any, centers: Any) -> tuple[Any, Any]:
     return mean, (probs * (centers - mean[..., None]) ** 2).sum(-1)
 
 
-def _decode(centers: Any, tokens: Any, n_bins: int) -> Any:
-    """``centers [k, N]``, ``tokens [..., k]`` -> ``centers[d, tokens[..., d]]``."""
+def decode_bins(centers: Any, tokens: Any, n_bins: int) -> Any:
+    """``centers [k, N]``, ``tokens [..., k]`` -> ``centers[d, tokens[..., d]]``; tokens clipped to the bins (a
+    stop token decodes as the last bin, as TT clips)."""
     k = tokens.shape[-1]
     if _use_numpy(tokens, centers):
         tokens = np.clip(np.asarray(tokens), 0, n_bins - 1)

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from wsts_jax.configs import ModelConfig, PlannerConfig
+from wsts_jax.data.discretizer import decode_bins
 from wsts_jax.errors import InputError
 from wsts_jax.planning.beam_search import BeamSearch, PlanInfo, make_select_wsts, select_top_b
 from wsts_jax.planning.decoder import Decoder, gpt_decoder, naive_decoder, resolve_share_prefix
@@ -27,8 +28,7 @@ def decode_tokens(centers: jax.Array, tokens: jax.Array, columns: slice | jax.Ar
 
     centers ``[T, N]``, tokens ``[n]`` for the ``n`` columns selected by ``columns``.
     """
-    cols = jnp.arange(centers.shape[0])[columns]
-    return centers[cols, jnp.clip(tokens, 0, centers.shape[1] - 1)]
+    return decode_bins(centers[columns], tokens, centers.shape[1])
 
 
 def make_planner(config: PlannerConfig, layout: TokenLayout, centers: jax.Array, decoder: Decoder,
