@@ -114,8 +114,7 @@ def make_select_wsts(delta: float | jax.Array, covariance: str = "diagonal") -> 
         if covariance == "diagonal":
             weights = portfolio.mean_variance_weights(mu, var, delta)
         else:
-            var = jnp.clip(jnp.nan_to_num(var, nan=portfolio.VAR_FLOOR), portfolio.VAR_FLOOR, portfolio.VAR_CEIL)
-            weights = portfolio.mean_variance_weights_qp(mu, jnp.diag(var), delta)
+            weights = portfolio.mean_variance_weights_qp(mu, jnp.diag(portfolio.clamp_variance(var)), delta)
         idx = portfolio.sample_beams(key, weights, n_keep)
         return idx, weights, weights
 

@@ -39,6 +39,11 @@ VAR_CEIL = 1e30
 DC_MAX = 1e30
 
 
+def clamp_variance(var: jax.Array, var_floor: float = VAR_FLOOR) -> jax.Array:
+    """``var`` clamped to ``[var_floor, VAR_CEIL]``, NaN (and negative) variances to ``var_floor``; same shape."""
+    return jnp.clip(jnp.where(jnp.isnan(var), var_floor, var), var_floor, VAR_CEIL)
+
+
 def _even_split(mask: jax.Array) -> jax.Array:
     """Uniform weights over ``mask`` ([M] bool, at least one True assumed), zeros elsewhere."""
     m = mask.astype(jnp.float32)
@@ -82,8 +87,7 @@ def mean_variance_weights(
     mu = jnp.where(jnp.isnan(mu), -jnp.inf, mu)
     alive = jnp.isfinite(mu)  # [M]; +inf handled by its own branch below
     pos_inf = mu == jnp.inf  # [M]
-    var = jnp.where(jnp.isnan(var), var_floor, var)
-    var = jnp.clip(var, var_floor, VAR_CEIL)
+    var = clamp_variance(var, var_floor)
 
     # Shift by the max alive mean for stability: the simplex constraint makes the optimum shift-invariant.
     mu_max = jnp.max(jnp.where(alive, mu, -jnp.inf))
