@@ -119,7 +119,7 @@ class Discretizer:
         renormalising, as TT does for reward and value expectations.
         """
         probs, centers = self._probs_and_centers(probs, column)
-        return bin_moments(probs, centers)[0]
+        return bin_mean(probs, centers)
 
     def variance(self, probs: Any, column: Any) -> Any:
         """``Var = sum_i p_i (c_i - E)^2`` with ``E = expectation(probs, column)``; ``probs [..., N] -> [...]``.
@@ -279,11 +279,17 @@ def _encode(edges: Any, x: Any) -> Any:
     return jnp.clip(idx, 0, n_bins - 1).astype(jnp.int32).reshape(x.shape)
 
 
+def bin_mean(probs: Any, centers: Any) -> Any:
+    """Mean of a value that is ``centers[i]`` with probability ``probs[..., i]``, the probabilities used as given
+    (TT's convention: no renormalising); ``probs [..., N]``, ``centers [N]`` -> ``[...]``. numpy in, numpy out;
+    jax in, jax out."""
+    return (probs * centers).sum(-1)
+
+
 def bin_moments(probs: Any, centers: Any) -> tuple[Any, Any]:
-    """Mean and variance of a value that is ``centers[i]`` with probability ``probs[..., i]``, the probabilities
-    used as given (TT's convention: no renormalising); ``probs [..., N]``, ``centers [N]`` -> ``([...], [...])``.
-    numpy in, numpy out; jax in, jax out (the planner's moments use it under jit)."""
-    mean = (probs * centers).sum(-1)
+    """Mean (:func:`bin_mean`) and variance of the same value, ``([...], [...])``; the planner's moments use it
+    under jit."""
+    mean = bin_mean(probs, centers)
     return mean, (probs * (centers - mean[..., None]) ** 2).sum(-1)
 
 
