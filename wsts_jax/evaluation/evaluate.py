@@ -62,12 +62,12 @@ def load_carry_meta(path: str) -> dict | None:
         return json.loads(data[_META].tobytes().decode()) if _META in data.files else None
 
 
-def load_carry(path: str, template: Any, batch: int | None = None) -> Any:
+def load_carry(path: str, template: Any, trim_rows: bool = False) -> Any:
     """Inverse of :func:`save_carry` (the carry; its meta: :func:`load_carry_meta`), checked leaf by leaf against
     ``template``'s shapes and dtypes.
 
-    ``batch``: the template's leading (episode) axis; saved arrays with more rows than that are cut to it (states
-    that older versions saved with the padding episodes of their device count)."""
+    ``trim_rows``: saved arrays with more rows (leading axis) than the template's leaf are cut to its rows
+    (states that older versions saved with the padding episodes of their device count)."""
     leaves, treedef = jax.tree_util.tree_flatten(template)
     with np.load(path, allow_pickle=False) as data:
         names = [name for name in data.files if name != _META]
@@ -76,8 +76,9 @@ def load_carry(path: str, template: Any, batch: int | None = None) -> Any:
         restored = []
         for i, want in enumerate(leaves):
             got = data[f"leaf_{i:05d}"]
-            if batch is not None and got.ndim and got.shape[0] > batch and got.shape[1:] == np.shape(want)[1:]:
-                got = got[:batch]
+            rows = np.shape(want)[:1]
+            if trim_rows and rows and got.ndim and got.shape[1:] == np.shape(want)[1:] and got.shape[0] > rows[0]:
+                got = got[: rows[0]]
             if got.shape != np.shape(want) or got.dtype != np.asarray(want).dtype:
                 raise InputError(f"{path}: array {i} is {got.dtype}{list(got.shape)}, expected "
                                  f"{np.asarray(want).dtype}{list(np.shape(want))}")
@@ -230,7 +231,7 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
         if meta.get("model_digest", model_digest) != model_digest:  # (states of older versions record none)
             raise InputError(f"{state_path}: saved by an evaluation of another model (digest "
                              f"{meta['model_digest']}, this one {model_digest}); delete it or evaluate that model")
-        restored = load_carry(state_path, episodes(fresh), batch=total)
+        restored = load_carry(state_path, episodes(fresh), trim_rows=True)
         carry = shard_batch(jax.tree_util.tree_map(lambda r, f: jnp.concatenate([r, f[total:]]), restored, fresh),
                             mesh)
         steps_done, timing = meta["steps_done"], meta["timing"]
