@@ -35,27 +35,62 @@ PARAMS_DIR = "params"
 
 
 def save_params(directory: str, params) -> None:
-    """Save a parameter tree to ``directory`` atomically (written beside it, then renamed into place)."""
+    """Save a parameter tree to ``directory`` atomically: written beside it (``<directory>.tmp``), then renamed
+    into place. An older checkpoint there is first moved aside to ``<directory>.old`` and deleted only once the
+    new one is in place, so a kill at any point leaves one complete checkpoint (:func:`load_params` falls back to
+    ``.old`` when ``directory`` itself is missing)."""
     import orbax.checkpoint as ocp
 
     directory = os.path.abspath(directory)
-    tmp = directory + ".tmp"
+    tmp, old = directory + ".tmp", directory + ".old"
     if os.path.exists(tmp):
         shutil.rmtree(tmp)
     checkpointer = ocp.StandardCheckpointer()
     checkpointer.save(tmp, jax.tree_util.tree_map(np.asarray, params))
     checkpointer.wait_until_finished()
     if os.path.exists(directory):
-        shutil.rmtree(directory)
+        if os.path.exists(old):
+            shutil.rmtree(old)
+        os.replace(directory, old)
     os.replace(tmp, directory)
+    if os.path.exists(old):
+        shutil.rmtree(old)
 
 
 def load_params(directory: str):
+    """The parameter tree :func:`save_params` wrote to ``directory`` (or, if a re-save was cut between its two
+    renames, the previous one it had moved to ``<directory>.old``)."""
     import orbax.checkpoint as ocp
 
+    directory = os.path.abspath(directory)
+    if not os.path.isdir(directory) and os.path.isdir(directory + ".old"):
+        directory += ".old"
     if not os.path.isdir(directory):
         raise FileNotFoundError(f"{directory}: no parameter checkpoint (expected an orbax directory)")
-    return ocp.StandardCheckpointer().restore(os.path.abspath(directory))
+    return ocp.StandardCheckpointer().restore(directory)
+
+
+def check_params(config: ModelConfig, params, where: str) -> None:
+    """Raise :class:`InputError` unless ``params`` has exactly the tree and shapes ``config`` makes, naming
+    ``where`` (the checkpoint), the first differing parameter and both shapes."""
+    from wsts_jax.model.gpt import init_params
+
+    expected = jax.eval_shape(lambda: init_params(config, jax.random.PRNGKey(0)))
+    flat_expected = {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_leaves_with_path(expected)}
+    try:
+        flat_got = {jax.tree_util.keystr(k): np.shape(v) for k, v in jax.tree_util.tree_leaves_with_path(params)}
+    except Exception as err:  # not a tree of arrays at all
+        raise InputError(f"{where}: not a parameter tree ({err})") from None
+    missing = sorted(set(flat_expected) - set(flat_got))
+    extra = sorted(set(flat_got) - set(flat_expected))
+    if missing or extra:
+        raise InputError(f"{where}: the parameters do not match the model config {config}: missing "
+                         f"{missing[:5]}{' ...' if len(missing) > 5 else ''}, unexpected "
+                         f"{extra[:5]}{' ...' if len(extra) > 5 else ''}")
+    for key, shape in flat_expected.items():
+        if tuple(flat_got[key]) != tuple(shape):
+            raise InputError(f"{where}: parameter {key} has shape {list(flat_got[key])}, but the model config "
+                             f"expects {list(shape)} ({config})")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,5 +158,6 @@ def load_model(directory: str) -> TrainedModel:
         raise InputError(f"{directory}: discretizer is [{discretizer.transition_dim} columns, {discretizer.n_bins} "
                          f"bins] but the model expects [{config.transition_dim}, {config.n_bins}]")
     params = load_params(os.path.join(directory, PARAMS_DIR))
+    check_params(config, params, f"{directory} ({MODEL_JSON} + {PARAMS_DIR}/)")
     return TrainedModel(config=config, params=params, discretizer=discretizer,
                         temperature=float(meta["temperature"]), metadata=meta.get("metadata", {}))
