@@ -17,6 +17,7 @@ import functools
 import json
 import os
 import time
+import warnings
 from typing import Any
 
 import jax
@@ -91,12 +92,26 @@ def _check_same_run(out_dir: str, record: dict) -> None:
 
 
 def _trim_metrics(path: str, step: int) -> None:
-    """After a resume, drop logged chunks past the restored step (they will be recomputed)."""
+    """After a resume, drop logged chunks past the restored step (they will be recomputed), and any line that is
+    not a JSON object (a kill can cut the line being appended), with a warning naming the file and lines."""
     if not os.path.exists(path):
         return
+    kept, bad = [], []
     with open(path) as f:
-        lines = [line for line in f if line.strip() and json.loads(line).get("step", 0) <= step]
-    write_text_atomic(path, "".join(lines))
+        for number, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                entry = json.loads(line)
+            except json.JSONDecodeError:
+                entry = None
+            if not isinstance(entry, dict):
+                bad.append(number)
+            elif entry.get("step", 0) <= step:
+                kept.append(line if line.endswith("\n") else line + "\n")
+    if bad:
+        warnings.warn(f"{path}: dropped unreadable line(s) {bad} (cut by a kill?)", stacklevel=2)
+    write_text_atomic(path, "".join(kept))
 
 
 def prepare(dataset: OfflineDataset, data_cfg: DataConfig):
