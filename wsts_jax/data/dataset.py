@@ -248,6 +248,13 @@ def _as_float32(array: Any, where: str, key: str) -> np.ndarray:
     if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)
             or array.dtype == np.bool_):
         raise DatasetError(f"{where}: key '{key}': expected a float array, got dtype {array.dtype}")
+    if np.issubdtype(array.dtype, np.floating) and np.finfo(array.dtype).max > np.finfo(np.float32).max:
+        with np.errstate(invalid="ignore"):
+            too_big = np.isfinite(array) & (np.abs(array) > np.finfo(np.float32).max)
+        if too_big.any():
+            first = tuple(int(i) for i in np.argwhere(too_big)[0])
+            raise DatasetError(f"{where}: key '{key}': expected values within float32's range (|x| <= 3.4e38), "
+                               f"got {array[first]:g} at index {first[0] if len(first) == 1 else first}")
     return np.ascontiguousarray(array, dtype=np.float32)
 
 
@@ -476,6 +483,13 @@ def _load_minari(path: str) -> OfflineDataset:
                 continue
             term = _as_flags(ep["terminations"], path, f"{name}/terminations")
             trunc = _as_flags(ep["truncations"], path, f"{name}/truncations")
+            for key, flags in (("terminations", term), ("truncations", trunc)):
+                early = np.flatnonzero(flags[:-1])
+                if early.size:  # a Minari episode ends at its last step only
+                    raise DatasetError(
+                        f"{path}: key '{name}/{key}': expected a flag at the episode's last step only "
+                        f"(index {steps - 1}), got one at index {int(early[0])}"
+                    )
             if not (term[-1] or trunc[-1]):
                 trunc = trunc.copy()
                 trunc[-1] = True
