@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from wsts_jax.errors import InputError
 from wsts_jax.io import atomic_path, write_text_atomic
 
 KINDS = ("quantile", "uniform")
@@ -166,12 +167,16 @@ class Discretizer:
             with np.load(npz_path, allow_pickle=False) as data:
                 edges = np.asarray(data["edges"], np.float32)
         except (OSError, ValueError, KeyError) as err:
-            raise ValueError(f"{directory}: cannot load a discretizer ({_NPZ_NAME} + {_JSON_NAME}): {err}") from None
-        expected = (header.get("transition_dim"), header.get("n_bins", -2) + 1)
-        if header.get("kind") not in KINDS or edges.ndim != 2 or tuple(edges.shape) != expected:
-            raise ValueError(
-                f"{directory}: discretizer header {header} does not match edges of shape {list(edges.shape)}"
-            )
+            raise InputError(f"{directory}: cannot load a discretizer ({_NPZ_NAME} + {_JSON_NAME}): {err}") from None
+        ints = ("transition_dim", "n_bins")
+        if (not isinstance(header, dict) or header.get("kind") not in KINDS
+                or not all(isinstance(header.get(k), int) and not isinstance(header.get(k), bool) for k in ints)):
+            raise InputError(f"{json_path}: expected a JSON object with 'kind' in {list(KINDS)} and integer "
+                             f"'transition_dim' and 'n_bins', got {header!r}")
+        expected = (header["transition_dim"], header["n_bins"] + 1)
+        if edges.ndim != 2 or tuple(edges.shape) != expected:
+            raise InputError(f"{directory}: discretizer header {header} expects edges of shape {list(expected)}, "
+                             f"{_NPZ_NAME} holds {list(edges.shape)}")
         return from_edges(edges, header["kind"])
 
 
