@@ -33,6 +33,7 @@ from wsts_jax.data import (
     split_holdout,
 )
 from wsts_jax.data.discretizer import from_edges
+from wsts_jax.errors import InputError
 from wsts_jax.types import TokenLayout
 
 # --------------------------------------------------------------------------------------------------------------
@@ -358,6 +359,29 @@ def test_error_minari_bad_episode(tmp_path):
     assert "episode_0/observations" in msg and "expected 4 rows" in msg
 
 
+def test_error_minari_flag_before_the_last_step(tmp_path):
+    """A Minari episode ends at its last step: an earlier termination would split it (and give its first part
+    the terminal penalty) silently."""
+    root = write_minari(tmp_path / "mini", toy_dataset())
+    main = os.path.join(root, "data", "main_data.hdf5")
+    with h5py.File(main, "a") as f:
+        steps = f["episode_0/actions"].shape[0]
+        flags = np.zeros(steps, bool)
+        flags[0] = True
+        del f["episode_0/terminations"]
+        f["episode_0"].create_dataset("terminations", data=flags)
+    msg = load_error(root)
+    assert "episode_0/terminations" in msg and "index 0" in msg and f"last step only (index {steps - 1})" in msg
+
+
+def test_error_values_beyond_float32(tmp_path):
+    arrays = random_d4rl_arrays()
+    arrays["observations"] = arrays["observations"].astype(np.float64)
+    arrays["observations"][3, 1] = 1e39  # finite in the file, inf once stored as float32
+    msg = load_error(write_h5(tmp_path / "big.hdf5", arrays))
+    assert "big.hdf5" in msg and "'observations'" in msg and "float32's range" in msg and "(3, 1)" in msg
+
+
 def test_error_not_a_minari_directory(tmp_path):
     (tmp_path / "empty").mkdir()
     msg = load_error(tmp_path / "empty")
@@ -479,6 +503,16 @@ def test_discretizer_save_load(tmp_path):
     np.testing.assert_array_equal(back.edges, disc.edges)
     with pytest.raises(ValueError, match="non-decreasing"):
         from_edges(disc.edges[:, ::-1])
+
+
+@pytest.mark.parametrize("header", ['[1, 2]', '{"kind": "quantile", "n_bins": "16", "transition_dim": 3}',
+                                    '{"kind": "other", "n_bins": 16, "transition_dim": 3}',
+                                    '{"kind": "uniform", "n_bins": 8, "transition_dim": 3}'])
+def test_discretizer_bad_header_names_the_file(tmp_path, header):
+    fit_uniform(np.random.default_rng(5).normal(size=(300, 3)).astype(np.float32), 16).save(tmp_path / "disc")
+    (tmp_path / "disc" / "discretizer.json").write_text(header)
+    with pytest.raises(InputError, match="discretizer"):
+        Discretizer.load(tmp_path / "disc")
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -10,11 +10,12 @@ import pytest
 
 from wsts_jax.configs import DataConfig, ModelConfig, TrainConfig
 from wsts_jax.data import OfflineDataset
-from wsts_jax.model.checkpoint import load_model
+from wsts_jax.errors import InputError
+from wsts_jax.model.checkpoint import load_model, load_params, save_params
 from wsts_jax.model.gpt import init_params
 from wsts_jax.training import calibration
 from wsts_jax.training.core import column_weights, decay_mask, learning_rate_schedule, schedule_steps, token_loss
-from wsts_jax.training.loop import train
+from wsts_jax.training.loop import _trim_metrics, train
 
 TINY_MODEL = ModelConfig(n_layer=1, n_head=2, n_embd=32, dropout=0.0)
 TINY_DATA = DataConfig(n_bins=10, seq_transitions=3, holdout_fraction=0.2)
@@ -65,6 +66,16 @@ def test_loss_weights_by_target_column():
     # 9 targets at positions 0..8 hold columns 1,2,3,4,0,1,2,3,4 -> weights 1,5,1,1,1,1,5,1,1 (mean 17/9).
     loss = token_loss(jnp.zeros((1, 9, 4)), jnp.zeros((1, 9), jnp.int32), w)
     np.testing.assert_allclose(loss, np.log(4) * 17 / 9, rtol=1e-6)
+    # A different cross-entropy at every position, so that weighting by the input's column (off by one) or by
+    # the position's own index gives another loss: the target class's logit is p at position p.
+    logits = jnp.zeros((1, 9, 4)).at[0, :, 0].set(jnp.arange(9.0))
+    ce = np.log(np.exp(np.arange(9.0)) + 3) - np.arange(9.0)
+    target_columns = (np.arange(9) + 1) % 5
+    expected = np.mean(ce * np.asarray(w)[target_columns])
+    loss = token_loss(logits, jnp.zeros((1, 9), jnp.int32), w)
+    np.testing.assert_allclose(loss, expected, rtol=1e-5)
+    for wrong in (np.arange(9) % 5, (np.arange(9) + 2) % 5):  # the input's column, two ahead
+        assert abs(float(loss) - np.mean(ce * np.asarray(w)[wrong])) > 1e-3
 
 
 def test_temperature_scaling_recovers_a_known_temperature():
@@ -137,3 +148,56 @@ def test_resume_with_other_settings_is_an_error(tmp_path, trained):
     other.rewards[0] += 1.0  # one reward changed: other data, same shapes and configs
     with pytest.raises(ValueError, match="trained on other data"):
         train(other, out, TINY_DATA, TINY_MODEL, cfg, **quiet)
+
+
+def test_load_model_checks_the_parameters_against_model_json(tmp_path, trained):
+    """A model.json that does not describe the saved weights is an error at load time naming the parameter."""
+    out, _, _ = trained
+    import shutil
+
+    copy = str(tmp_path / "m")
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("train_state"))
+    meta = json.load(open(os.path.join(copy, "model.json")))
+    meta["model"]["n_embd"] = 16
+    json.dump(meta, open(os.path.join(copy, "model.json"), "w"))
+    shapes = r"m \(model.json \+ params/\): parameter .* has shape \[128\].*expects \[64\]"  # the MLP's 4 x n_embd
+    with pytest.raises(InputError, match=shapes):
+        load_model(copy)
+    meta["model"].update(n_embd=32, n_layer=2)
+    json.dump(meta, open(os.path.join(copy, "model.json"), "w"))
+    with pytest.raises(InputError, match=r"missing \[\"\['block_1'\]"):
+        load_model(copy)
+
+
+def test_params_resave_cut_between_renames_keeps_a_checkpoint(tmp_path, trained, monkeypatch):
+    """save_params over an existing checkpoint: a kill after the old one is moved aside and before the new one
+    is renamed in leaves the old one, which load_params still finds."""
+    _, model, _ = trained
+    target = str(tmp_path / "params")
+    save_params(target, model.params)
+    real_replace = os.replace
+
+    def cut(src, dst):
+        if src.endswith(".tmp"):
+            raise KeyboardInterrupt("killed")
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", cut)
+    with pytest.raises(KeyboardInterrupt):
+        save_params(target, jax.tree_util.tree_map(lambda x: x + 1, model.params))
+    monkeypatch.setattr(os, "replace", real_replace)
+    assert not os.path.exists(target) and os.path.isdir(target + ".old")
+    for a, b in zip(jax.tree_util.tree_leaves(load_params(target)), jax.tree_util.tree_leaves(model.params),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+    save_params(target, model.params)  # the next save completes and clears the leftovers
+    assert sorted(os.listdir(tmp_path)) == ["params"]
+
+
+def test_resume_drops_a_metrics_line_cut_by_a_kill(tmp_path):
+    path = str(tmp_path / "metrics.jsonl")
+    with open(path, "w") as f:
+        f.write('{"step": 50, "train/loss": 1.0}\n{"step": 100, "train/loss": 0.9}\n{"step": 150, "train/lo')
+    with pytest.warns(UserWarning, match=r"metrics.jsonl: dropped unreadable line\(s\) \[3\]"):
+        _trim_metrics(path, 100)
+    assert [json.loads(line)["step"] for line in open(path)] == [50, 100]
