@@ -538,8 +538,9 @@ def test_token_store_layout_and_stop_padding():
 
 def test_windows_shapes_shift_and_end_of_episode():
     ep, disc, store = toy_store(seq_transitions=3)
-    inputs, targets = gather_windows(store, jnp.arange(store.n_windows))
-    assert inputs.shape == targets.shape == (5, 3 * 5 - 1) and inputs.dtype == jnp.int32
+    inputs, targets, mask = gather_windows(store, jnp.arange(store.n_windows))
+    assert inputs.shape == targets.shape == mask.shape == (5, 3 * 5 - 1) and inputs.dtype == jnp.int32
+    assert bool(mask.all())  # no max_path_length: every position counts
     inputs, targets = np.asarray(inputs), np.asarray(targets)
     np.testing.assert_array_equal(inputs[:, 1:], targets[:, :-1])  # targets = inputs shifted by one
     tok = disc.encode(ep.rows)
@@ -553,16 +554,42 @@ def test_windows_shapes_shift_and_end_of_episode():
     assert (full[10:] == 10).all()
 
 
+def test_loss_mask_is_tts_max_path_length_rule():
+    """TT's DiscretizedDataset: a window starting at episode step ``t`` masks, over its flattened inputs, every
+    token of a row at step ``t + r > max_path_length - 1``. Checked against that rule written out for every window
+    of episodes of 3 and 2 steps with max_path_length 3 (the first episode is 'timed out' at the limit)."""
+    ep = split_episodes(toy_dataset(), discount=0.5)
+    disc = fit_uniform(ep.rows, 10)
+    seq, T, limit = 3, 5, 3
+    store = make_token_store(ep, disc, seq, max_path_length=limit)
+    _, _, mask = gather_windows(store, jnp.arange(store.n_windows))
+    steps = [0, 1, 2, 0, 1]  # each window's start step within its episode
+    for w, t in enumerate(steps):
+        row_ok = np.array([t + r <= limit - 1 for r in range(seq)])
+        expected = np.repeat(row_ok, T)[:-1]  # TT: mask = mask.view(-1)[:-1], aligned with the inputs
+        np.testing.assert_array_equal(np.asarray(mask[w]), expected, err_msg=f"window {w} (start step {t})")
+    assert not bool(mask.all()) and bool(mask[3].all())  # the 2-step episode's padding (steps 2, 3) counts
+    # The loss counts masked positions as zeros in the mean, as TT's (loss * mask).mean().
+    from wsts_jax.training.core import token_loss
+
+    logits = jax.random.normal(jax.random.PRNGKey(0), (5, seq * T - 1, 11))
+    inputs, targets, mask = gather_windows(store, jnp.arange(5))
+    ce = -np.take_along_axis(np.asarray(jax.nn.log_softmax(logits)), np.asarray(targets)[..., None], -1)[..., 0]
+    weights = jnp.asarray([1.0, 2.0, 3.0, 4.0, 5.0])
+    expected = np.mean(ce * np.asarray(weights)[(np.arange(seq * T - 1) + 1) % T] * np.asarray(mask))
+    np.testing.assert_allclose(token_loss(logits, targets, weights, mask), expected, rtol=1e-5)
+
+
 def test_sample_batch_every_start_reachable_under_jit():
     _, _, store = toy_store(seq_transitions=2)
-    all_inputs, _ = gather_windows(store, jnp.arange(store.n_windows))
+    all_inputs, _, _ = gather_windows(store, jnp.arange(store.n_windows))
     every = {tuple(row) for row in np.asarray(all_inputs)}
     assert len(every) == store.n_windows  # distinct windows
 
     @jax.jit
     def epoch(store, key):
         def step(carry, k):
-            x, y = sample_batch(store, k, 64)
+            x, y, _ = sample_batch(store, k, 64)
             return carry + (x == y).sum(), (x, y)
 
         return jax.lax.scan(step, jnp.zeros((), jnp.int32), jax.random.split(key, 8))
@@ -573,7 +600,7 @@ def test_sample_batch_every_start_reachable_under_jit():
     assert sampled == every
     np.testing.assert_array_equal(np.asarray(xs)[..., 1:], np.asarray(ys)[..., :-1])
     # New-style typed keys work too.
-    x, _ = jax.jit(sample_batch, static_argnums=2)(store, jax.random.key(1), 4)
+    x, _, _ = jax.jit(sample_batch, static_argnums=2)(store, jax.random.key(1), 4)
     assert x.shape == (4, 9)
 
 

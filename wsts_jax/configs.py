@@ -79,11 +79,13 @@ class DataConfig:
     discount: float = 0.99  # gamma of the reward-to-go column
     termination_penalty: float = -100.0  # replaces the reward at true terminals (None-like: 0 disables)
     seq_transitions: int = 10  # transitions per training window (block size = seq_transitions * T - 1)
+    max_path_length: int | None = 1000  # TT's: no loss where the input lies at episode step >= this (None: all)
     holdout_fraction: float = 0.05  # fraction of episodes held out for calibration / validation
     seed: int = 0  # seed of the held-out split
 
     def __post_init__(self):
         _check_fields(self, {"n_bins": _POSITIVE_INT, "discount": _DISCOUNT, "seq_transitions": _POSITIVE_INT,
+                             "max_path_length": _POSITIVE_INT,
                              "holdout_fraction": (lambda x: _number(x) and 0 <= x < 1, "a fraction in [0, 1)")})
 
 

@@ -7,7 +7,14 @@ Layout of ``TokenStore.tokens [R, T]``: for each episode in order, its ``L_e`` r
 therefore reads stop rows, never the next episode.
 
 A window flattened row-major is ``L = seq_transitions * T`` tokens; the model is trained on
-``inputs = window[:-1]`` and ``targets = window[1:]`` (``L - 1`` tokens each, TT's block size).
+``inputs = window[:-1]`` and ``targets = window[1:]`` (``L - 1`` tokens each, TT's block size), with a loss mask
+``[L - 1]`` over the inputs' rows (TT's ``DiscretizedDataset``): ``loss_rows`` marks the store rows at episode step
+``< max_path_length``, so the stop padding after an episode of ``max_path_length`` steps (a 1000-step timeout)
+is no target, except the first stop token, whose input is the episode's last token, as in TT. Stop padding after
+a shorter episode stays in the loss.
+
+TT starts a window at every step but an episode's last (``range(length - 1)``); here the last step starts one too
+(its real transition, then stop rows), so each episode has one window more.
 """
 
 from __future__ import annotations
@@ -30,12 +37,15 @@ class TokenStore:
     starts: ``[S] int32`` row index of every valid window start.
     seq_transitions: static, rows per window.
     n_bins: static, N (the stop token's value).
+    loss_rows: ``[R] bool`` whether a row's tokens, as inputs, count in the loss (episode step
+      ``< max_path_length``); ``None``: all rows count.
     """
 
     tokens: jax.Array
     starts: jax.Array
     seq_transitions: int = struct.field(pytree_node=False)
     n_bins: int = struct.field(pytree_node=False)
+    loss_rows: jax.Array | None = None
 
     @property
     def transition_dim(self) -> int:
@@ -87,8 +97,17 @@ def build_store_tokens(
     return tokens, starts.astype(np.int32)
 
 
+def store_row_steps(lengths: np.ndarray, seq_transitions: int) -> np.ndarray:
+    """Episode step of every store row ``[R]``: ``0 .. L_e + seq_transitions - 2`` for episode ``e``'s rows and
+    its stop padding."""
+    lengths = np.asarray(lengths, np.int64)
+    padded = lengths + seq_transitions - 1
+    return _ranges(np.zeros_like(padded), padded)
+
+
 def make_token_store(
-    episodes: Episodes, discretizer: Discretizer, seq_transitions: int, *, device: Any = None
+    episodes: Episodes, discretizer: Discretizer, seq_transitions: int, *, max_path_length: int | None = None,
+    device: Any = None,
 ) -> TokenStore:
     """Encode ``episodes.rows`` with ``discretizer`` and lay them out for sampling (see module docstring).
 
@@ -96,6 +115,8 @@ def make_token_store(
       episodes: rows ``[N, T]``.
       discretizer: fitted on rows of the same width T.
       seq_transitions: rows per window (``DataConfig.seq_transitions``, TT: 10).
+      max_path_length: rows at episode step ``>=`` this are no loss inputs (``DataConfig.max_path_length``,
+        TT: 1000); ``None``: every row counts.
       device: optional ``jax.Device`` for the arrays (default: jax's default device).
     """
     if discretizer.transition_dim != episodes.transition_dim:
@@ -108,27 +129,38 @@ def make_token_store(
     rows = np.asarray(episodes.rows)[_ranges(episodes.starts, episodes.lengths)]  # episodes in order, [N, T]
     raw = np.asarray(discretizer.encode(rows))
     tokens, starts = build_store_tokens(raw, episodes.lengths, seq_transitions, discretizer.n_bins)
+    loss_rows = None
+    if max_path_length is not None:
+        loss_rows = store_row_steps(episodes.lengths, seq_transitions) < max_path_length
     put = (lambda a: jax.device_put(a, device)) if device is not None else jnp.asarray
     return TokenStore(
-        tokens=put(tokens), starts=put(starts), seq_transitions=seq_transitions, n_bins=discretizer.n_bins
+        tokens=put(tokens), starts=put(starts), loss_rows=None if loss_rows is None else put(loss_rows),
+        seq_transitions=seq_transitions, n_bins=discretizer.n_bins,
     )
 
 
-def gather_windows(store: TokenStore, window_ids: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Windows ``window_ids [B]`` (indices into ``store.starts``) -> ``(inputs, targets)`` int32 ``[B, L-1]``."""
+def gather_windows(store: TokenStore, window_ids: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Windows ``window_ids [B]`` (indices into ``store.starts``) -> ``(inputs, targets)`` int32 ``[B, L-1]`` and
+    the loss mask ``[B, L-1]`` bool (an input's row in ``store.loss_rows``; all true without it)."""
     rows = store.starts[window_ids]  # [B]
-    t = store.transition_dim
+    t, seq = store.transition_dim, store.seq_transitions
 
     def one(row):
-        return jax.lax.dynamic_slice(store.tokens, (row, 0), (store.seq_transitions, t))  # [seq, T]
+        return jax.lax.dynamic_slice(store.tokens, (row, 0), (seq, t))  # [seq, T]
 
     windows = jax.vmap(one)(rows).astype(jnp.int32)  # [B, seq, T]
-    flat = windows.reshape(windows.shape[0], store.seq_transitions * t)  # [B, L] row-major
-    return flat[:, :-1], flat[:, 1:]
+    flat = windows.reshape(windows.shape[0], seq * t)  # [B, L] row-major
+    if store.loss_rows is None:
+        mask = jnp.ones(flat[:, :-1].shape, bool)
+    else:
+        row_mask = jax.vmap(lambda row: jax.lax.dynamic_slice(store.loss_rows, (row,), (seq,)))(rows)  # [B, seq]
+        mask = jnp.repeat(row_mask, t, axis=1)[:, :-1]  # every input token takes its row's flag
+    return flat[:, :-1], flat[:, 1:], mask
 
 
-def sample_batch(store: TokenStore, key: jax.Array, batch_size: int) -> tuple[jax.Array, jax.Array]:
-    """Uniform windows with replacement: ``(inputs [B, L-1], targets [B, L-1])`` int32, pure jnp.
+def sample_batch(store: TokenStore, key: jax.Array, batch_size: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Uniform windows with replacement: ``(inputs [B, L-1], targets [B, L-1])`` int32 and their loss mask
+    ``[B, L-1]`` bool (:func:`gather_windows`), pure jnp.
 
     Every start in ``store.starts`` has probability ``1/S`` per draw. ``batch_size`` must be static under jit;
     the store is an ordinary pytree argument (or closed-over constant), so this runs inside a jitted

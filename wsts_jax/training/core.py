@@ -98,20 +98,22 @@ def column_weights(model_config: ModelConfig, train_config: TrainConfig) -> jax.
     return w.at[lay.reward_col].set(train_config.reward_weight).at[lay.value_col].set(train_config.value_weight)
 
 
-def token_loss(logits: jax.Array, targets: jax.Array, weights: jax.Array) -> jax.Array:
-    """TT's loss: mean over all positions (stop tokens included) of column-weighted cross-entropy.
+def token_loss(logits: jax.Array, targets: jax.Array, weights: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    """TT's loss: column-weighted cross-entropy times the loss mask, averaged over all positions (masked ones
+    count as zeros, as TT's ``(loss * mask).mean()``; stop tokens are ordinary targets).
 
-    logits ``[B, L, K]``, targets ``[B, L]``, weights ``[T]``; target position ``p`` holds column
-    ``(p + 1) mod T`` of its window.
+    logits ``[B, L, K]``, targets ``[B, L]``, weights ``[T]``, mask ``[B, L]`` bool (``None``: all ones); target
+    position ``p`` holds column ``(p + 1) mod T`` of its window.
     """
     ce = optax.softmax_cross_entropy_with_integer_labels(logits, targets)  # [B, L]
     columns = (jnp.arange(targets.shape[-1]) + 1) % weights.shape[0]
-    return jnp.mean(ce * weights[columns])
+    weighted = ce * weights[columns]
+    return jnp.mean(weighted if mask is None else jnp.where(mask, weighted, 0.0))
 
 
-def loss_fn(params, model: GPT, inputs, targets, weights, dropout_key, deterministic: bool = False):
+def loss_fn(params, model: GPT, inputs, targets, mask, weights, dropout_key, deterministic: bool = False):
     logits = model.apply({"params": params}, inputs, deterministic=deterministic, rngs={"dropout": dropout_key})
-    return token_loss(logits, targets, weights)
+    return token_loss(logits, targets, weights, mask)
 
 
 # ---- steps ---------------------------------------------------------------------------------------------------
@@ -125,10 +127,10 @@ def train_step(state: TrainState, store: TokenStore, model: GPT, tx: optax.Gradi
     compiler partitions the forward/backward and all-reduces the gradients); None on one device.
     """
     key, key_batch, key_dropout = jax.random.split(state.key, 3)
-    inputs, targets = sample_batch(store, key_batch, batch_size)
+    inputs, targets, mask = sample_batch(store, key_batch, batch_size)
     if batch_sharding is not None:
-        inputs, targets = jax.lax.with_sharding_constraint((inputs, targets), batch_sharding)
-    loss, grads = jax.value_and_grad(loss_fn)(state.params, model, inputs, targets, weights, key_dropout)
+        inputs, targets, mask = jax.lax.with_sharding_constraint((inputs, targets, mask), batch_sharding)
+    loss, grads = jax.value_and_grad(loss_fn)(state.params, model, inputs, targets, mask, weights, key_dropout)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     metrics = {"train/loss": loss, "train/grad_norm": optax.global_norm(grads)}
@@ -146,9 +148,10 @@ def train_steps(state: TrainState, store: TokenStore, model: GPT, tx: optax.Grad
     return state, jax.tree_util.tree_map(jnp.mean, metrics)
 
 
-def eval_loss(params, model: GPT, inputs: jax.Array, targets: jax.Array, weights: jax.Array) -> jax.Array:
-    """Deterministic (no dropout) loss on fixed windows."""
-    return loss_fn(params, model, inputs, targets, weights, jax.random.PRNGKey(0), deterministic=True)
+def eval_loss(params, model: GPT, inputs: jax.Array, targets: jax.Array, mask: jax.Array,
+              weights: jax.Array) -> jax.Array:
+    """Deterministic (no dropout) loss on fixed windows (``inputs, targets, mask`` of ``gather_windows``)."""
+    return loss_fn(params, model, inputs, targets, mask, weights, jax.random.PRNGKey(0), deterministic=True)
 
 
 def init_train_state(params, tx: optax.GradientTransformation, key: jax.Array) -> TrainState:

@@ -122,9 +122,10 @@ def prepare(dataset: OfflineDataset, data_cfg: DataConfig):
     return discretizer, train_eps, holdout_eps
 
 
-def holdout_windows(holdout_eps, discretizer: Discretizer, seq_transitions: int, max_windows: int):
-    """Up to ``max_windows`` evenly spaced held-out windows: (inputs, targets) ``[n, L - 1]``."""
-    store = make_token_store(holdout_eps, discretizer, seq_transitions)
+def holdout_windows(holdout_eps, discretizer: Discretizer, seq_transitions: int, max_windows: int,
+                    max_path_length: int | None = None):
+    """Up to ``max_windows`` evenly spaced held-out windows: (inputs, targets, loss mask) ``[n, L - 1]``."""
+    store = make_token_store(holdout_eps, discretizer, seq_transitions, max_path_length=max_path_length)
     ids = np.unique(np.linspace(0, store.n_windows - 1, min(max_windows, store.n_windows)).astype(np.int32))
     return gather_windows(store, jnp.asarray(ids))
 
@@ -152,7 +153,8 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
     model_cfg = dataclasses.replace(base, obs_dim=dataset.obs_dim, act_dim=dataset.act_dim, n_bins=data_cfg.n_bins,
                                     seq_transitions=data_cfg.seq_transitions)
     discretizer, train_eps, holdout_eps = prepare(dataset, data_cfg)
-    store = make_token_store(train_eps, discretizer, data_cfg.seq_transitions)
+    store = make_token_store(train_eps, discretizer, data_cfg.seq_transitions,
+                             max_path_length=data_cfg.max_path_length)
     warmup, final, total = schedule_steps(train_cfg, store.n_windows)
     chunk = max(1, min(train_cfg.steps_per_call, total))
     total = -(-total // chunk) * chunk  # whole compiled chunks
@@ -233,13 +235,14 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
 
     report = {"temperature": 1.0}
     if holdout_eps.n_episodes > 0:
-        inputs, targets = holdout_windows(holdout_eps, discretizer, data_cfg.seq_transitions, calibration_windows)
+        inputs, targets, mask = holdout_windows(holdout_eps, discretizer, data_cfg.seq_transitions,
+                                                calibration_windows, data_cfg.max_path_length)
         logits = jax.jit(lambda p, x: model.apply({"params": p}, x))(state.params, inputs)
         # calibrate on real tokens only: the stop padding after an episode's end is trivially predictable
         flat_logits, flat_targets = logits.reshape(-1, logits.shape[-1]), targets.reshape(-1)
-        real = np.asarray(flat_targets != model_cfg.n_bins)
+        real = np.asarray((flat_targets != model_cfg.n_bins) & mask.reshape(-1))
         report = calibration.calibration_report(flat_logits[real], flat_targets[real])
-        report["holdout/loss"] = float(eval_loss(state.params, model, inputs, targets, weights))
+        report["holdout/loss"] = float(eval_loss(state.params, model, inputs, targets, mask, weights))
         write_json_atomic(os.path.join(out_dir, "calibration.json"), report)
         log(f"[train] calibration: temperature {report['temperature']:.3f}, NLL {report['nll_before']:.4f} -> "
             f"{report['nll_after']:.4f}, ECE {report['ece_before']:.4f} -> {report['ece_after']:.4f}")
