@@ -211,10 +211,22 @@ def load_policy(directory: str) -> tuple[PolicyConfig, dict, dict]:
     path = os.path.join(directory, POLICY_JSON)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{directory}: not a policy directory (missing {POLICY_JSON})")
-    with open(path, encoding="utf-8") as f:
-        meta = json.load(f)
-    if "config" not in meta:
-        raise InputError(f"{path}: missing key 'config'")
-    config = PolicyConfig(**meta["config"])
+    try:
+        with open(path, encoding="utf-8") as f:
+            meta = json.load(f)
+    except json.JSONDecodeError as err:
+        raise InputError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
+        raise InputError(f"{path}: expected a JSON object with a 'config' object (PolicyConfig's fields)")
+    fields = {f.name for f in dataclasses.fields(PolicyConfig)}
+    unknown = sorted(set(meta["config"]) - fields)
+    missing = sorted({"algo", "obs_dim", "act_dim"} - set(meta["config"]))
+    if unknown or missing:
+        raise InputError(f"{path}: key 'config': unknown fields {unknown}, missing fields {missing} "
+                         f"(expected a subset of {sorted(fields)})")
+    try:
+        config = PolicyConfig(**meta["config"])
+    except InputError as err:
+        raise InputError(f"{path}: key 'config': {err}") from None
     tree = load_params(os.path.join(directory, PARAMS_DIR))
     return config, tree, meta.get("metadata", {})
