@@ -34,7 +34,7 @@ from wsts_jax.data.episodes import episode_returns
 from wsts_jax.envs import make_env
 from wsts_jax.envs.functional import FunctionalEnv
 from wsts_jax.errors import InputError
-from wsts_jax.io import atomic_path
+from wsts_jax.io import atomic_path, content_digest
 
 KINDS = ("random", "medium", "expert", "medium-expert", "medium-replay")
 INFO_KEYS = ("qpos", "qvel", "action_log_probs")
@@ -132,13 +132,27 @@ def rollout_policies(env: FunctionalEnv, policies: Sequence[Policy], rows: Seque
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
-def _policies_for(kind: str, policy, env: FunctionalEnv) -> list[Policy]:
+def _checked_policy(directory, env: FunctionalEnv, env_name: str) -> Policy:
+    """:func:`policy_from_dir`, checked against the env: the network's observation and action sizes, and the env
+    the policy's metadata says it was trained in (when it says)."""
+    config, _, meta = pol.load_policy(directory)
+    sizes = (env.obs_dim, env.act_dim)
+    if (config.obs_dim, config.act_dim) != sizes:
+        raise InputError(f"{directory}: a policy for observations of {config.obs_dim} and actions of "
+                         f"{config.act_dim}, but {env_name!r} has {sizes[0]} and {sizes[1]}")
+    trained_in = meta.get("env")
+    if isinstance(trained_in, str) and trained_in != env_name:
+        raise InputError(f"{directory}: policy.json says it was trained in {trained_in!r}, not {env_name!r}")
+    return policy_from_dir(directory)
+
+
+def _policies_for(kind: str, policy, env: FunctionalEnv, env_name: str) -> list[Policy]:
     if kind == "random":
         return [random_policy(env)]
     if policy is None:
         raise InputError(f"dataset kind {kind!r} needs a behaviour policy")
     items = list(policy) if isinstance(policy, (list, tuple)) else [policy]
-    items = [policy_from_dir(p) if isinstance(p, (str, os.PathLike)) else p for p in items]
+    items = [_checked_policy(p, env, env_name) if isinstance(p, (str, os.PathLike)) else p for p in items]
     if kind in ("medium", "expert") and len(items) != 1:
         raise InputError(f"dataset kind {kind!r} takes one policy, got {len(items)}")
     if kind == "medium-expert" and len(items) != 2:
@@ -185,7 +199,10 @@ def generate_dataset(env_name: str, kind: str, policy=None, n_transitions: int =
         raise InputError(f"n_transitions must be >= 1, got {n_transitions}")
     if env is None:
         env = make_env(env_name, None if env_name == "toy" else physics)
-    items = _policies_for(kind, policy, env)
+    items = _policies_for(kind, policy, env, env_name)
+    if n_transitions < len(items):
+        raise InputError(f"{env_name}-{kind}: n_transitions (--n) = {n_transitions} gives no row to some of its "
+                         f"{len(items)} behaviour policies; need at least {len(items)}")
     rows = _shares(n_transitions, len(items))
     if n_streams is None:
         n_streams = min(DEFAULT_STREAMS, len(items) * streams_for(max(rows), env.max_steps))
@@ -252,9 +269,27 @@ def dataset_path(cache_dir: str | os.PathLike, env_name: str, kind: str, physics
 
 def cached_dataset(cache_dir: str | os.PathLike, env_name: str, kind: str, policy=None,
                    n_transitions: int = 1_000_000, seed: int = 0, physics: str | None = "gym", **kwargs) -> str:
-    """The path of the cached dataset, generating and writing it first if it is not there yet."""
+    """The path of the cached dataset, generating and writing it first if it is not there yet.
+
+    The file records a digest of what made it (the behaviour policies' names and parameters, ``n_streams``, the
+    env's step limit) as its ``generation_key`` attribute; a cached file made otherwise is an error naming it,
+    never silently reused."""
     path = dataset_path(cache_dir, env_name, kind, physics, n_transitions, seed)
-    if not os.path.isfile(path):
-        dataset = generate_dataset(env_name, kind, policy, n_transitions, seed, physics, **kwargs)
-        write_dataset(path, dataset)
+    env = kwargs.get("env")
+    if env is None:
+        env = kwargs["env"] = make_env(env_name, None if env_name == "toy" else physics)
+    items = _policies_for(kind, policy, env, env_name)
+    leaves = [np.asarray(leaf) for p in items for leaf in jax.tree_util.tree_leaves(p.params)]
+    names = np.frombuffer(json.dumps([p.name for p in items]).encode(), np.uint8)
+    key = content_digest([names, np.asarray([kwargs.get("n_streams") or -1, env.max_steps]), *leaves])
+    if os.path.isfile(path):
+        with h5py.File(path, "r") as f:
+            found = f.attrs.get("generation_key")
+        if found != key:
+            raise InputError(f"{path}: a cached dataset made by other policies or settings (generation_key "
+                             f"{found!r}, these give {key!r}); delete it or use another cache directory")
+        return path
+    dataset = generate_dataset(env_name, kind, items if kind != "random" else None, n_transitions, seed, physics,
+                               **kwargs)
+    write_dataset(path, dataset, {"generation_key": key})
     return path
