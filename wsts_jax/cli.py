@@ -225,8 +225,21 @@ def behaviour_policies(root: str, env: str, kind: str):
                          + ("; the toy's offline data comes from `wsts-jax demo` (PD controllers: "
                             "<out>/toy-mixed.hdf5), and --dataset random works here" if env == "toy" else ""))
     refs_path = os.path.join(base, "reference_returns.json")
-    record = json.load(open(refs_path)) if os.path.exists(refs_path) else {}
+    record = {}
+    if os.path.exists(refs_path):
+        try:
+            with open(refs_path, encoding="utf-8") as f:
+                record = json.load(f)
+        except json.JSONDecodeError as err:
+            raise InputError(f"{refs_path}: not valid JSON ({err})") from None
+        if not isinstance(record, dict):
+            raise InputError(f"{refs_path}: expected a JSON object, got {type(record).__name__}")
+        if isinstance(record.get("env"), str) and record["env"] != env:
+            raise InputError(f"{refs_path}: reference returns measured in {record['env']!r}, not {env!r}")
     refs, physics = record.get("reference_returns"), record.get("physics")
+    if refs is not None and not (isinstance(refs, dict) and all(
+            isinstance(refs.get(k), int | float) and not isinstance(refs.get(k), bool) for k in ("random", "expert"))):
+        raise InputError(f"{refs_path}: key 'reference_returns': expected numbers 'random' and 'expert', got {refs!r}")
     if kind == "random":
         return None, refs, physics
     if kind in ("medium", "expert"):
@@ -264,8 +277,10 @@ def cmd_generate(args) -> int:
     print(f"generate: {n} transitions of {args.env}-{args.dataset}{where} in one compiled rollout; "
           "no progress until it ends (minutes on a CPU for D4RL's sizes)", flush=True)
     start = time.perf_counter()
+    if args.env == "toy" and args.physics not in (None, "none"):
+        raise InputError(f"--physics {args.physics!r}: the toy env has one physics; leave --physics out")
     dataset = generate_dataset(args.env, args.dataset, policy, n, args.seed, physics, reference_returns=refs)
-    write_dataset(args.out, dataset)
+    write_dataset(args.out, dataset, {"ref_physics": recorded_physics} if refs and recorded_physics else None)
     print(f"generate: wrote {args.out} in {time.perf_counter() - start:.0f} s")
     print(dataset.summary())
     return 0
