@@ -20,9 +20,23 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from wsts_jax.errors import InputError
 
 
+def multi_process_configured(environ=os.environ) -> bool:
+    """Whether the environment describes a multi-process run: ``JAX_COORDINATOR_ADDRESS`` set, or a SLURM job
+    step (``srun``: ``SLURM_STEP_NODELIST`` set) of more than one task. A single task, or a SLURM allocation's
+    shell outside ``srun``, is not one."""
+    if environ.get("JAX_COORDINATOR_ADDRESS"):
+        return True
+    try:
+        tasks = int(environ.get("SLURM_NTASKS", "1"))
+    except ValueError:
+        return False
+    return tasks > 1 and bool(environ.get("SLURM_STEP_NODELIST"))
+
+
 def initialize_distributed() -> None:
-    """``jax.distributed.initialize()`` when a multi-process run is configured; a no-op otherwise."""
-    if os.environ.get("JAX_COORDINATOR_ADDRESS") or os.environ.get("SLURM_NTASKS"):
+    """``jax.distributed.initialize()`` when a multi-process run is configured (:func:`multi_process_configured`);
+    a no-op otherwise."""
+    if multi_process_configured():
         jax.distributed.initialize()
 
 
