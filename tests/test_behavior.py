@@ -32,6 +32,7 @@ from wsts_jax.behavior import policies as pol
 from wsts_jax.behavior.rollout import d4rl_flags
 from wsts_jax.data import load_dataset
 from wsts_jax.envs import make_env
+from wsts_jax.errors import InputError
 
 MAX_STEPS = 20
 
@@ -184,6 +185,63 @@ def test_dataset_cache_makes_a_dataset_once(toy, tmp_path):
     assert os.path.getmtime(path) == mtime
     with pytest.raises(ValueError):
         dataset_path(tmp_path, "toy", "medium-random", None, 1, 0)
+
+
+def test_dataset_cache_refuses_a_file_made_by_other_policies(toy, tmp_path):
+    coast, push = linear(toy, 0.0, "coast"), linear(toy, 1.0, "push")
+    path = cached_dataset(tmp_path, "toy", "expert", push, 40, 1, env=toy, n_streams=2)
+    assert cached_dataset(tmp_path, "toy", "expert", push, 40, 1, env=toy, n_streams=2) == path
+    with pytest.raises(InputError, match="made by other policies or settings"):
+        cached_dataset(tmp_path, "toy", "expert", coast, 40, 1, env=toy, n_streams=2)
+    with pytest.raises(InputError, match="made by other policies or settings"):
+        cached_dataset(tmp_path, "toy", "expert", push, 40, 1, env=toy, n_streams=4)
+
+
+def test_fewer_rows_than_policies_is_an_error(toy):
+    snaps = [linear(toy, b, f"s{i}") for i, b in enumerate((-0.5, 0.0, 0.5))]
+    with pytest.raises(InputError, match=r"--n\) = 2 gives no row to some of its 3 behaviour policies"):
+        generate_dataset("toy", "medium-replay", snaps, 2, seed=0, n_streams=3, env=toy)
+
+
+def _save_toy_policy(directory, obs_dim=2, act_dim=1, metadata=None):
+    config = pol.PolicyConfig(algo="ppo", obs_dim=obs_dim, act_dim=act_dim)
+    return pol.save_policy(str(directory), config, {"policy": {"w": np.zeros((obs_dim, act_dim), np.float32)}},
+                           metadata)
+
+
+def test_policy_directories_are_checked_against_the_env(toy, tmp_path):
+    wrong_size = _save_toy_policy(tmp_path / "p11", obs_dim=11, act_dim=3)
+    with pytest.raises(InputError, match=r"p11: a policy for observations of 11 and actions of 3, but 'toy' has 2 "
+                                         r"and 1"):
+        generate_dataset("toy", "expert", wrong_size, 10, seed=0, n_streams=1, env=toy)
+    other_env = _save_toy_policy(tmp_path / "hop", metadata={"env": "hopper"})
+    with pytest.raises(InputError, match="hop: policy.json says it was trained in 'hopper', not 'toy'"):
+        generate_dataset("toy", "expert", other_env, 10, seed=0, n_streams=1, env=toy)
+
+
+def test_malformed_policy_json_names_the_file(tmp_path):
+    import json
+
+    directory = _save_toy_policy(tmp_path / "p")
+    path = os.path.join(directory, "policy.json")
+    record = json.load(open(path))
+    record["config"]["hidden"] = [64]
+    json.dump(record, open(path, "w"))
+    with pytest.raises(InputError, match=r"policy.json: key 'config': unknown fields \['hidden'\]"):
+        load_policy(directory)
+    open(path, "w").write("{not json")
+    with pytest.raises(InputError, match="policy.json: not valid JSON"):
+        load_policy(directory)
+
+
+def test_multi_process_detection():
+    from wsts_jax.sharding import multi_process_configured
+
+    assert not multi_process_configured({})
+    assert multi_process_configured({"JAX_COORDINATOR_ADDRESS": "10.0.0.1:1234"})
+    assert not multi_process_configured({"SLURM_NTASKS": "1", "SLURM_STEP_NODELIST": "n1"})  # one task
+    assert not multi_process_configured({"SLURM_NTASKS": "4"})  # an allocation's shell, outside srun
+    assert multi_process_configured({"SLURM_NTASKS": "4", "SLURM_STEP_NODELIST": "n[1-2]"})
 
 
 def test_evaluate_policy_counts_whole_episodes(toy):

@@ -102,3 +102,14 @@ def test_generate_random_dataset_and_missing_policies(tmp_path, capsys):
     assert cli.main(["generate", "--env", "toy", "--dataset", "medium", "--out", str(tmp_path / "m.hdf5"),
                      "--policies", str(tmp_path)]) == 2
     assert "no behaviour policies" in (err := capsys.readouterr().err) and "wsts-jax demo" in err
+    assert cli.main(["generate", "--env", "toy", "--dataset", "random", "--n", "10", "--physics", "brax",
+                     "--out", str(tmp_path / "b.hdf5")]) == 2
+    assert "--physics 'brax': the toy env has one physics" in capsys.readouterr().err
+    (tmp_path / "refs" / "toy").mkdir(parents=True)
+    refs = tmp_path / "refs" / "toy" / "reference_returns.json"
+    for text, message in (("{not json", "not valid JSON"), ('{"env": "hopper"}', "measured in 'hopper', not 'toy'"),
+                          ('{"reference_returns": {"random": "low"}}', "expected numbers 'random' and 'expert'")):
+        refs.write_text(text)
+        assert cli.main(["generate", "--env", "toy", "--dataset", "random", "--n", "10", "--policies",
+                         str(tmp_path / "refs"), "--out", str(tmp_path / "r.hdf5")]) == 2
+        assert "reference_returns.json" in (err := capsys.readouterr().err) and message in err, err
