@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
@@ -39,8 +40,13 @@ def validate_result(result: Mapping, source: str = "<result>") -> dict:
             raise InputError(f"{source}: missing key {key!r}")
     if result["planner"] not in PLANNERS:
         raise InputError(f"{source}: key 'planner' must be one of {PLANNERS}, got {result['planner']!r}")
-    if result["delta"] is not None and not isinstance(result["delta"], int | float):
-        raise InputError(f"{source}: key 'delta' must be a number or null, got {result['delta']!r}")
+    for key in ("dataset", "env"):
+        if not isinstance(result[key], str) or not result[key]:
+            raise InputError(f"{source}: key {key!r} must be a non-empty string, got {result[key]!r}")
+    delta = result["delta"]
+    if delta is not None and (isinstance(delta, bool) or not isinstance(delta, int | float)
+                              or not math.isfinite(delta)):
+        raise InputError(f"{source}: key 'delta' must be a finite number or null, got {delta!r}")
     seeds = result["seeds"]
     if not isinstance(seeds, list) or not seeds:
         raise InputError(f"{source}: key 'seeds' must be a non-empty list")
@@ -51,6 +57,10 @@ def validate_result(result: Mapping, source: str = "<result>") -> dict:
             value = s[key]
             if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
                 raise InputError(f"{source}: seeds[{i}][{key!r}] must be a finite number, got {value!r}")
+    seed_ids = [s["seed"] for s in seeds]
+    repeated = sorted({x for x in seed_ids if seed_ids.count(x) > 1})
+    if repeated:
+        raise InputError(f"{source}: key 'seeds' lists seed(s) {repeated} more than once; each seed is one episode")
     return dict(result)
 
 
@@ -91,8 +101,8 @@ def _merge(into: dict, other: Mapping, key) -> dict:
 
     Refused (an InputError naming both files) where the results were normalized differently (env, physics,
     reference returns), ran other settings (up to :data:`_MERGE_FREE`), or share a seed while coming from the
-    same model (``model_digest``; files without one count as the same model): the same run passed twice. Runs
-    of different models on the same seeds are independent and merge.
+    same model (``model_digest``; a file without one may be of any model): the same run passed twice. Runs of
+    two recorded, different models on the same seeds are independent and merge.
     """
     a, b = into.get("source", "<result>"), other.get("source", "<result>")
     for name in ("env", "physics", "reference_returns"):
@@ -109,14 +119,44 @@ def _merge(into: dict, other: Mapping, key) -> dict:
                 raise InputError(f"{key}: {a} and {b} differ in {section} {[k for k, _, _ in diff]} "
                                  f"({[old for _, old, _ in diff]} vs {[new for _, _, new in diff]}); "
                                  "only results of the same settings are merged into one cell")
-    if into.get("model_digest") == other.get("model_digest"):
+    digests = (into.get("model_digest"), other.get("model_digest"))
+    if None in digests or digests[0] == digests[1]:  # a file without a digest may be the same run
         both = sorted({int(s["seed"]) for s in into["seeds"]} & {int(s["seed"]) for s in other["seeds"]})
         if both:
-            same = "the same model" if into.get("model_digest") else "files that record no model digest"
+            same = "the same model" if None not in digests else "files of which one records no model digest"
             raise InputError(f"{key}: seeds {both} are in both {a} and {b}, from {same}: the same run passed "
                              "twice? One model's runs merge only over disjoint seeds")
     return {**into, "seeds": list(into["seeds"]) + list(other["seeds"]), "source": f"{a} + {b}",
             "complete": into.get("complete", True) is not False and other.get("complete", True) is not False}
+
+
+#: Settings the two planners of one table row may differ in (beyond their own method and risk level).
+_ROW_FREE = {"eval_config": ("seed", "n_seeds", "chunk_steps"),
+             "planner_config": ("method", "delta", "covariance", *PLANNER_COMPUTE_FIELDS)}
+
+
+def _check_row(dataset: str, embs: Mapping, wsts: Mapping) -> None:
+    """The EM-BS and WSTS cells of one row must compare planners on one model under one evaluation: the same
+    env, physics, reference returns and model (where both record a digest), and the same settings up to
+    :data:`_ROW_FREE`. An InputError names both files otherwise."""
+    a, b = embs.get("source", "<embs result>"), wsts.get("source", "<wsts result>")
+    names = ["env", "physics", "reference_returns"]
+    if embs.get("model_digest") and wsts.get("model_digest"):
+        names.append("model_digest")
+    for name in names:
+        if embs.get(name) != wsts.get(name):
+            raise InputError(f"{dataset}: the EM-BS result {a} and the WSTS result {b} differ in {name} "
+                             f"({embs.get(name)!r} vs {wsts.get(name)!r}); a row compares the planners on one "
+                             "model and one evaluation")
+    for section, free in _ROW_FREE.items():
+        x, y = embs.get(section), wsts.get(section)
+        if isinstance(x, Mapping) and isinstance(y, Mapping):
+            defaults = to_dict(_DEFAULTS[section]())
+            diff = [c for c in json_changes({**defaults, **x}, {**defaults, **y}) if c[0] not in free]
+            if diff:
+                raise InputError(f"{dataset}: the EM-BS result {a} and the WSTS result {b} differ in {section} "
+                                 f"{[k for k, _, _ in diff]} ({[o for _, o, _ in diff]} vs {[n for _, _, n in diff]}); "
+                                 "a row compares the planners under one evaluation")
 
 
 def save_result(result: Mapping, path: str | os.PathLike) -> str:
@@ -147,7 +187,8 @@ def select_results(results: Sequence[Mapping], deltas: Mapping[str, float] | Non
     settings that differ, is a ValueError: see :func:`_merge`). If a dataset has
     WSTS results at several deltas, ``deltas[dataset]`` picks one; else the paper's delta for that dataset
     (``configs.WSTS_DELTA``) if it was evaluated; else the delta with the highest mean score, which is chosen
-    after seeing the scores: such a result is marked ``"post_hoc_delta": True`` (the table flags it).
+    after seeing the scores: such a result is marked ``"post_hoc_delta": True`` (the table flags it). A row's
+    two planners must come from one model and one evaluation (:func:`_check_row`).
     """
     merged: dict = {}
     for r in results:
@@ -173,6 +214,9 @@ def select_results(results: Sequence[Mapping], deltas: Mapping[str, float] | Non
         else:
             best = max(by_delta.values(), key=lambda r: _scores(r).mean())
             chosen[(dataset, planner)] = {**best, "post_hoc_delta": True}
+    for (dataset, planner), r in chosen.items():
+        if planner == "embs" and (dataset, "wsts") in chosen:
+            _check_row(dataset, r, chosen[(dataset, "wsts")])
     return chosen
 
 
@@ -180,14 +224,24 @@ def _fmt_delta(delta) -> str:
     return "" if delta is None else str(float(delta))
 
 
+def compared_datasets(chosen: Mapping) -> list[str]:
+    """The datasets of :func:`select_results`' cells over which planners are averaged: those both planners
+    have, or, where only one planner has any results, all of its datasets."""
+    have = {p: {d for (d, q) in chosen if q == p} for p in PLANNERS}
+    if all(have.values()):
+        return sorted(have["embs"] & have["wsts"])
+    return sorted(set().union(*have.values()))
+
+
 def results_table(results: Sequence[Mapping], deltas: Mapping[str, float] | None = None) -> str:
     """Markdown table like the paper's Table 1: normalized score mean ± standard error over seeds.
 
     Columns: dataset (kind, env prefix removed), env, EM-BS, WSTS, delta (of the WSTS column). Rows in
     the paper's order; a missing cell is ``-``. The last row averages each planner's per-dataset means over
-    the datasets it has results for.
+    the datasets both planners have (:func:`compared_datasets`; a note says when that leaves rows out).
     """
     chosen = select_results(results, deltas)
+    compared = compared_datasets(chosen)
     datasets = {}
     for (dataset, _), r in chosen.items():
         datasets[dataset] = (dataset_kind(r), str(r["env"]))
@@ -204,7 +258,8 @@ def results_table(results: Sequence[Mapping], deltas: Mapping[str, float] | None
                 cells.append("-")
                 continue
             mean, se = stats.mean_and_stderr(_scores(r))
-            means[planner].append(mean)
+            if dataset in compared:
+                means[planner].append(mean)
             partial = r.get("complete") is False
             notes["partial"] |= partial
             spread = f" ± {se:.1f}" if len(r["seeds"]) > 1 else " (1 seed)"  # no standard error from one seed
@@ -217,6 +272,9 @@ def results_table(results: Sequence[Mapping], deltas: Mapping[str, float] | None
         lines.append(f"| {kind} | {env} | {cells[0]} | {cells[1]} | {delta} |")
     avg = [f"{np.mean(means[p]):.1f}" if means[p] else "-" for p in PLANNERS]
     lines.append(f"| average | | {avg[0]} | {avg[1]} | |")
+    if len(compared) < len(order):
+        lines.append(f"\nThe average is over the {len(compared)} of {len(order)} datasets that both planners "
+                     "have results for.")
     if notes["partial"]:
         lines.append("\n† incomplete evaluation: episodes were cut before their end (partial returns).")
     if notes["post_hoc"]:
@@ -235,8 +293,10 @@ def write_report(
     with WSTS results; returns {name: path}.
 
     The aggregate CIs (median, IQM, mean; stratified bootstrap over seeds within datasets, ``reps``
-    replicates) use the table's selected result per (dataset, planner); they are skipped (no entry) for a
-    planner whose datasets have unequal seed counts.
+    replicates) use the table's selected result per (dataset, planner), over the datasets both planners have
+    (:func:`compared_datasets`); their numbers go to ``aggregate_ci.json`` beside the figure. A planner whose
+    datasets have unequal seed counts has no CIs (the bootstrap resamples a [seeds, datasets] table): a warning
+    says so and the JSON lists it under ``skipped``.
     """
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
@@ -244,14 +304,23 @@ def write_report(
     chosen = select_results(results, deltas)
     paths["box"] = plots.box_plot(list(chosen.values()), os.path.join(out_dir, "box.png"))
 
-    score_dicts = {}
+    compared = compared_datasets(chosen)
+    score_dicts, skipped = {}, {}
     for planner in PLANNERS:
-        sd = {d: _scores(r) for (d, p), r in chosen.items() if p == planner}
-        if sd and len({v.size for v in sd.values()}) == 1:
+        sd = {d: _scores(r) for (d, p), r in chosen.items() if p == planner and d in compared}
+        counts = {d: int(v.size) for d, v in sd.items()}
+        if sd and len(set(counts.values())) == 1:
             score_dicts[planner] = sd
+        elif sd:
+            skipped[planner] = f"unequal seed counts per dataset {counts}"
+            warnings.warn(f"no aggregate CIs for {planner}: {skipped[planner]}", stacklevel=2)
     if score_dicts:
         intervals = stats.interval_estimates(score_dicts, reps=reps, seed=seed)
         paths["aggregate_ci"] = plots.aggregate_ci_plot(intervals, os.path.join(out_dir, "aggregate_ci.png"))
+        record = {"datasets": compared, "reps": reps, "seed": seed, "skipped": skipped,
+                  "intervals": {p: {m: dict(zip(("point", "lower", "upper"), map(float, v), strict=True))
+                                    for m, v in by_metric.items()} for p, by_metric in intervals.items()}}
+        paths["aggregate_ci_json"] = write_json_atomic(os.path.join(out_dir, "aggregate_ci.json"), record)
 
     by_dataset: dict = {}
     for r in results:
