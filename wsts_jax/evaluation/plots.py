@@ -37,10 +37,12 @@ def box_plot(results: Sequence[Mapping], path: str | os.PathLike) -> str:
 
     Args:
       results: result dicts (see ``report.load_results``): keys ``dataset``, ``planner``, ``seeds`` with
-        per-seed ``score``. Several results for one (dataset, planner) are pooled.
+        per-seed ``score``. Several results for one (dataset, planner) are pooled. A dataset with an incomplete
+        result (``"complete": false``: episodes cut before their end) is labelled ``(partial)``.
       path: output PNG.
     """
     datasets = list(dict.fromkeys(r["dataset"] for r in results))
+    partial = {r["dataset"] for r in results if r.get("complete") is False}
     planners = list(dict.fromkeys(r["planner"] for r in results))
     data = {(d, p): [] for d in datasets for p in planners}
     for r in results:
@@ -61,7 +63,7 @@ def box_plot(results: Sequence[Mapping], path: str | os.PathLike) -> str:
             box.set_alpha(0.7)
         bp["boxes"][0].set_label(_label(p))
     ax.set_xticks(range(len(datasets)))
-    ax.set_xticklabels(datasets, rotation=30, ha="right")
+    ax.set_xticklabels([d + (" (partial)" if d in partial else "") for d in datasets], rotation=30, ha="right")
     ax.set_ylabel("normalized score")
     ax.legend()
     ax.grid(axis="y", alpha=0.3)
