@@ -192,10 +192,19 @@ def cmd_report(args) -> int:
 
     if args.reps < 1:
         raise InputError(f"--reps must be >= 1 (bootstrap resamples), got {args.reps}")
+    deltas = {}
+    for item in args.delta or []:
+        dataset, sep, value = item.partition("=")
+        try:
+            deltas[dataset] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not dataset or not math.isfinite(deltas.get(dataset, math.nan)):
+            raise InputError(f"--delta {item!r}: expected DATASET=DELTA with a finite number, e.g. hopper-medium=0.5")
     results = load_results(args.results)
-    print(results_table(results))
+    print(results_table(results, deltas or None))
     if args.out:
-        paths = write_report(results, args.out, reps=args.reps)
+        paths = write_report(results, args.out, deltas=deltas or None, reps=args.reps)
         print("\n".join(f"{k}: {v}" for k, v in paths.items()))
     return 0
 
@@ -363,6 +372,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("results", nargs="+")
     p.add_argument("--out", help="directory for table.md and the PNG figures")
     p.add_argument("--reps", type=int, default=50000, help="bootstrap resamples")
+    p.add_argument("--delta", action="append", metavar="DATASET=DELTA",
+                   help="the WSTS delta to show for DATASET when several were evaluated (repeatable; default: "
+                        "the paper's delta, else the best mean, flagged as chosen after the scores)")
     p.set_defaults(fn=cmd_report)
 
     p = sub.add_parser("generate", help="generate a D4RL-style dataset in MJX")
