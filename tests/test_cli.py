@@ -113,3 +113,17 @@ def test_generate_random_dataset_and_missing_policies(tmp_path, capsys):
         assert cli.main(["generate", "--env", "toy", "--dataset", "random", "--n", "10", "--policies",
                          str(tmp_path / "refs"), "--out", str(tmp_path / "r.hdf5")]) == 2
         assert "reference_returns.json" in (err := capsys.readouterr().err) and message in err, err
+
+
+def test_report_delta_picks_the_wsts_column(tmp_path, capsys):
+    from tests.test_stats import SYNTHETIC
+    from wsts_jax.evaluation import report
+
+    files = [report.save_result(r, tmp_path / f"r{i}.json") for i, r in enumerate(SYNTHETIC)]
+    assert cli.main(["report", *files, "--delta", "hopper-medium=2.0"]) == 0
+    assert "| medium | hopper | 70.0 ± 5.8 | 20.0 ± 5.8 | 2.0 |" in capsys.readouterr().out
+    for bad in ("hopper-medium", "hopper-medium=x", "=0.5", "hopper-medium=nan"):
+        assert cli.main(["report", *files, "--delta", bad]) == 2
+        assert "expected DATASET=DELTA" in capsys.readouterr().err
+    assert cli.main(["report", *files, "--delta", "hopper-medium=7"]) == 2
+    assert "no wsts result at delta 7.0" in capsys.readouterr().err

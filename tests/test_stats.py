@@ -4,6 +4,7 @@ import json
 import os
 import statistics
 
+import matplotlib
 import numpy as np
 import pytest
 
@@ -279,10 +280,75 @@ def test_plots_write_pngs(tmp_path):
 
 def test_write_report(tmp_path):
     paths = report.write_report(SYNTHETIC, tmp_path / "rep", reps=500)
-    assert set(paths) == {"table", "box", "aggregate_ci", "delta_kde_hopper-medium",
+    assert set(paths) == {"table", "box", "aggregate_ci", "aggregate_ci_json", "delta_kde_hopper-medium",
                           "delta_kde_walker2d-medium-replay"}
     with open(paths["table"]) as f:
         assert f.read() == report.results_table(SYNTHETIC)
     for name, path in paths.items():
-        if name != "table":
+        if name not in ("table", "aggregate_ci_json"):
             assert _is_png(path)
+    record = json.load(open(paths["aggregate_ci_json"]))
+    assert record["datasets"] == ["hopper-medium", "walker2d-medium-replay"] and record["skipped"] == {}
+    chosen = report.select_results(SYNTHETIC)
+    expected = stats.interval_estimates({p: {d: np.array([s["score"] for s in r["seeds"]])
+                                             for (d, q), r in chosen.items() if q == p} for p in ("embs", "wsts")},
+                                        reps=500, seed=0)
+    for planner, by_metric in expected.items():
+        for metric, (point, lo, hi) in by_metric.items():
+            got = record["intervals"][planner][metric]
+            np.testing.assert_allclose([got["point"], got["lower"], got["upper"]], [point, lo, hi])
+
+
+def test_report_compares_the_planners_on_the_same_datasets(tmp_path):
+    """A dataset only one planner has is left out of the average row and of the aggregate CIs (with a note); a
+    planner whose datasets have unequal seed counts gets no CIs, with a warning, not silently."""
+    extra = _result("halfcheetah-medium", "halfcheetah", "wsts", 0.1, [10.0, 12.0, 14.0])
+    table = report.results_table(SYNTHETIC + [extra])
+    assert "| average | | 76.0 | 76.5 | |" in table and "over the 2 of 3 datasets that both planners" in table
+    paths = report.write_report(SYNTHETIC + [extra], tmp_path / "a", reps=200)
+    assert json.load(open(paths["aggregate_ci_json"]))["datasets"] == ["hopper-medium", "walker2d-medium-replay"]
+    short = dict(SYNTHETIC[4], seeds=SYNTHETIC[4]["seeds"][:2])  # walker2d EM-BS: 2 seeds, hopper: 3
+    with pytest.warns(UserWarning, match=r"no aggregate CIs for embs: unequal seed counts"):
+        paths = report.write_report(SYNTHETIC[:4] + [short], tmp_path / "b", reps=200)
+    record = json.load(open(paths["aggregate_ci_json"]))
+    assert list(record["intervals"]) == ["wsts"] and "embs" in record["skipped"]
+
+
+def test_report_refuses_rows_of_two_models_and_repeated_seeds(tmp_path):
+    embs = dict(SYNTHETIC[0], source="e.json", model_digest="m1", eval_config={"max_steps": 1000})
+    wsts = dict(SYNTHETIC[1], source="w.json", model_digest="m1", eval_config={"max_steps": 1000})
+    assert report.select_results([embs, wsts])
+    with pytest.raises(ValueError, match=r"hopper-medium: the EM-BS result e.json and the WSTS result w.json differ "
+                                         r"in model_digest"):
+        report.select_results([embs, dict(wsts, model_digest="m2")])
+    with pytest.raises(ValueError, match=r"differ in eval_config \['max_steps'\]"):
+        report.select_results([embs, dict(wsts, eval_config={"max_steps": 10})])
+    with pytest.raises(ValueError, match="differ in reference_returns"):
+        report.select_results([embs, dict(wsts, reference_returns=[0.0, 1.0])])
+    # one file listing a seed twice
+    twice = json.loads(json.dumps(SYNTHETIC[0]))
+    twice["seeds"].append(dict(twice["seeds"][0]))
+    (tmp_path / "twice.json").write_text(json.dumps(twice))
+    with pytest.raises(ValueError, match=r"twice\.json: key 'seeds' lists seed\(s\) \[0\] more than once"):
+        report.load_results([tmp_path / "twice.json"])
+    # a file without a model digest over the same seeds as one with: possibly the same run, refused
+    with pytest.raises(ValueError, match=r"seeds \[0, 1, 2\] are in both"):
+        report.select_results([embs, dict(SYNTHETIC[0], source="x.json")])
+    for delta in (True, float("nan")):
+        with pytest.raises(ValueError, match="key 'delta' must be a finite number or null"):
+            report.validate_result(dict(SYNTHETIC[1], delta=delta))
+    with pytest.raises(ValueError, match="key 'env' must be a non-empty string"):
+        report.validate_result(dict(SYNTHETIC[1], env=3))
+
+
+def test_box_plot_labels_each_planners_boxes(tmp_path, monkeypatch):
+    """The legend names the planner whose boxes carry its colour, and a partial dataset is labelled."""
+    figures = []
+    monkeypatch.setattr(plots, "_save_atomic", lambda fig, path: figures.append(fig) or str(path))
+    plots.box_plot(SYNTHETIC[:2] + [dict(SYNTHETIC[4], complete=False)], tmp_path / "box.png")
+    ax = figures[0].axes[0]
+    handles, labels = ax.get_legend_handles_labels()
+    assert labels == [plots._label("embs"), plots._label("wsts")]
+    for handle, planner in zip(handles, ("embs", "wsts"), strict=True):
+        np.testing.assert_allclose(handle.get_facecolor()[:3], matplotlib.colors.to_rgb(plots.PLANNER_COLORS[planner]))
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["hopper-medium", "walker2d-medium-replay (partial)"]
