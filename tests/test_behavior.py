@@ -151,7 +151,7 @@ def test_default_streams_keep_whole_episodes(toy):
     limit = toy.max_steps
     ds = generate_dataset("toy", "expert", linear(toy, 0.0, "coast"), 3 * limit + 7, seed=0, env=toy)
     attrs = ds.metadata["attrs"]
-    assert attrs["n_streams"] == 3 and attrs["n_forced_timeouts"] <= 3
+    assert attrs["n_streams"] == attrs["streams_per_policy"] == 3 and attrs["n_forced_timeouts"] <= 3
     ends = np.flatnonzero(ds.terminals | ds.timeouts)
     lengths = np.diff(np.concatenate([[-1], ends]))
     assert lengths.max() == limit and np.count_nonzero(lengths == limit) == 3  # each stream's whole episode
@@ -195,6 +195,13 @@ def test_dataset_cache_refuses_a_file_made_by_other_policies(toy, tmp_path):
         cached_dataset(tmp_path, "toy", "expert", coast, 40, 1, env=toy, n_streams=2)
     with pytest.raises(InputError, match="made by other policies or settings"):
         cached_dataset(tmp_path, "toy", "expert", push, 40, 1, env=toy, n_streams=4)
+
+
+def test_streams_per_policy_is_recorded_as_run(toy):
+    """A request for more streams than rows records what ran: each of 2 policies gets 50 rows, so 50 streams."""
+    ds = generate_dataset("toy", "medium-expert", [linear(toy, 0.0, "a"), linear(toy, 1.0, "b")], 100, seed=0,
+                          n_streams=1000, env=toy)
+    assert ds.metadata["attrs"]["n_streams"] == 1000 and ds.metadata["attrs"]["streams_per_policy"] == 50
 
 
 def test_fewer_rows_than_policies_is_an_error(toy):

@@ -92,6 +92,12 @@ def _shares(n_total: int, n_parts: int) -> list[int]:
     return [n_total * (i + 1) // n_parts - n_total * i // n_parts for i in range(n_parts)]
 
 
+def streams_per_policy(n_streams: int, rows: Sequence[int]) -> int:
+    """Parallel environments each policy of :func:`rollout_policies` runs: an equal share of ``n_streams``, at
+    least one and at most the largest row count."""
+    return max(1, min(n_streams // len(rows), max(rows)))
+
+
 def rollout_policies(env: FunctionalEnv, policies: Sequence[Policy], rows: Sequence[int], key: jax.Array,
                      n_streams: int = DEFAULT_STREAMS) -> dict[str, np.ndarray]:
     """Collect ``rows[i]`` transitions with ``policies[i]``, all in one compiled call.
@@ -106,7 +112,7 @@ def rollout_policies(env: FunctionalEnv, policies: Sequence[Policy], rows: Seque
     act = policies[0].act
     if any(p.act is not act for p in policies):
         raise InputError("the policies of one dataset must share one act function (stack-able parameters)")
-    streams = max(1, min(n_streams // len(policies), max(rows)))
+    streams = streams_per_policy(n_streams, rows)
     steps = max(1, math.ceil(max(rows) / streams))
     params = _stack([p.params for p in policies]) if policies[0].params is not None else None
     keys = jax.random.split(key, len(policies))
@@ -214,7 +220,8 @@ def generate_dataset(env_name: str, kind: str, policy=None, n_transitions: int =
         "kind": kind,
         "seed": int(seed),
         "n_transitions": int(n_transitions),
-        "n_streams": int(n_streams),
+        "n_streams": int(n_streams),  # requested; each policy ran streams_per_policy of them
+        "streams_per_policy": streams_per_policy(n_streams, rows),
         "max_steps": int(env.max_steps),
         "policies": [p.name for p in items],
         "policy_rows": rows,
