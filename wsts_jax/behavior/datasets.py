@@ -76,9 +76,19 @@ def brax_policy(config: pol.PolicyConfig, tree: dict, name: str = "brax", metada
     return Policy(pol.make_brax_act(config, deterministic), tree, name, dict(metadata or {}))
 
 
-def policy_from_dir(directory: str, deterministic: bool = False) -> Policy:
-    """A policy saved by ``policies.save_policy``."""
+def policy_from_dir(directory: str, deterministic: bool = False, env: FunctionalEnv | None = None,
+                    env_name: str = "") -> Policy:
+    """A policy saved by ``policies.save_policy``. With ``env``, checked against it first: the network's
+    observation and action sizes, and the env its metadata says it was trained in (``env_name``), when it says."""
     config, tree, meta = pol.load_policy(directory)
+    if env is not None:
+        sizes = (env.obs_dim, env.act_dim)
+        if (config.obs_dim, config.act_dim) != sizes:
+            raise InputError(f"{directory}: a policy for observations of {config.obs_dim} and actions of "
+                             f"{config.act_dim}, but {env_name!r} has {sizes[0]} and {sizes[1]}")
+        trained_in = meta.get("env")
+        if isinstance(trained_in, str) and trained_in != env_name:
+            raise InputError(f"{directory}: policy.json says it was trained in {trained_in!r}, not {env_name!r}")
     return brax_policy(config, tree, name=meta.get("name", os.path.basename(os.path.normpath(directory))),
                        metadata=meta, deterministic=deterministic)
 
@@ -138,27 +148,14 @@ def rollout_policies(env: FunctionalEnv, policies: Sequence[Policy], rows: Seque
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
-def _checked_policy(directory, env: FunctionalEnv, env_name: str) -> Policy:
-    """:func:`policy_from_dir`, checked against the env: the network's observation and action sizes, and the env
-    the policy's metadata says it was trained in (when it says)."""
-    config, _, meta = pol.load_policy(directory)
-    sizes = (env.obs_dim, env.act_dim)
-    if (config.obs_dim, config.act_dim) != sizes:
-        raise InputError(f"{directory}: a policy for observations of {config.obs_dim} and actions of "
-                         f"{config.act_dim}, but {env_name!r} has {sizes[0]} and {sizes[1]}")
-    trained_in = meta.get("env")
-    if isinstance(trained_in, str) and trained_in != env_name:
-        raise InputError(f"{directory}: policy.json says it was trained in {trained_in!r}, not {env_name!r}")
-    return policy_from_dir(directory)
-
-
 def _policies_for(kind: str, policy, env: FunctionalEnv, env_name: str) -> list[Policy]:
     if kind == "random":
         return [random_policy(env)]
     if policy is None:
         raise InputError(f"dataset kind {kind!r} needs a behaviour policy")
     items = list(policy) if isinstance(policy, (list, tuple)) else [policy]
-    items = [_checked_policy(p, env, env_name) if isinstance(p, (str, os.PathLike)) else p for p in items]
+    items = [policy_from_dir(p, env=env, env_name=env_name) if isinstance(p, (str, os.PathLike)) else p
+             for p in items]
     if kind in ("medium", "expert") and len(items) != 1:
         raise InputError(f"dataset kind {kind!r} takes one policy, got {len(items)}")
     if kind == "medium-expert" and len(items) != 2:

@@ -92,8 +92,28 @@ def load_results(paths: Iterable[str | os.PathLike]) -> list[dict]:
 
 #: Settings that may differ between result files merged into one table cell (a run split over seed ranges).
 _MERGE_FREE = {"eval_config": ("seed", "n_seeds", "chunk_steps"), "planner_config": ("delta", *PLANNER_COMPUTE_FIELDS)}
+#: Settings the two planners of one table row may differ in (beyond their own method and risk level).
+_ROW_FREE = {"eval_config": ("seed", "n_seeds", "chunk_steps"),
+             "planner_config": ("method", "delta", "covariance", *PLANNER_COMPUTE_FIELDS)}
 # Each section's defaults, for the fields a result written before they existed lacks.
 _DEFAULTS = {"eval_config": EvalConfig, "planner_config": PlannerConfig}
+
+
+def _first_difference(x: Mapping, y: Mapping, names: Sequence[str], free: Mapping[str, Sequence[str]]) -> str | None:
+    """How two results differ in the top-level keys ``names`` or in the settings sections of ``free`` (up to
+    the fields it lists; a field an older file lacks counts as its default), as text; ``None`` if they do not."""
+    for name in names:
+        if x.get(name) != y.get(name):
+            return f"{name} ({x.get(name)!r} vs {y.get(name)!r})"
+    for section, ignored in free.items():
+        a, b = x.get(section), y.get(section)
+        if isinstance(a, Mapping) and isinstance(b, Mapping):
+            defaults = to_dict(_DEFAULTS[section]())
+            diff = [c for c in json_changes({**defaults, **a}, {**defaults, **b}) if c[0] not in ignored]
+            if diff:
+                return (f"{section} {[k for k, _, _ in diff]} ({[old for _, old, _ in diff]} vs "
+                        f"{[new for _, _, new in diff]})")
+    return None
 
 
 def _merge(into: dict, other: Mapping, key) -> dict:
@@ -105,20 +125,10 @@ def _merge(into: dict, other: Mapping, key) -> dict:
     two recorded, different models on the same seeds are independent and merge.
     """
     a, b = into.get("source", "<result>"), other.get("source", "<result>")
-    for name in ("env", "physics", "reference_returns"):
-        if into.get(name) != other.get(name):
-            raise InputError(f"{key}: {a} and {b} differ in {name} ({into.get(name)!r} vs {other.get(name)!r}); "
-                             "only results of the same settings are merged into one cell")
-    for section, free in _MERGE_FREE.items():
-        x, y = into.get(section), other.get(section)
-        if isinstance(x, Mapping) and isinstance(y, Mapping):
-            defaults = to_dict(_DEFAULTS[section]())
-            x, y = {**defaults, **x}, {**defaults, **y}
-            diff = [change for change in json_changes(x, y) if change[0] not in free]
-            if diff:
-                raise InputError(f"{key}: {a} and {b} differ in {section} {[k for k, _, _ in diff]} "
-                                 f"({[old for _, old, _ in diff]} vs {[new for _, _, new in diff]}); "
-                                 "only results of the same settings are merged into one cell")
+    differ = _first_difference(into, other, ("env", "physics", "reference_returns"), _MERGE_FREE)
+    if differ:
+        raise InputError(f"{key}: {a} and {b} differ in {differ}; only results of the same settings are merged "
+                         "into one cell")
     digests = (into.get("model_digest"), other.get("model_digest"))
     if None in digests or digests[0] == digests[1]:  # a file without a digest may be the same run
         both = sorted({int(s["seed"]) for s in into["seeds"]} & {int(s["seed"]) for s in other["seeds"]})
@@ -130,33 +140,18 @@ def _merge(into: dict, other: Mapping, key) -> dict:
             "complete": into.get("complete", True) is not False and other.get("complete", True) is not False}
 
 
-#: Settings the two planners of one table row may differ in (beyond their own method and risk level).
-_ROW_FREE = {"eval_config": ("seed", "n_seeds", "chunk_steps"),
-             "planner_config": ("method", "delta", "covariance", *PLANNER_COMPUTE_FIELDS)}
-
-
 def _check_row(dataset: str, embs: Mapping, wsts: Mapping) -> None:
     """The EM-BS and WSTS cells of one row must compare planners on one model under one evaluation: the same
     env, physics, reference returns and model (where both record a digest), and the same settings up to
     :data:`_ROW_FREE`. An InputError names both files otherwise."""
-    a, b = embs.get("source", "<embs result>"), wsts.get("source", "<wsts result>")
     names = ["env", "physics", "reference_returns"]
     if embs.get("model_digest") and wsts.get("model_digest"):
         names.append("model_digest")
-    for name in names:
-        if embs.get(name) != wsts.get(name):
-            raise InputError(f"{dataset}: the EM-BS result {a} and the WSTS result {b} differ in {name} "
-                             f"({embs.get(name)!r} vs {wsts.get(name)!r}); a row compares the planners on one "
-                             "model and one evaluation")
-    for section, free in _ROW_FREE.items():
-        x, y = embs.get(section), wsts.get(section)
-        if isinstance(x, Mapping) and isinstance(y, Mapping):
-            defaults = to_dict(_DEFAULTS[section]())
-            diff = [c for c in json_changes({**defaults, **x}, {**defaults, **y}) if c[0] not in free]
-            if diff:
-                raise InputError(f"{dataset}: the EM-BS result {a} and the WSTS result {b} differ in {section} "
-                                 f"{[k for k, _, _ in diff]} ({[o for _, o, _ in diff]} vs {[n for _, _, n in diff]}); "
-                                 "a row compares the planners under one evaluation")
+    differ = _first_difference(embs, wsts, names, _ROW_FREE)
+    if differ:
+        raise InputError(f"{dataset}: the EM-BS result {embs.get('source', '<embs result>')} and the WSTS result "
+                         f"{wsts.get('source', '<wsts result>')} differ in {differ}; a row compares the planners "
+                         "on one model under one evaluation")
 
 
 def save_result(result: Mapping, path: str | os.PathLike) -> str:
