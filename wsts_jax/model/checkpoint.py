@@ -27,7 +27,7 @@ from wsts_jax.configs import ModelConfig, from_dict, to_dict
 from wsts_jax.data.discretizer import Discretizer
 from wsts_jax.errors import InputError
 from wsts_jax.io import write_json_atomic
-from wsts_jax.model.gpt import GPT, layout_of
+from wsts_jax.model.gpt import GPT, init_params, layout_of
 from wsts_jax.types import TokenLayout
 
 MODEL_JSON = "model.json"
@@ -73,8 +73,6 @@ def load_params(directory: str):
 def check_params(config: ModelConfig, params, where: str) -> None:
     """Raise :class:`InputError` unless ``params`` has exactly the tree and shapes ``config`` makes, naming
     ``where`` (the checkpoint), the first differing parameter and both shapes."""
-    from wsts_jax.model.gpt import init_params
-
     expected = jax.eval_shape(lambda: init_params(config, jax.random.PRNGKey(0)))
     flat_expected = {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_leaves_with_path(expected)}
     try:

@@ -49,7 +49,6 @@ import re
 from collections.abc import Mapping
 from typing import Any
 
-import jax
 import numpy as np
 
 from wsts_jax.configs import DataConfig, ModelConfig
@@ -57,8 +56,8 @@ from wsts_jax.data.dataset import OfflineDataset, load_dataset
 from wsts_jax.data.discretizer import Discretizer
 from wsts_jax.data.episodes import Episodes, episodes_from_config
 from wsts_jax.errors import InputError
-from wsts_jax.model.checkpoint import TrainedModel, load_model
-from wsts_jax.model.gpt import attention_mask, init_params, layout_of
+from wsts_jax.model.checkpoint import TrainedModel, check_params, load_model
+from wsts_jax.model.gpt import attention_mask, layout_of
 
 ARGS_JSON = "args.json"
 _STATE_RE = re.compile(r"^state_(\d+)\.pt$")
@@ -251,15 +250,6 @@ def convert_state_dict(state: Mapping[str, np.ndarray], config: ModelConfig) -> 
     return params
 
 
-def check_param_tree(params: Any, config: ModelConfig) -> None:
-    """ValueError unless ``params`` has the structure and shapes of ``init_params(config)`` (no compute)."""
-    reference = jax.eval_shape(lambda: init_params(config, jax.random.key(0)))
-    ref_shapes = jax.tree_util.tree_map(lambda a: tuple(a.shape), reference)
-    got_shapes = jax.tree_util.tree_map(lambda a: tuple(a.shape), params)
-    if ref_shapes != got_shapes:
-        raise InputError(f"converted parameters do not match the Flax GPT: expected {ref_shapes}, got {got_shapes}")
-
-
 def _describe(config: ModelConfig) -> str:
     return (f"T {config.transition_dim} (obs {config.obs_dim}, act {config.act_dim}), N {config.n_bins}, "
             f"width {config.n_embd}, {config.n_layer} layers, block {config.block_size}")
@@ -334,7 +324,7 @@ def import_tt(checkpoint_dir: str, dataset_path: str, out_dir: str, epoch: int |
     check_state_dict(state, config, where=state_path)
     check_attention_masks(state, config, where=state_path)
     params = convert_state_dict(state, config)
-    check_param_tree(params, config)
+    check_params(config, params, f"{state_path} (converted to the Flax GPT)")
     discretizer = fit_tt_discretizer(dataset, args)
     metadata = {
         "imported": True,
