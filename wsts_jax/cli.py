@@ -194,13 +194,14 @@ def cmd_report(args) -> int:
         raise InputError(f"--reps must be >= 1 (bootstrap resamples), got {args.reps}")
     deltas = {}
     for item in args.delta or []:
-        dataset, sep, value = item.partition("=")
+        dataset, _, value = item.partition("=")
         try:
-            deltas[dataset] = float(value)
-        except ValueError:
-            sep = ""
-        if not sep or not dataset or not math.isfinite(deltas.get(dataset, math.nan)):
+            delta = float(value)
+        except ValueError:  # also no "=" at all (value "")
+            delta = math.nan
+        if not dataset or not math.isfinite(delta):
             raise InputError(f"--delta {item!r}: expected DATASET=DELTA with a finite number, e.g. hopper-medium=0.5")
+        deltas[dataset] = delta
     results = load_results(args.results)
     print(results_table(results, deltas or None))
     if args.out:
@@ -270,6 +271,8 @@ def cmd_generate(args) -> int:
         raise InputError(f"--dataset must be one of {KINDS}, got {args.dataset!r}")
     if args.n is not None and args.n < 1:
         raise InputError(f"--n must be >= 1 (transitions), got {args.n}")
+    if args.env == "toy" and args.physics not in (None, "none"):
+        raise InputError(f"--physics {args.physics!r}: the toy env has one physics; leave --physics out")
     check_writable(args.out)
     if os.path.exists(args.out) and not args.force:
         print(f"{args.out} exists (generated once; --force to regenerate)")
@@ -286,8 +289,6 @@ def cmd_generate(args) -> int:
     print(f"generate: {n} transitions of {args.env}-{args.dataset}{where} in one compiled rollout; "
           "no progress until it ends (minutes on a CPU for D4RL's sizes)", flush=True)
     start = time.perf_counter()
-    if args.env == "toy" and args.physics not in (None, "none"):
-        raise InputError(f"--physics {args.physics!r}: the toy env has one physics; leave --physics out")
     dataset = generate_dataset(args.env, args.dataset, policy, n, args.seed, physics, reference_returns=refs)
     write_dataset(args.out, dataset, {"ref_physics": recorded_physics} if refs and recorded_physics else None)
     print(f"generate: wrote {args.out} in {time.perf_counter() - start:.0f} s")

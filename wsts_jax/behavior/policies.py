@@ -220,7 +220,9 @@ def load_policy(directory: str) -> tuple[PolicyConfig, dict, dict]:
         raise InputError(f"{path}: expected a JSON object with a 'config' object (PolicyConfig's fields)")
     fields = {f.name for f in dataclasses.fields(PolicyConfig)}
     unknown = sorted(set(meta["config"]) - fields)
-    missing = sorted({"algo", "obs_dim", "act_dim"} - set(meta["config"]))
+    required = {f.name for f in dataclasses.fields(PolicyConfig)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+    missing = sorted(required - set(meta["config"]))
     if unknown or missing:
         raise InputError(f"{path}: key 'config': unknown fields {unknown}, missing fields {missing} "
                          f"(expected a subset of {sorted(fields)})")
