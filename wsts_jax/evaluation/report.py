@@ -235,7 +235,11 @@ def results_table(results: Sequence[Mapping], deltas: Mapping[str, float] | None
     the paper's order; a missing cell is ``-``. The last row averages each planner's per-dataset means over
     the datasets both planners have (:func:`compared_datasets`; a note says when that leaves rows out).
     """
-    chosen = select_results(results, deltas)
+    return _table(select_results(results, deltas))
+
+
+def _table(chosen: Mapping) -> str:
+    """:func:`results_table` of :func:`select_results`' cells."""
     compared = compared_datasets(chosen)
     datasets = {}
     for (dataset, _), r in chosen.items():
@@ -295,8 +299,8 @@ def write_report(
     """
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
-    paths = {"table": write_text_atomic(os.path.join(out_dir, "table.md"), results_table(results, deltas))}
     chosen = select_results(results, deltas)
+    paths = {"table": write_text_atomic(os.path.join(out_dir, "table.md"), _table(chosen))}
     paths["box"] = plots.box_plot(list(chosen.values()), os.path.join(out_dir, "box.png"))
 
     compared = compared_datasets(chosen)
