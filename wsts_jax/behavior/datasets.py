@@ -293,7 +293,6 @@ def cached_dataset(cache_dir: str | os.PathLike, env_name: str, kind: str, polic
             raise InputError(f"{path}: a cached dataset made by other policies or settings (generation_key "
                              f"{found!r}, these give {key!r}); delete it or use another cache directory")
         return path
-    dataset = generate_dataset(env_name, kind, items if kind != "random" else None, n_transitions, seed, physics,
-                               **kwargs)
+    dataset = generate_dataset(env_name, kind, items, n_transitions, seed, physics, **kwargs)  # loaded once
     write_dataset(path, dataset, {"generation_key": key})
     return path
