@@ -29,6 +29,20 @@ def content_digest(arrays: Iterable[Any]) -> str:
     return digest.hexdigest()[:16]
 
 
+def _fsync(path: str) -> None:
+    """Flush ``path`` (a file, or a directory's entries) to disk; a no-op where the OS cannot open it so."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # e.g. a directory on Windows
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # some filesystems refuse fsync on a directory
+        pass
+    finally:
+        os.close(fd)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[str]:
     """Yield a temporary path beside ``path``; on success it is renamed to ``path`` (mode 0644)."""
@@ -40,7 +54,9 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[str]:
     try:
         yield tmp
         os.chmod(tmp, 0o644)  # mkstemp makes the file private; results are meant to be shared
+        _fsync(tmp)
         os.replace(tmp, path)
+        _fsync(directory)
     except BaseException:
         if os.path.exists(tmp):
             os.remove(tmp)

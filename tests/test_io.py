@@ -1,0 +1,48 @@
+"""Atomic writes (wsts_jax.io): all or nothing under the final name, and on disk before the rename."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from wsts_jax import io
+
+
+def test_atomic_write_replaces_and_leaves_no_temp_file(tmp_path):
+    path = tmp_path / "sub" / "result.json"
+    io.write_json_atomic(path, {"a": 1})
+    io.write_json_atomic(path, {"a": 2})
+    assert path.read_text() == '{\n  "a": 2\n}'
+    assert os.listdir(path.parent) == ["result.json"]
+    assert (os.stat(path).st_mode & 0o777) == 0o644
+
+
+def test_atomic_write_failure_keeps_old_content(tmp_path):
+    path = tmp_path / "result.txt"
+    io.write_text_atomic(path, "old")
+    with pytest.raises(RuntimeError), io.atomic_path(path) as tmp:
+        with open(tmp, "w") as f:
+            f.write("half")
+        raise RuntimeError("killed mid-write")
+    assert path.read_text() == "old"
+    assert os.listdir(tmp_path) == ["result.txt"]
+
+
+def test_atomic_write_fsyncs_content_before_rename_and_directory_after(tmp_path, monkeypatch):
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        events.append(("fsync", os.path.realpath(f"/proc/self/fd/{fd}")))
+        real_fsync(fd)
+
+    def replace(src, dst):
+        events.append(("replace", os.path.realpath(src)))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    io.write_bytes_atomic(tmp_path / "x.bin", b"data")
+    tmp = next(path for kind, path in events if kind == "replace")
+    assert events == [("fsync", tmp), ("replace", tmp), ("fsync", os.path.realpath(tmp_path))]
