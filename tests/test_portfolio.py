@@ -1,6 +1,7 @@
 """Tests for wsts_jax.planning.portfolio: closed-form mean-variance weights, the QP cross-check, sampling."""
 
 import itertools
+from fractions import Fraction
 
 import jax
 import jax.numpy as jnp
@@ -17,25 +18,27 @@ from wsts_jax.planning.portfolio import (
 
 
 def brute_force_weights(mu, var, delta):
-    """float64 reference: enumerate every support S, solve the equality-constrained optimum on S, keep the
-    feasible (w >= 0) one with the best utility. Independent of the sort/prefix logic under test."""
-    mu = np.asarray(mu, np.float64)
-    var = np.asarray(var, np.float64)
+    """Exact reference in rational arithmetic: enumerate every support S, solve the equality-constrained
+    optimum on S, keep the feasible (w >= 0) one with the best utility; returned as float64. Independent of the
+    sort/prefix logic under test, and of rounding (a float64 solve loses a 1e-12 variance beside unit ones)."""
+    mu = [Fraction(float(x)) for x in np.asarray(mu, np.float64)]
+    var = [Fraction(float(x)) for x in np.asarray(var, np.float64)]
+    delta = Fraction(float(delta))
     m = len(mu)
-    best, best_u = None, -np.inf
+    best, best_u = None, None
     for k in range(1, m + 1):
         for support in itertools.combinations(range(m), k):
-            s = np.array(support)
-            a = 1.0 / (delta * var[s])
-            lam = (np.sum(a * mu[s]) - 1.0) / np.sum(a)
-            w = np.zeros(m)
-            w[s] = a * (mu[s] - lam)
-            if np.any(w < -1e-12):
+            a = {j: 1 / (delta * var[j]) for j in support}
+            lam = (sum(a[j] * mu[j] for j in support) - 1) / sum(a.values())
+            w = [a[j] * (mu[j] - lam) if j in a else Fraction(0) for j in range(m)]
+            if min(w) < 0:
                 continue
-            u = w @ mu - 0.5 * delta * np.sum(var * w**2)
-            if u > best_u:
+            u = sum(wj * mj for wj, mj in zip(w, mu, strict=True)) - delta / 2 * sum(
+                vj * wj * wj for wj, vj in zip(w, var, strict=True)
+            )
+            if best_u is None or u > best_u:
                 best, best_u = w, u
-    return best
+    return np.array([float(x) for x in best])
 
 
 def random_problem(rng, m, scale=1.0):
@@ -63,6 +66,27 @@ def test_matches_float64_brute_force(delta):
             max_err = max(max_err, np.abs(w - ref).max())
             check_simplex(w)
     assert max_err < 2e-6, max_err
+
+
+def test_low_variance_candidate_behind_high_variance_ones():
+    """A tiny variance dwarfs the others' precisions: an active-set test that differences cumulative sums loses
+    it in float32 (the candidate came out inactive yet took nearly all the weight)."""
+    np.testing.assert_allclose(
+        mean_variance_weights(jnp.array([0.0, -6.0]), jnp.array([100.0, 1e-5]), 0.1), [0.6, 0.4], atol=1e-5
+    )
+    rng = np.random.default_rng(1)
+    max_err = 0.0
+    for _ in range(60):
+        m = int(rng.integers(2, 9))
+        mu = (rng.normal(size=m) * 10.0 ** rng.uniform(-2, 2) + rng.uniform(-300, 300)).astype(np.float32)
+        var = (10.0 ** rng.uniform(-7, 3, size=m)).astype(np.float32)
+        if rng.random() < 0.3:
+            var[rng.integers(m)] = 0.0
+        delta = float(10.0 ** rng.uniform(-1, 0.5))
+        w = np.asarray(mean_variance_weights(mu, var, delta))
+        check_simplex(w)
+        max_err = max(max_err, np.abs(w - brute_force_weights(mu, np.maximum(var, VAR_FLOOR), delta)).max())
+    assert max_err < 1e-6, max_err
 
 
 def test_not_euclidean_projection():
@@ -158,8 +182,9 @@ def test_delta_zero_is_argmax_with_even_ties():
 def test_small_delta_converges_to_argmax():
     mu = jnp.array([1.0, 2.0, 1.9, 0.0])
     var = jnp.array([1.0, 3.0, 0.1, 1.0])
-    errs = [float(jnp.abs(mean_variance_weights(mu, var, d) - jnp.array([0, 1.0, 0, 0])).max())
-            for d in [1.0, 0.1, 0.01]]
+    errs = [
+        float(jnp.abs(mean_variance_weights(mu, var, d) - jnp.array([0, 1.0, 0, 0])).max()) for d in [1.0, 0.1, 0.01]
+    ]
     assert errs[0] > 0 and errs[-1] == 0.0  # exact argmax once delta * var_2 < 0.1 (the gap)
     # ties: two equal maxima share as delta -> 0 in proportion 1/var (the water-filling between them)
     w = mean_variance_weights(jnp.array([2.0, 2.0, 0.0]), jnp.array([1.0, 3.0, 1.0]), 1e-4)
@@ -215,12 +240,14 @@ def test_ties_with_delta():
 
 def test_zero_tiny_negative_nan_variance():
     mu = jnp.array([1.0, 0.99, 0.5, 0.2])
+    # the clamped candidate has var = VAR_FLOOR; behind two better ones its optimal weight is 0.01, not 1
+    exact = brute_force_weights(mu, [1.0, 1.0, VAR_FLOOR, 1.0], 1.0)
+    np.testing.assert_allclose(exact, [0.5, 0.49, 0.01, 0.0], atol=1e-7)
     for v in [0.0, 1e-30, -3.0, jnp.nan]:
         var = jnp.array([1.0, 1.0, v, 1.0])
         w = mean_variance_weights(mu, var, 1.0)
         check_simplex(w)
-        # the clamped candidate has var = VAR_FLOOR: it gets (nearly) all the weight
-        assert float(w[2]) > 1 - 1e-6
+        np.testing.assert_allclose(w, exact, atol=1e-6)
     # zero variance on the best candidate also gives it everything
     w = mean_variance_weights(mu, jnp.array([0.0, 1.0, 1.0, 1.0]), 1.0)
     np.testing.assert_allclose(w, [1, 0, 0, 0], atol=1e-6)

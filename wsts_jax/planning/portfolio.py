@@ -15,11 +15,15 @@ For a diagonal ``Sigma = diag(var)`` the problem has a closed form ("water-filli
 
 i.e. the projection of the unconstrained optimum onto the simplex in the metric weighted by ``delta var``
 (a plain Euclidean simplex projection is not the optimum when the variances differ). ``lam`` is found by
-sorting ``mu`` in decreasing order: with ``a_j = 1 / var_j`` and the top-k candidates active,
-``lam_k = (sum_{i<=k} a_i mu_i - delta) / sum_{i<=k} a_i``; candidate k (in sorted order) is active iff
-``mu_(k) > lam_k``, and these k form a prefix, so the active-set size is their count. Everything is fixed
-shape (a sort and two cumulative sums), jit- and vmap-able, differentiable wherever the active set does not
-change.
+sorting ``mu`` in decreasing order: with ``a_j = 1 / var_j``, ``A_k = sum_{i<=k} a_i`` and the top k
+candidates active, ``lam_k = (sum_{i<=k} a_i mu_i - delta) / A_k``. Candidate k (in sorted order) is active
+iff ``mu_(k) > lam_k``, i.e. iff its gap ``g_k = sum_{i<k} a_i (mu_(i) - mu_(k))`` is below ``delta``; ``g`` is
+nondecreasing in k, so the active candidates are a prefix, and then ``mu_(k*) - lam = (delta - g_k*) / A_k*``.
+The gap is accumulated as ``g_k = g_{k-1} + A_{k-1} (mu_(k-1) - mu_(k))``, a sum of nonnegative terms: the
+textbook test ``mu_(k) > lam_k`` differences two large cumulative sums, and in float32 that loses a
+low-variance candidate (large ``a_k``) sitting behind high-variance ones (it came out inactive, yet was given
+most of the weight). Everything is fixed shape (a sort and three cumulative sums), jit- and vmap-able,
+differentiable wherever the active set does not change.
 
 ``mean_variance_weights_qp`` solves the general full-covariance problem with jaxopt and is used as a
 cross-check and as an option when the covariance is not diagonal.
@@ -32,7 +36,8 @@ import jax.numpy as jnp
 import optax
 
 #: Variances are clamped to [VAR_FLOOR, VAR_CEIL] before use (NaN and negative variances become VAR_FLOOR).
-#: A zero-variance candidate thus gets a very large but finite weight per unit of excess mean.
+#: A zero-variance candidate thus gets a very large but finite weight per unit of excess mean (and is treated as
+#: having variance 1e-12: it takes the weight the optimum gives such a candidate, not necessarily all of it).
 VAR_FLOOR = 1e-12
 VAR_CEIL = 1e30
 #: The cap on ``delta * min(var)`` in the water-filling (see :func:`mean_variance_weights`).
@@ -108,13 +113,14 @@ def mean_variance_weights(
     # it reaches to float precision long before the cap, instead of an overflow or a total whose reciprocal
     # flushes to zero.
     dc = jnp.minimum(jnp.where(delta_pos, delta, 1.0) * c, DC_MAX)
-    cum_a = jnp.cumsum(a_s)  # [M]
-    cum_ax = jnp.cumsum(a_s * x_s)  # [M]
-    lam_k = (cum_ax - dc) / jnp.where(cum_a > 0, cum_a, 1.0)  # [M], lam if the top k+1 are active
-    active_k = alive_s & (x_s > lam_k)  # [M], a prefix of the sorted order
-    k_star = jnp.maximum(jnp.sum(active_k), 1)
-    lam = lam_k[k_star - 1]
-    w_mv = a * jnp.maximum(x - lam, 0.0)  # [M], proportional to (mu - lam)/(delta var)
+    cum_a = jnp.cumsum(a_s)  # [M], A_k
+    step = jnp.maximum(x_s[:-1] - x_s[1:], 0.0)  # [M-1], >= 0 among the alive (dead ones are masked below)
+    gap = jnp.concatenate([jnp.zeros((1,), work), jnp.cumsum(cum_a[:-1] * step)])  # [M], g_k
+    active_s = alive_s & (gap < dc)  # [M], a prefix of the sorted order
+    k_star = jnp.maximum(jnp.sum(active_s), 1) - 1  # the last active candidate
+    slack = (dc - gap[k_star]) / jnp.where(cum_a[k_star] > 0, cum_a[k_star], 1.0)  # mu_(k*) - lam, > 0
+    w_s = jnp.where(active_s, a_s * (x_s - x_s[k_star] + slack), 0.0)  # [M], proportional to (mu - lam)/(delta var)
+    w_mv = jnp.zeros_like(w_s).at[order].set(w_s)
     total = jnp.sum(w_mv)
     ok = jnp.isfinite(total) & (total > 0)  # False only if delta * c underflows relative to the spread of mu
     w_mv = w_mv / jnp.where(ok, total, 1.0)
