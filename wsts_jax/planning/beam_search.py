@@ -210,6 +210,10 @@ class BeamSearch:
         ``mu_j = sum_{i<=k} g^i E[r_i] + g^(k+1) E[V_k]`` (TT's score) and
         ``sigma_j^2 = sum_{i<=k} g^(-2i) Var[r_i] + g^(-2(k+1)) Var[V_k]`` (variance scaled *up* with depth).
         Entries past ``k + 1`` are zero. Returns ``(mu [M], var [M])``.
+
+        The index starts at 0, as TT's discounts do; the paper writes ``t = 1..T``. Counting from 1 instead would
+        multiply every ``mu`` by ``g`` and every ``sigma^2`` by ``g^-2``, which is the same as running with
+        ``delta * g^-3`` (about ``1.03 delta`` at ``g = 0.99``): the weights are those of a 3% larger delta.
         """
         horizon = self.config.horizon
         i = jnp.arange(horizon + 1)
