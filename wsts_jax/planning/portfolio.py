@@ -22,7 +22,7 @@ nondecreasing in k, so the active candidates are a prefix, and then ``mu_(k*) - 
 The gap is accumulated as ``g_k = g_{k-1} + A_{k-1} (mu_(k-1) - mu_(k))``, a sum of nonnegative terms: the
 textbook test ``mu_(k) > lam_k`` differences two large cumulative sums, and in float32 that loses a
 low-variance candidate (large ``a_k``) sitting behind high-variance ones (it came out inactive, yet was given
-most of the weight). Everything is fixed shape (a sort and three cumulative sums), jit- and vmap-able,
+most of the weight). Everything is fixed shape (a sort and two cumulative sums), jit- and vmap-able,
 differentiable wherever the active set does not change.
 
 ``mean_variance_weights_qp`` solves the general full-covariance problem with jaxopt and is used as a
