@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -153,7 +154,6 @@ def test_resume_with_other_settings_is_an_error(tmp_path, trained):
 def test_load_model_checks_the_parameters_against_model_json(tmp_path, trained):
     """A model.json that does not describe the saved weights is an error at load time naming the parameter."""
     out, _, _ = trained
-    import shutil
 
     copy = str(tmp_path / "m")
     shutil.copytree(out, copy, ignore=shutil.ignore_patterns("train_state"))
@@ -192,6 +192,26 @@ def test_params_resave_cut_between_renames_keeps_a_checkpoint(tmp_path, trained,
         np.testing.assert_array_equal(a, b)
     save_params(target, model.params)  # the next save completes and clears the leftovers
     assert sorted(os.listdir(tmp_path)) == ["params"]
+
+
+def test_params_resave_flushes_the_renames_before_deleting_the_old_checkpoint(tmp_path, trained, monkeypatch):
+    _, model, _ = trained
+    target = str(tmp_path / "params")
+    save_params(target, model.params)
+    events = []
+    real_fsync, real_replace, real_rmtree = os.fsync, os.replace, shutil.rmtree
+
+    def fsync(fd):
+        events.append(("fsync", os.path.realpath(f"/proc/self/fd/{fd}")))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", lambda src, dst: events.append(("replace", dst)) or real_replace(src, dst))
+    monkeypatch.setattr(shutil, "rmtree", lambda path, **kw: events.append(("rmtree", path)) or real_rmtree(path, **kw))
+    save_params(target, model.params)
+    tail = events[[kind for kind, _ in events].index("replace"):]
+    assert tail == [("replace", target + ".old"), ("replace", target), ("fsync", os.path.realpath(tmp_path)),
+                    ("rmtree", target + ".old")]
 
 
 def test_resume_drops_a_metrics_line_cut_by_a_kill(tmp_path):

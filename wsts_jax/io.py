@@ -29,7 +29,7 @@ def content_digest(arrays: Iterable[Any]) -> str:
     return digest.hexdigest()[:16]
 
 
-def _fsync(path: str) -> None:
+def fsync_path(path: str) -> None:
     """Flush ``path`` (a file, or a directory's entries) to disk; a no-op where the OS cannot open it so."""
     try:
         fd = os.open(path, os.O_RDONLY)
@@ -54,9 +54,9 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[str]:
     try:
         yield tmp
         os.chmod(tmp, 0o644)  # mkstemp makes the file private; results are meant to be shared
-        _fsync(tmp)
+        fsync_path(tmp)
         os.replace(tmp, path)
-        _fsync(directory)
+        fsync_path(directory)
     except BaseException:
         if os.path.exists(tmp):
             os.remove(tmp)

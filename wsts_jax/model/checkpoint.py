@@ -26,7 +26,7 @@ import numpy as np
 from wsts_jax.configs import ModelConfig, from_dict, to_dict
 from wsts_jax.data.discretizer import Discretizer
 from wsts_jax.errors import InputError
-from wsts_jax.io import write_json_atomic
+from wsts_jax.io import fsync_path, write_json_atomic
 from wsts_jax.model.gpt import GPT, init_params, layout_of
 from wsts_jax.types import TokenLayout
 
@@ -37,7 +37,8 @@ PARAMS_DIR = "params"
 def save_params(directory: str, params) -> None:
     """Save a parameter tree to ``directory`` atomically: written beside it (``<directory>.tmp``), then renamed
     into place. An older checkpoint there is first moved aside to ``<directory>.old`` and deleted only once the
-    new one is in place, so a kill at any point leaves one complete checkpoint (:func:`load_params` falls back to
+    new one is in place, and the renames are flushed to disk first (the parent directory's ``fsync``), so a kill,
+    or a crash of the machine, at any point leaves one complete checkpoint (:func:`load_params` falls back to
     ``.old`` when ``directory`` itself is missing)."""
     import orbax.checkpoint as ocp
 
@@ -53,6 +54,7 @@ def save_params(directory: str, params) -> None:
             shutil.rmtree(old)
         os.replace(directory, old)
     os.replace(tmp, directory)
+    fsync_path(os.path.dirname(directory))  # the renames reach the disk before the old checkpoint is deleted
     if os.path.exists(old):
         shutil.rmtree(old)
 
