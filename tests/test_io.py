@@ -29,19 +29,13 @@ def test_atomic_write_failure_keeps_old_content(tmp_path):
     assert os.listdir(tmp_path) == ["result.txt"]
 
 
-def test_atomic_write_fsyncs_content_before_rename_and_directory_after(tmp_path, monkeypatch):
-    events = []
-    real_fsync, real_replace = os.fsync, os.replace
-
-    def fsync(fd):
-        events.append(("fsync", os.path.realpath(f"/proc/self/fd/{fd}")))
-        real_fsync(fd)
+def test_atomic_write_fsyncs_content_before_rename_and_directory_after(tmp_path, monkeypatch, fsync_log):
+    events, real_replace = fsync_log, os.replace
 
     def replace(src, dst):
         events.append(("replace", os.path.realpath(src)))
         real_replace(src, dst)
 
-    monkeypatch.setattr(os, "fsync", fsync)
     monkeypatch.setattr(os, "replace", replace)
     io.write_bytes_atomic(tmp_path / "x.bin", b"data")
     tmp = next(path for kind, path in events if kind == "replace")

@@ -194,18 +194,12 @@ def test_params_resave_cut_between_renames_keeps_a_checkpoint(tmp_path, trained,
     assert sorted(os.listdir(tmp_path)) == ["params"]
 
 
-def test_params_resave_flushes_the_renames_before_deleting_the_old_checkpoint(tmp_path, trained, monkeypatch):
+def test_params_resave_flushes_the_renames_before_deleting_the_old_checkpoint(tmp_path, trained, monkeypatch,
+                                                                             fsync_log):
     _, model, _ = trained
     target = str(tmp_path / "params")
     save_params(target, model.params)
-    events = []
-    real_fsync, real_replace, real_rmtree = os.fsync, os.replace, shutil.rmtree
-
-    def fsync(fd):
-        events.append(("fsync", os.path.realpath(f"/proc/self/fd/{fd}")))
-        real_fsync(fd)
-
-    monkeypatch.setattr(os, "fsync", fsync)
+    events, real_replace, real_rmtree = fsync_log, os.replace, shutil.rmtree
     monkeypatch.setattr(os, "replace", lambda src, dst: events.append(("replace", dst)) or real_replace(src, dst))
     monkeypatch.setattr(shutil, "rmtree", lambda path, **kw: events.append(("rmtree", path)) or real_rmtree(path, **kw))
     save_params(target, model.params)
