@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import platform
 import statistics
 import subprocess
@@ -76,13 +77,14 @@ def add_unroll_option(parser) -> None:
 
 
 def device_info() -> dict[str, Any]:
-    """The device kind as JAX names it, the GPU name from nvidia-smi when present, and versions."""
+    """The device kind as JAX names it, the GPU name from nvidia-smi when present, versions, and XLA_FLAGS."""
     info = {
         "device_kind": jax.devices()[0].device_kind,
         "platform": jax.devices()[0].platform,
         "n_devices": jax.device_count(),
         "jax": jax.__version__,
         "python": platform.python_version(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
     try:
         out = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
