@@ -4,7 +4,8 @@
 # At one context XLA splits the decode's small-M matmuls (K = 128 to 512) into 4 to 16 partial products summed
 # by the next kernel, which keeps the residual add and the LayerNorm statistics in kernels of their own.
 # --xla_gpu_experimental_force_split_k=1 turns that off: offline (H200 target) 13,390 -> 11,671 kernels a call at
-# one context (55.8 -> 48.6 a token). Whether the unsplit GEMMs' fewer programs cost more than the launches saved
+# one context (55.8 -> 48.6 a token); at 15 contexts XLA does not split them anyway (12,167 -> 12,166), so the
+# split-K-off cases run at one context only. Whether the unsplit GEMMs' fewer programs cost more than the launches saved
 # is what this measures. Results: $OUT/splitk.json (one entry per case).
 set -u
 source benchmarks/gpu_env.sh
@@ -13,7 +14,7 @@ source benchmarks/gpu_cases.sh
 B="python3 -m benchmarks.bench_planning --naive-batches= --repeats 5 --configs hopper --methods embs --batches ${BATCHES:-1,15}"
 SK=--xla_gpu_experimental_force_split_k=1
 run fp32 $B --tag fp32
-XLA_FLAGS=$SK run fp32_sk1 $B --tag fp32_sk1
+XLA_FLAGS=$SK run fp32_sk1 $B --batches 1 --tag fp32_sk1
 [ "${BF16:-1}" = 1 ] && run bf16 $B --dtype bfloat16 --tag bf16compute
-[ "${BF16:-1}" = 1 ] && XLA_FLAGS=$SK run bf16_sk1 $B --dtype bfloat16 --tag bf16compute_sk1
+[ "${BF16:-1}" = 1 ] && XLA_FLAGS=$SK run bf16_sk1 $B --batches 1 --dtype bfloat16 --tag bf16compute_sk1
 echo "done ($(( $(date +%s) - t0 )) s)"
