@@ -21,7 +21,8 @@ alone (``vmap(env.step)``). MJX's Newton loop stops on convergence, so its trip 
 one iteration: for the physics, the count is a floor. (The rollout's discretizer is not the planner's bin table
 here; kernel counts depend on neither.)
 
-XLA flags apply as usual (``XLA_FLAGS=--xla_gpu_triton_gemm_any=true``); each case records them. Cases are
+XLA flags apply as usual (``XLA_FLAGS=--xla_gpu_triton_gemm_any=true``), or to these programs alone with
+``--compiler-option KEY=VALUE`` (jit's ``compiler_options``); each case records both. Cases are
 appended to ``--out`` if it exists, so one file can hold several runs (tell them apart with ``--tag``).
 """
 
@@ -197,6 +198,19 @@ def abstract(tree, sharding):
                                                                   sharding=sharding), tree)
 
 
+def compiler_option(text: str) -> tuple[str, int | bool | str]:
+    """``KEY=VALUE`` -> (key, value), the value an int or a bool where it reads as one, else the string."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    if value.lower() in ("true", "false"):
+        return key, value.lower() == "true"
+    try:
+        return key, int(value)
+    except ValueError:
+        return key, value
+
+
 def main():
     from benchmarks.bench_planning import CONFIGS, batched, planner_inputs
     from benchmarks.common import (
@@ -228,9 +242,13 @@ def main():
     parser.add_argument("--tag", default="")
     parser.add_argument("--physics", default="", help="also count one MPC step and the env step in this physics "
                         "variant (gym, gym-fast, brax; default: the planner alone)")
+    parser.add_argument("--compiler-option", action="append", default=[], metavar="KEY=VALUE", type=compiler_option,
+                        help="an XLA option for these programs alone, as jax.jit(..., compiler_options=...) takes "
+                        "it (repeatable), e.g. xla_gpu_experimental_force_split_k=1")
     parser.add_argument("--hlo-dir", default="", help="write each case's optimized HLO text here")
     parser.add_argument("--out", default="benchmarks/results/aot_kernels.json")
     args = parser.parse_args()
+    options = dict(args.compiler_option)
 
     mesh = compile_only_mesh(args.target)
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
@@ -245,7 +263,7 @@ def main():
         t0 = time.perf_counter()
         # Pallas' Triton lowering asks the abstract mesh for the GPU, and must not fall back to the interpreter
         with jax.sharding.use_abstract_mesh(mesh.abstract_mesh), fused_decode.interpret_mode(False):
-            compiled = jax.jit(fn).lower(*abstract(args_tree, sharding)).compile()
+            compiled = jax.jit(fn, compiler_options=options or None).lower(*abstract(args_tree, sharding)).compile()
         compile_s = time.perf_counter() - t0
         text = compiled.as_text()
         if args.hlo_dir:
@@ -279,7 +297,7 @@ def main():
             common = {"config": name, "batch": batch, "method": args.method, "dtype": args.dtype,
                       "attention": args.attention, "share_prefix": args.share_prefix,
                       "cache_dtype": args.cache_dtype, "unroll": args.unroll, "tag": args.tag,
-                      "xla_flags": os.environ.get("XLA_FLAGS", "")}
+                      "xla_flags": os.environ.get("XLA_FLAGS", ""), "compiler_options": options}
             case = {**common, "tokens_per_call": tokens_per_call,
                     **count("planner", batched(plan), (params, *planner_inputs(layout, batch)),
                             f"{name}_b{batch}_{args.method}{args.tag}")}

@@ -1,10 +1,14 @@
 """The benchmark scripts' own logic that needs no GPU: counting the kernels of an optimized HLO module, the
-MPC benchmarks' random discretizer, the agreement checks' weight noise."""
+MPC benchmarks' random discretizer, the agreement checks' weight noise, the kernel counter's
+compiler options."""
+
+import argparse
 
 import jax
 import jax.numpy as jnp
+import pytest
 
-from benchmarks.aot_kernels import count_launches, parse_hlo
+from benchmarks.aot_kernels import compiler_option, count_launches, parse_hlo
 
 # A hand-made module in the optimized-HLO text form: the entry runs 1 kernel, then a 3-trip loop whose body
 # launches 2 kernels, a 5-trip inner loop (body: 1 fusion inside a command-buffer call, 1 custom call) and a
@@ -104,6 +108,16 @@ def test_kernel_count_finds_a_compiled_scan():
     (loop,) = counts["loops"]
     assert loop["trip_count"] == 7 and loop["per_iter"] >= 1
     assert counts["kernels_per_call"] >= 7 * loop["per_iter"] + counts["entry_kernels"]
+
+
+def test_compiler_option_parses_ints_bools_and_strings():
+    assert compiler_option("xla_gpu_experimental_force_split_k=1") == ("xla_gpu_experimental_force_split_k", 1)
+    assert compiler_option("xla_gpu_triton_gemm_any=True") == ("xla_gpu_triton_gemm_any", True)
+    assert compiler_option("xla_gpu_enable_command_buffer=FUSION,CUBLAS") == (
+        "xla_gpu_enable_command_buffer", "FUSION,CUBLAS")
+    for bad in ("xla_gpu_triton_gemm_any", "=1"):
+        with pytest.raises(argparse.ArgumentTypeError, match="KEY=VALUE"):
+            compiler_option(bad)
 
 
 def test_random_discretizer_keeps_actions_inside_their_bounds():
