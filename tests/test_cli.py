@@ -81,6 +81,11 @@ def test_train_evaluate_report_end_to_end(tmp_path, capsys):
     result = json.load(open(out))
     assert result["complete"] and len(result["seeds"]) == 2 and result["planner"] == "wsts"
     assert all(np.isfinite(s["score"]) for s in result["seeds"])
+    calibrated = json.load(open(os.path.join(model, "model.json")))["temperature"]
+    assert result["temperature"] == calibrated != 1.0
+    raw = str(tmp_path / "raw.json")  # --uncalibrated: TT's raw softmax, recorded as such
+    assert cli.main(evaluate[:-3] + ["--out", raw, "--no-progress", "--ref-returns", "0,4", "--uncalibrated"]) == 0
+    assert json.load(open(raw))["temperature"] == 1.0
     assert cli.main(["report", out, "--out", str(tmp_path / "report"), "--reps", "200"]) == 0
     printed = capsys.readouterr().out
     assert "| dataset | env | EM-BS | WSTS | delta |" in printed

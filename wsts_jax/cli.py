@@ -171,6 +171,8 @@ def cmd_evaluate(args) -> int:
     check_writable(args.out)
     initialize_distributed()  # before any other JAX call (multi-host runs)
     model = load_model(args.model)
+    if args.uncalibrated:  # TT's planner reads the raw softmax (temperature 1), whatever calibration found
+        model = dataclasses.replace(model, temperature=1.0)
     trained_on = model_env(model)
     if trained_on is not None and trained_on != env:
         raise InputError(f"{args.model} was trained on {model.metadata.get('env_name')!r} "
@@ -357,6 +359,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=1000)
     p.add_argument("--chunk-steps", type=int, default=50)
     p.add_argument("--deltas", help="comma-separated WSTS deltas to sweep (vmapped)")
+    p.add_argument("--uncalibrated", action="store_true",
+                   help="plan with the raw softmax (temperature 1, as TT does) instead of the model's calibrated "
+                        "temperature; the result files record the temperature used")
     p.add_argument("--ref-returns", metavar="=RANDOM,EXPERT",
                    help="random and expert returns for normalized scores (default: the model's, else D4RL's; "
                         "needed for the toy; write --ref-returns=-20.3,3234.3 when RANDOM is negative)")
