@@ -219,7 +219,8 @@ def test_results_of_one_cell_merge_only_when_disjoint_and_alike(tmp_path):
     assert [s["seed"] for s in merged["seeds"]] == [0, 1, 2, 3]
     with pytest.raises(ValueError, match=r"seeds \[0, 1\] are in both a.json and a.json"):
         report.select_results([first, first])
-    other_model = [dict(first, model_digest="m1"), dict(first, model_digest="m2", source="c.json")]
+    other_model = [dict(first, model_digest="m1", temperature=1.2),  # each model with its own calibration
+                   dict(first, model_digest="m2", source="c.json", temperature=0.9)]
     assert len(report.select_results(other_model)[("hopper-medium", "embs")]["seeds"]) == 4  # independent runs
     with pytest.raises(ValueError, match=r"a.json and b.json differ in reference_returns"):
         report.select_results([dict(first, reference_returns=[0, 10]), dict(later, reference_returns=[0, 20])])
@@ -321,6 +322,10 @@ def test_report_refuses_rows_of_two_models_and_repeated_seeds(tmp_path):
     with pytest.raises(ValueError, match=r"hopper-medium: the EM-BS result e.json and the WSTS result w.json differ "
                                          r"in model_digest"):
         report.select_results([embs, dict(wsts, model_digest="m2")])
+    with pytest.raises(ValueError, match=r"differ in temperature \(1\.3 vs 1\.0\)"):  # calibrated vs --uncalibrated
+        report.select_results([dict(embs, temperature=1.3), dict(wsts, temperature=1.0)])
+    with pytest.raises(ValueError, match=r"differ in temperature"):  # nor merged into one cell
+        report.select_results([embs, dict(wsts, temperature=1.3), dict(wsts, temperature=1.0, source="w2.json")])
     with pytest.raises(ValueError, match=r"differ in eval_config \['max_steps'\]"):
         report.select_results([embs, dict(wsts, eval_config={"max_steps": 10})])
     with pytest.raises(ValueError, match="differ in reference_returns"):

@@ -120,12 +120,17 @@ def _merge(into: dict, other: Mapping, key) -> dict:
     """Two results of one (dataset, planner, delta) as one cell: their seeds concatenated.
 
     Refused (an InputError naming both files) where the results were normalized differently (env, physics,
-    reference returns), ran other settings (up to :data:`_MERGE_FREE`), or share a seed while coming from the
+    reference returns), ran other settings (up to :data:`_MERGE_FREE`), planned one model at two temperatures
+    (calibrated and ``--uncalibrated``; two models each have their own), or share a seed while coming from the
     same model (``model_digest``; a file without one may be of any model): the same run passed twice. Runs of
     two recorded, different models on the same seeds are independent and merge.
     """
     a, b = into.get("source", "<result>"), other.get("source", "<result>")
-    differ = _first_difference(into, other, ("env", "physics", "reference_returns"), _MERGE_FREE)
+    names = ["env", "physics", "reference_returns"]
+    if into.get("model_digest") and into.get("model_digest") == other.get("model_digest") and "temperature" in into \
+            and "temperature" in other:  # one model, calibrated vs raw softmax (evaluate --uncalibrated)
+        names.append("temperature")
+    differ = _first_difference(into, other, names, _MERGE_FREE)
     if differ:
         raise InputError(f"{key}: {a} and {b} differ in {differ}; only results of the same settings are merged "
                          "into one cell")
@@ -142,11 +147,14 @@ def _merge(into: dict, other: Mapping, key) -> dict:
 
 def _check_row(dataset: str, embs: Mapping, wsts: Mapping) -> None:
     """The EM-BS and WSTS cells of one row must compare planners on one model under one evaluation: the same
-    env, physics, reference returns and model (where both record a digest), and the same settings up to
+    env, physics, reference returns, model (where both record a digest) and planning temperature (where both
+    record one), and the same settings up to
     :data:`_ROW_FREE`. An InputError names both files otherwise."""
     names = ["env", "physics", "reference_returns"]
     if embs.get("model_digest") and wsts.get("model_digest"):
         names.append("model_digest")
+    if "temperature" in embs and "temperature" in wsts:  # calibrated vs raw softmax (evaluate --uncalibrated)
+        names.append("temperature")
     differ = _first_difference(embs, wsts, names, _ROW_FREE)
     if differ:
         raise InputError(f"{dataset}: the EM-BS result {embs.get('source', '<embs result>')} and the WSTS result "
