@@ -249,6 +249,7 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
     trained = TrainedModel(config=model_cfg, params=jax.device_get(state.params), discretizer=discretizer,
                            temperature=report["temperature"],
                            metadata={"dataset": dataset_path, "env_name": dataset.env_name, "steps": int(state.step),
+                                     "value_discount": data_cfg.discount,
                                      "calibration": report, "stopped_early": stopped_early,
                                      "reference_returns": _reference_returns(dataset)})
     trained.save(out_dir)
