@@ -480,10 +480,18 @@ def test_expectation_and_variance_vs_numpy():
     c = disc.centers[2].astype(np.float64)
     p = probs[:, :10].astype(np.float64)  # stop dropped, not renormalised
     mean = (p * c).sum(-1)
-    var = (p * (c - mean[:, None]) ** 2).sum(-1)
+    # the variable both moments describe: the bin centre, or 0 for the stop token, over all N + 1 classes
+    values, q = np.append(c, 0.0), probs.astype(np.float64)
+    assert np.allclose((q * values).sum(-1), mean)
+    var = (q * (values - mean[:, None]) ** 2).sum(-1)
+    assert np.all(var > (p * (c - mean[:, None]) ** 2).sum(-1))  # the stop mass adds s E^2
     np.testing.assert_allclose(disc.expectation(probs, 2), mean, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(disc.variance(probs, 2), var, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(disc.expectation(probs[:, :10], 2), mean, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(disc.variance(probs[:, :10], 2), var, rtol=1e-5, atol=1e-6)
+    full = p / p.sum(-1, keepdims=True)  # no stop mass: the plain variance
+    plain = (full * (c - (full * c).sum(-1, keepdims=True)) ** 2).sum(-1)
+    np.testing.assert_allclose(disc.variance(full.astype(np.float32), 2), plain, rtol=1e-5, atol=1e-6)
     moments = jax.jit(lambda d, q: (d.expectation(q, 2), d.variance(q, 2)))(disc, jnp.asarray(probs))
     np.testing.assert_allclose(moments[0], mean, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(moments[1], var, rtol=1e-5, atol=1e-6)

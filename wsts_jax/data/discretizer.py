@@ -123,9 +123,9 @@ class Discretizer:
         return bin_mean(probs, centers)
 
     def variance(self, probs: Any, column: Any) -> Any:
-        """``Var = sum_i p_i (c_i - E)^2`` with ``E = expectation(probs, column)``; ``probs [..., N] -> [...]``.
-
-        Same convention as :meth:`expectation` (p used as given, stop class dropped, no renormalising).
+        """The variance of the value whose mean :meth:`expectation` gives, ``probs [..., N] -> [...]``:
+        ``sum_i p_i (c_i - E)^2 + s E^2``, the stop mass ``s = 1 - sum_i p_i`` counted as the value 0 as in the
+        mean (:func:`bin_moments`).
         """
         probs, centers = self._probs_and_centers(probs, column)
         return bin_moments(probs, centers)[1]
@@ -293,9 +293,16 @@ def bin_mean(probs: Any, centers: Any) -> Any:
 
 def bin_moments(probs: Any, centers: Any) -> tuple[Any, Any]:
     """Mean (:func:`bin_mean`) and variance of the same value, ``([...], [...])``; the planner's moments use it
-    under jit."""
+    under jit.
+
+    The mean counts the mass missing from ``probs`` (the stop class, ``s = 1 - sum_i p_i``) as the value 0, so the
+    variance is that same variable's: ``sum_i p_i (c_i - E)^2 + s E^2``, the paper's ``sum_i p_i (y^i - E)^2``
+    over the whole vocabulary with the stop token's value 0. Without the ``s E^2`` term a candidate the model
+    expects to terminate would look *less* risky. Probabilities that sum to one give the plain variance.
+    """
     mean = bin_mean(probs, centers)
-    return mean, (probs * (centers - mean[..., None]) ** 2).sum(-1)
+    stop = (1.0 - probs.sum(-1)).clip(0.0, 1.0)  # numpy in, numpy out; jax in, jax out
+    return mean, (probs * (centers - mean[..., None]) ** 2).sum(-1) + stop * mean**2
 
 
 def decode_bins(centers: Any, tokens: Any, n_bins: int) -> Any:
