@@ -1,6 +1,8 @@
 """Training: schedule, decay mask, loss weights, a tiny run that learns, checkpoint round trip and resume."""
 
+import dataclasses
 import json
+import math
 import os
 import shutil
 
@@ -44,9 +46,17 @@ def test_schedule_warmup_and_cosine_floor():
     cfg = TrainConfig(batch_size=10, learning_rate=1.0, warmup_epochs=1, final_epochs=3, n_epochs=5)
     warmup, final, total = schedule_steps(cfg, n_windows=100)  # 10 steps per epoch
     assert (warmup, final, total) == (10, 30, 50)
+    steps = [0, 5, 10, 20, 30, 45, 50, 60, 70]
+    # TT's trainer (trajectory/utils/training.py), written out: progress is not clipped past final_tokens
+    tt = [s / 10 if s < 10 else max(0.1, 0.5 * (1 + math.cos(math.pi * (s - 10) / 20))) for s in steps]
+    np.testing.assert_allclose(tt[:5], [0, 0.5, 1.0, 0.5, 0.1], atol=1e-6)
+    assert tt[6] == 1.0 and tt[8] == 0.1  # back to the peak at 2 final - warm-up, the floor again at 70
     lr = learning_rate_schedule(cfg, 100)
-    np.testing.assert_allclose([lr(0), lr(5), lr(10), lr(20), lr(30), lr(45)], [0, 0.5, 1.0, 0.5, 0.1, 0.1],
-                               atol=1e-6)
+    np.testing.assert_allclose([lr(s) for s in steps], tt, atol=1e-6)
+    hold = learning_rate_schedule(dataclasses.replace(cfg, lr_after_final="hold"), 100)
+    np.testing.assert_allclose([hold(s) for s in steps], tt[:5] + [0.1] * 4, atol=1e-6)
+    with pytest.raises(ValueError, match=r"TrainConfig.lr_after_final = 'flat': expected one of \('cycle', 'hold'\)"):
+        TrainConfig(lr_after_final="flat")
 
 
 def test_decay_mask_only_matmul_weights():
@@ -145,6 +155,16 @@ def test_resume_with_other_settings_is_an_error(tmp_path, trained):
     train(learnable_dataset(), out, TINY_DATA, TINY_MODEL, cfg, stop_after=50, **quiet)
     with pytest.raises(ValueError, match=r"the train config differs .*max_steps .* -> 7"):
         train(learnable_dataset(), out, TINY_DATA, TINY_MODEL, TrainConfig(max_steps=7), **quiet)
+    # a run checkpointed before lr_after_final existed held the floor: it resumes as "hold" only
+    path = os.path.join(out, "train.json")
+    record = json.load(open(path))
+    del record["train"]["lr_after_final"]
+    with open(path, "w") as f:
+        json.dump(record, f)
+    with pytest.raises(ValueError, match=r"lr_after_final 'hold' -> 'cycle'"):
+        train(learnable_dataset(), out, TINY_DATA, TINY_MODEL, cfg, **quiet)
+    assert train(learnable_dataset(), out, TINY_DATA, TINY_MODEL, dataclasses.replace(cfg, lr_after_final="hold"),
+                 **quiet) is not None
     other = learnable_dataset()
     other.rewards[0] += 1.0  # one reward changed: other data, same shapes and configs
     with pytest.raises(ValueError, match="trained on other data"):

@@ -132,6 +132,9 @@ class TrainConfig:
     warmup_epochs: float = 1.0  # linear warm-up length in epochs of tokens
     final_epochs: float = 20.0  # cosine decay reaches 10% of the peak at this many epochs of tokens
     final_lr_fraction: float = 0.1
+    # after final_epochs: TT's formula goes on ("cycle": the cosine rises again, period 2 (final - warm-up) epochs,
+    # never below the floor), or the rate holds at the floor ("hold")
+    lr_after_final: Literal["cycle", "hold"] = "cycle"
     action_weight: float = 5.0
     reward_weight: float = 1.0
     value_weight: float = 1.0

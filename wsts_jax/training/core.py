@@ -54,15 +54,22 @@ def schedule_steps(config: TrainConfig, n_windows: int) -> tuple[int, int, int]:
 
 
 def learning_rate_schedule(config: TrainConfig, n_windows: int) -> optax.Schedule:
-    """Linear warm-up over one epoch of tokens, cosine decay to ``final_lr_fraction`` at ``final_epochs``, then
-    flat. (TT's own formula lets the cosine rise again after ``final_epochs``; we hold the floor.)"""
+    """Linear warm-up over one epoch of tokens, cosine decay to ``final_lr_fraction`` at ``final_epochs``.
+
+    Past ``final_epochs``, ``lr_after_final="cycle"`` (the default) is TT's own formula
+    ``max(floor, 0.5 (1 + cos(pi progress)))`` with ``progress`` unclipped (minGPT's schedule, which TT runs for
+    more epochs than its decay): the rate rises again, back to the peak at ``2 final - warm-up`` epochs, and so on.
+    ``"hold"`` keeps it at the floor instead.
+    """
     warmup, final, _ = schedule_steps(config, n_windows)
     peak, floor = config.learning_rate, config.final_lr_fraction
+    cycle = config.lr_after_final == "cycle"
 
     def schedule(step):
         step = jnp.asarray(step, jnp.float32)
         warm = step / warmup
-        progress = jnp.clip((step - warmup) / (final - warmup), 0.0, 1.0)
+        progress = (step - warmup) / (final - warmup)
+        progress = jnp.maximum(progress, 0.0) if cycle else jnp.clip(progress, 0.0, 1.0)
         cosine = jnp.maximum(floor, 0.5 * (1.0 + jnp.cos(jnp.pi * progress)))
         return peak * jnp.where(step < warmup, warm, cosine)
 

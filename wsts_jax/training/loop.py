@@ -83,6 +83,8 @@ def _check_same_run(out_dir: str, record: dict) -> None:
         raise InputError(f"{path}: the checkpointed run trained on other data ({old.get('dataset')}, digest "
                          f"{old.get('dataset_digest')}) than {record['dataset']} (digest {record['dataset_digest']}); "
                          "use a new --out directory or the same dataset")
+    # runs checkpointed before lr_after_final existed held the floor past final_epochs
+    old = {**old, "train": {"lr_after_final": "hold", **(old.get("train") or {})}}
     for key in ("data", "model", "train"):
         changed = json_changes(old.get(key) or {}, record[key])
         if changed:
