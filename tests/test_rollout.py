@@ -140,15 +140,13 @@ def test_evaluate_resumes_after_interruption(tmp_path):
 
 
 def test_evaluate_refuses_a_planner_discount_other_than_the_value_columns(tmp_path):
-    from wsts_jax.evaluation.evaluate import value_discount
-
     model = toy_model()
-    assert value_discount(model) is None  # not recorded: not checked
+    assert model.value_discount is None  # not recorded: not checked
     trained = dataclasses.replace(model, metadata={**model.metadata, "value_discount": 0.95})
     imported = dataclasses.replace(model, metadata={**model.metadata, "tt_args": {"discount": 0.95}})
     cfg = EvalConfig(env="toy", physics=None, n_seeds=1, max_steps=2, chunk_steps=2)
     for m in (trained, imported):
-        assert value_discount(m) == 0.95
+        assert m.value_discount == 0.95
         with pytest.raises(ValueError, match=r"trained with discount 0.95 .* discounts with 0.99 .* "
                                              r"pass --plan-discount 0.95"):
             evaluate(m, TINY_PLAN, cfg, str(tmp_path / "r.json"), ref_returns=(0.0, 12.0), progress=False)

@@ -116,20 +116,11 @@ def _finished_results(paths: list[str], expected: dict[str, Any]) -> list[dict] 
     return found
 
 
-def value_discount(model: TrainedModel) -> float | None:
-    """The discount the model's value (reward-to-go) column was trained with, where the model records it:
-    ``metadata["value_discount"]`` (``wsts-jax train``) or TT's ``discount`` arg (``wsts-jax import-tt``)."""
-    if "value_discount" in model.metadata:
-        return float(model.metadata["value_discount"])
-    tt_args = model.metadata.get("tt_args") or {}
-    return float(tt_args["discount"]) if "discount" in tt_args else None
-
-
 def check_planner_discount(model: TrainedModel, planner_cfg: PlannerConfig) -> None:
     """The planner discounts predicted rewards and the predicted value with the discount the value column was
     trained with (as TT does); any other makes its returns and WSTS's variances mix two horizons. An InputError
     names both otherwise. Models that do not record their discount are not checked."""
-    trained = value_discount(model)
+    trained = model.value_discount
     if trained is not None and not np.isclose(trained, planner_cfg.discount, rtol=0, atol=1e-9):
         raise InputError(f"the model's value column was trained with discount {trained:g} (DataConfig.discount), "
                          f"but the planner discounts with {planner_cfg.discount:g} (PlannerConfig.discount): "

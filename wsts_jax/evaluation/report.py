@@ -148,8 +148,7 @@ def _merge(into: dict, other: Mapping, key) -> dict:
 def _check_row(dataset: str, embs: Mapping, wsts: Mapping) -> None:
     """The EM-BS and WSTS cells of one row must compare planners on one model under one evaluation: the same
     env, physics, reference returns, model (where both record a digest) and planning temperature (where both
-    record one), and the same settings up to
-    :data:`_ROW_FREE`. An InputError names both files otherwise."""
+    record one), and the same settings up to :data:`_ROW_FREE`. An InputError names both files otherwise."""
     names = ["env", "physics", "reference_returns"]
     if embs.get("model_digest") and wsts.get("model_digest"):
         names.append("model_digest")

@@ -112,6 +112,15 @@ class TrainedModel:
     def layout(self) -> TokenLayout:
         return layout_of(self.config)
 
+    @property
+    def value_discount(self) -> float | None:
+        """The discount the value (reward-to-go) column was trained with, where the model records it:
+        ``metadata["value_discount"]`` (``wsts-jax train``) or TT's ``discount`` arg (``wsts-jax import-tt``)."""
+        if "value_discount" in self.metadata:
+            return float(self.metadata["value_discount"])
+        tt_args = self.metadata.get("tt_args") or {}
+        return float(tt_args["discount"]) if "discount" in tt_args else None
+
     def logits(self, tokens) -> jax.Array:
         tokens = jnp.asarray(tokens, jnp.int32)
         if tokens.ndim != 2:
