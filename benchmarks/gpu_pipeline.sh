@@ -4,8 +4,9 @@
 # TT training (time-boxed) -> EM-BS and WSTS, 15 seeds x 1000 MPC steps each. Every stage is time-boxed
 # (seconds below, overridable); at most 8 files go to $OUT (the device returns 8): gen_results.json, policies
 # tarball, returns plot, model.tar.gz (with metrics and calibration), the two result JSONs, results.tar.gz, plus
-# the caller's log. (Training's outer time box adds TRAIN_MARGIN_S for start-up and compile; on a CPU dry run
-# pass STEPS_PER_CALL=5, since the time budget is checked between compiled calls.)
+# the caller's log. (TRAIN_S counts the compile; training's outer time box adds TRAIN_MARGIN_S, default 80 s, for
+# start-up, the calibration and the export. On a CPU dry run pass STEPS_PER_CALL=5, since the time budget is
+# checked between compiled calls, and TRAIN_MARGIN_S=400: a CPU took 90 s beyond a 30 s budget, 2026-12-18.)
 #   ENV=halfcheetah PRESET=halfcheetah-medium-replay PPO_S=90 TRAIN_S=100 EVAL_S=120 bash benchmarks/gpu_pipeline.sh
 # The evaluations' resume state goes to $OUT/results.tar.gz after each planner. A later call goes on where one that
 # was cut stopped: FROM=<a folder of the working tree holding that call's model.tar.gz and results.tar.gz> skips
@@ -33,7 +34,7 @@ fi
 if [ -z "${FROM:-}" ]; then
   echo "dataset: $D ($(( $(date +%s) - t0 )) s)"
   [ -n "$D" ] || exit 1
-  timeout $((TRAIN_S + ${TRAIN_MARGIN_S:-50})) python3 -m wsts_jax.cli train --dataset "$D" --out $W/model \
+  timeout $((TRAIN_S + ${TRAIN_MARGIN_S:-80})) python3 -m wsts_jax.cli train --dataset "$D" --out $W/model \
       --preset $PRESET --no-progress --time-budget-s $TRAIN_S --train-steps-per-call ${STEPS_PER_CALL:-250} \
       --train-checkpoint-every 100000
   tar czf $OUT/model.tar.gz -C $W --exclude model/train_state model
