@@ -12,6 +12,7 @@ import pytest
 from wsts_jax.configs import EvalConfig, ModelConfig, PlannerConfig
 from wsts_jax.data import fit
 from wsts_jax.envs import make_env
+from wsts_jax.envs.functional import FunctionalEnv
 from wsts_jax.evaluation.evaluate import evaluate
 from wsts_jax.evaluation.rollout import (
     context_init,
@@ -93,12 +94,25 @@ def _push_right(delta):
     return plan
 
 
-def test_early_termination_masks_return_and_length():
-    """Pushing right terminates the point mass after ~14 steps; later steps add nothing."""
+class _PaysAfterDone(FunctionalEnv):
+    """Breaks the env contract on purpose: an episode that is done keeps paying 1 a step."""
+
+    def step(self, state, action):
+        out = super().step(state, action)
+        return out.replace(reward=jnp.where(state.done, 1.0, out.reward))
+
+
+@pytest.mark.parametrize("pays_after_done", [False, True])
+def test_early_termination_masks_return_and_length(pays_after_done):
+    """Pushing right terminates the point mass after ~14 steps; later steps add nothing, even from an env that
+    (against its contract) keeps paying after done: the rollout masks the return itself."""
     model = toy_model()
     env = make_env("toy", max_steps=100)
     carry = init_carry(env, TOY, 5, jax.random.PRNGKey(3))
-    run = jax.jit(make_rollout(env, TOY, model.discretizer, _push_right, 5, chunk_steps=40))
+    rollout_env = env
+    if pays_after_done:
+        rollout_env = _PaysAfterDone(**{f.name: getattr(env, f.name) for f in dataclasses.fields(env)})
+    run = jax.jit(make_rollout(rollout_env, TOY, model.discretizer, _push_right, 5, chunk_steps=40))
     out = run(None, jax.tree_util.tree_map(lambda x: x[None], carry))
     # Python reference of the same episode
     state, total, length = carry.env, 0.0, 0
