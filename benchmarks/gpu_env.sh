@@ -4,7 +4,13 @@
 set -u
 mkdir -p /tmp/site
 missing=()
-for whl in .whl/*.whl; do
+wheels=()
+for whl in .whl/*.whl; do [ -f "$whl" ] && wheels+=("$whl"); done
+if [ ${#wheels[@]} -eq 0 ]; then
+  echo "gpu_env.sh: no wheels in $PWD/.whl/ (expected the Python 3.12 wheels of mujoco, mujoco-mjx, brax, jaxopt," \
+       "gymnasium and their needs): run 'bash benchmarks/fetch_wheels.sh' where pip works, and carry .whl" >&2
+fi
+for whl in "${wheels[@]}"; do
   dist=$(basename "$whl" | cut -d- -f1)
   mod=$(echo "$dist" | tr 'A-Z' 'a-z')
   case "$mod" in
