@@ -8,7 +8,7 @@
 #   bash benchmarks/fetch_wheels.sh && ls .whl
 set -euo pipefail
 cd "$(dirname "$0")/.."
-if [ -d .whl ] && [ -n "$(ls .whl/*.whl 2>/dev/null)" ] && [ "${FORCE:-0}" != 1 ]; then
+if ls .whl/*.whl >/dev/null 2>&1 && [ "${FORCE:-0}" != 1 ]; then
   echo ".whl/ already holds $(ls .whl/*.whl | wc -l) wheels (FORCE=1 fetches again)"; exit 0
 fi
 rm -rf .whl && mkdir .whl
@@ -22,10 +22,8 @@ print(" ".join(found))
 EOF
 )
 extra="glfw pyopengl websockets trimesh tensorboardx ml-collections farama-notifications importlib-resources"
-platforms=""
-for p in manylinux_2_28_x86_64 manylinux_2_27_x86_64 manylinux_2_17_x86_64 manylinux2014_x86_64 manylinux1_x86_64; do
-  platforms="$platforms --platform $p"
-done
+platforms="--platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64
+           --platform manylinux2014_x86_64 --platform manylinux1_x86_64"
 # shellcheck disable=SC2086
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp $platforms \
     -d .whl $pinned $extra
