@@ -1,17 +1,24 @@
-"""Behaviour-policy training with Brax's PPO or SAC, time-boxed, keeping a snapshot at every evaluation.
+"""Behaviour-policy training, time-boxed, keeping a snapshot at every evaluation: Brax's PPO, or SAC through
+:mod:`wsts_jax.behavior.sac` (a loop of Brax's parts that resumes across processes).
 
-This is the one impure module of ``behavior``: it drives Brax's host loop and writes files. The environment
-is ``make_env(env_name, physics).brax_env`` (the plain Brax env, wrapped by Brax's own training wrappers with
-1000-step episodes).
+This is the one impure module of ``behavior`` besides ``sac``: it drives the training loops and writes files.
+The environment is ``make_env(env_name, physics).brax_env`` (the plain Brax env, wrapped by Brax's own training
+wrappers with 1000-step episodes).
 
 Snapshots: PPO hands the parameters to ``policy_params_fn`` after every epoch and the evaluation metrics to
-``progress_fn`` right after; SAC has no parameter callback, so its snapshots are read back from the
-checkpoints it writes to ``checkpoint_logdir`` at every evaluation. Each :class:`Snapshot` keeps the
-normalizer + policy parameters (as ``policies.brax_params_to_tree`` lays them out) and Brax's evaluation
-return (``num_eval_envs`` stochastic episodes unless ``deterministic_eval``).
+``progress_fn`` right after; SAC hands them to ``params_fn`` at each evaluation after training and, with a
+``run_dir``, writes Brax's SAC checkpoint there (``<run_dir>/checkpoints/<step as 12 digits>/``), from which
+the snapshots of every call of the run are read back. Each :class:`Snapshot` keeps the normalizer + policy
+parameters (as ``policies.brax_params_to_tree`` lays them out) and the evaluation return (``num_eval_envs``
+stochastic episodes unless ``deterministic_eval``).
 
-Time box: when ``budget_s`` of wall time has passed at an evaluation, training stops there (an exception
-raised from ``progress_fn`` and caught here); the snapshots so far are the result.
+Time box: when ``budget_s`` of wall time has passed at an evaluation, training stops there (PPO: an exception
+raised from ``progress_fn`` and caught here; SAC: after that evaluation's state is saved); the snapshots so far
+are the result.
+
+Resume (SAC with ``run_dir``): a call on a ``run_dir`` that holds a saved state (``<run_dir>/state/``) goes on
+from it; the settings must be those of the saved run, ``progress.jsonl`` loses the lines a killed call wrote
+after its last state, and the result holds the snapshots of all calls.
 
 Level choice (D4RL's recipe): ``expert`` = the snapshot with the highest evaluation return; ``medium`` = the
 earlier snapshot whose return is closest to ``R_random + (R_expert - R_random) / 3``; ``medium-replay`` uses
@@ -23,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -31,9 +37,11 @@ from typing import Any
 import numpy as np
 
 from wsts_jax.behavior import policies as pol
+from wsts_jax.behavior import sac as sac_loop
 from wsts_jax.behavior.brax_compat import brax_jax_compat
 from wsts_jax.envs import make_env
-from wsts_jax.io import write_json_atomic
+from wsts_jax.errors import InputError
+from wsts_jax.io import write_json_atomic, write_text_atomic
 
 #: Files of a ``run_dir`` (see :func:`train_behavior_policy`).
 RUN_JSON = "run.json"
@@ -124,26 +132,33 @@ def train_behavior_policy(env_name: str, physics: str | None = "gym", algo: str 
                           budget_s: float | None = None, num_evals: int = 40, seed: int = 0,
                           network: dict | None = None, env=None, log=print,
                           run_dir: str | None = None) -> TrainResult:
-    """Train a behaviour policy with Brax's ``ppo.train`` or ``sac.train`` and keep every evaluation's snapshot.
+    """Train a behaviour policy with Brax's ``ppo.train`` or :func:`wsts_jax.behavior.sac.train` and keep every
+    evaluation's snapshot.
 
     Args:
       env_name: task name (see ``wsts_jax.envs.ENV_NAMES``).
       physics: physics variant for ``make_env``.
       algo: ``"ppo"`` or ``"sac"``.
-      train_kwargs: keyword arguments for Brax's ``train`` over the defaults (``PPO_DEFAULTS[env_name]`` /
-        ``SAC_DEFAULTS``); ``episode_length`` defaults to the env's step limit.
+      train_kwargs: keyword arguments of the trainer over the defaults (``PPO_DEFAULTS[env_name]`` /
+        ``SAC_DEFAULTS``); ``episode_length`` defaults to the env's step limit. SAC takes Brax's ``sac.train``
+        names (``sac.HYPERPARAMETERS``) and the state options ``buffer_keep``, ``buffer_dtype``,
+        ``save_env_state``, ``max_file_bytes`` (``sac.STATE_OPTIONS``); any other name is an ``InputError``.
       out_dir: if given, every snapshot is saved under ``<out_dir>/snapshots/step_<step>/`` (policy layout).
-      budget_s: wall-time box; ``None`` runs to ``num_timesteps``.
+      budget_s: wall-time box of this call; ``None`` runs to ``num_timesteps``.
       num_evals: Brax's ``num_evals`` (snapshots = evaluations, the initial one included).
       seed: Brax's seed.
       network: the factory keyword arguments (``PPO_NETWORK`` / ``SAC_NETWORK`` by default).
       env: an already-made ``FunctionalEnv`` (else ``make_env(env_name, physics)``).
       log: where progress lines go.
-      run_dir: if given (SAC only), a folder that survives the process: Brax's checkpoint at every evaluation
-        goes to ``<run_dir>/checkpoints/``, each evaluation's metrics are appended to
-        ``<run_dir>/progress.jsonl`` as it happens and the run's settings to ``<run_dir>/run.json`` first. A run
-        killed mid-way (a device call's time limit) thus keeps every snapshot evaluated so far, and
-        :func:`load_run` rebuilds its :class:`TrainResult`.
+      run_dir: if given (SAC only), a folder that survives the process: the checkpoint at every evaluation goes
+        to ``<run_dir>/checkpoints/``, the full training state to ``<run_dir>/state/``, each evaluation's metrics
+        are appended to ``<run_dir>/progress.jsonl`` as it happens and the run's settings to
+        ``<run_dir>/run.json`` first. A run killed mid-way (a device call's time limit) keeps every snapshot
+        evaluated so far (:func:`load_run` rebuilds its :class:`TrainResult`), and calling this again with the
+        same arguments continues it from its last state; the result then holds the snapshots of all calls.
+
+    Raises:
+      InputError: unknown SAC keyword arguments, or a ``run_dir`` holding a state of other settings.
     """
     if algo not in pol.ALGOS:
         raise ValueError(f"unknown algo {algo!r}; known: {pol.ALGOS}")
@@ -151,16 +166,23 @@ def train_behavior_policy(env_name: str, physics: str | None = "gym", algo: str 
     defaults = PPO_DEFAULTS.get(env_name, PPO_DEFAULTS["hopper"]) if algo == "ppo" else SAC_DEFAULTS
     kwargs = {**defaults, "episode_length": env.max_steps, "normalize_observations": True,
               "num_evals": num_evals, "seed": seed, **(train_kwargs or {})}
+    if algo == "sac":
+        sac_loop.resolve_kwargs(kwargs)  # bad names fail here, before anything is written or compiled
     config = pol.PolicyConfig(algo=algo, obs_dim=env.obs_dim, act_dim=env.act_dim,
                               normalize_observations=bool(kwargs["normalize_observations"]),
                               network=dict(network or (PPO_NETWORK if algo == "ppo" else SAC_NETWORK)))
     if run_dir is not None and algo != "sac":
-        raise ValueError("run_dir keeps Brax's SAC checkpoints; PPO snapshots come from a callback (use out_dir)")
+        raise ValueError("run_dir keeps the SAC loop's checkpoints and state; PPO snapshots come from a callback "
+                         "(use out_dir)")
+    run_meta = {"env": env_name, "physics": env.physics, "algo": algo, "config": dataclasses.asdict(config),
+                "train_kwargs": _plain(kwargs), "budget_s": budget_s}
     if run_dir is not None:
         os.makedirs(run_dir, exist_ok=True)
-        write_json_atomic(os.path.join(run_dir, RUN_JSON), {
-            "env": env_name, "physics": env.physics, "algo": algo, "config": dataclasses.asdict(config),
-            "train_kwargs": _plain(kwargs), "budget_s": budget_s})
+        resume_step = sac_loop.saved_step(run_dir)
+        if resume_step is not None:
+            _check_same_run(run_dir, run_meta)
+            _drop_progress_after(run_dir, resume_step)
+        write_json_atomic(os.path.join(run_dir, RUN_JSON), run_meta)
     start = time.perf_counter()
     params_at: dict[int, dict] = {}
     metrics_at: dict[int, dict] = {}
@@ -168,8 +190,10 @@ def train_behavior_policy(env_name: str, physics: str | None = "gym", algo: str 
 
     def progress_fn(step, metrics):
         step = int(step)
+        metrics = dict(metrics)
+        wall = float(metrics.pop("wall_s", time.perf_counter() - start))  # SAC: over all calls of the run
         metrics_at[step] = {k: float(np.asarray(v)) for k, v in metrics.items() if np.ndim(v) == 0}
-        wall_at.setdefault(step, time.perf_counter() - start)
+        wall_at.setdefault(step, wall)
         if run_dir is not None:
             with open(os.path.join(run_dir, PROGRESS_JSONL), "a", encoding="utf-8") as f:
                 f.write(json.dumps({"step": step, "wall_s": wall_at[step], **metrics_at[step]}) + "\n")
@@ -177,7 +201,7 @@ def train_behavior_policy(env_name: str, physics: str | None = "gym", algo: str 
                 os.fsync(f.fileno())
         log(f"[{env_name}/{algo}] step {step:>10d}  eval return {_metric(metrics, 'eval/episode_reward'):9.1f}"
             f"  t {time.perf_counter() - start:6.1f}s")
-        if budget_s is not None and step > 0 and time.perf_counter() - start > budget_s:
+        if algo == "ppo" and budget_s is not None and step > 0 and time.perf_counter() - start > budget_s:
             raise _BudgetReached
 
     def policy_params_fn(step, make_policy, params):
@@ -186,36 +210,81 @@ def train_behavior_policy(env_name: str, physics: str | None = "gym", algo: str 
         wall_at[int(step)] = time.perf_counter() - start
 
     stopped = False
-    with brax_jax_compat(), tempfile.TemporaryDirectory() as tmp_dir:
-        ckpt_dir = tmp_dir if run_dir is None else os.path.join(run_dir, CHECKPOINTS)
-        try:
-            if algo == "ppo":
-                from brax.training.agents.ppo import train as ppo
+    if algo == "ppo":
+        from brax.training.agents.ppo import train as ppo
 
+        with brax_jax_compat():
+            try:
                 ppo.train(environment=env.brax_env, network_factory=pol.network_factory(config),
                           progress_fn=progress_fn, policy_params_fn=policy_params_fn, **kwargs)
-            else:
-                from brax.training.agents.sac import train as sac
+            except _BudgetReached:
+                stopped = True
+    else:
+        def params_fn(step, params):
+            params_at[int(step)] = pol.brax_params_to_tree(*params)
 
-                sac.train(environment=env.brax_env, network_factory=pol.network_factory(config),
-                          progress_fn=progress_fn, checkpoint_logdir=ckpt_dir, **kwargs)
-        except _BudgetReached:
-            stopped = True
-        if algo == "sac":
-            params_at.update(_sac_checkpoints(ckpt_dir))
+        outcome = sac_loop.train(
+            env.brax_env, network_factory=pol.network_factory(config), run_dir=run_dir, progress_fn=progress_fn,
+            params_fn=params_fn if run_dir is None else None, budget_s=budget_s, log=log, **kwargs)
+        stopped = outcome.stopped_by_budget
     wall = time.perf_counter() - start
-    snapshots = [
-        Snapshot(step=s, wall_s=float(wall_at.get(s, float("nan"))),
-                 eval_return=_metric(metrics_at.get(s, {}), "eval/episode_reward"),
-                 eval_return_std=_metric(metrics_at.get(s, {}), "eval/episode_reward_std"), tree=params_at[s])
-        for s in sorted(params_at)
-    ]
-    result = TrainResult(env_name=env_name, physics=env.physics, algo=algo, config=config, snapshots=snapshots,
-                         train_kwargs=_plain(kwargs), wall_s=wall, stopped_by_budget=stopped)
+    if run_dir is not None:  # every call's snapshots, from the checkpoints and the progress log
+        result = dataclasses.replace(load_run(run_dir), stopped_by_budget=stopped)
+    else:
+        snapshots = [
+            Snapshot(step=s, wall_s=float(wall_at.get(s, float("nan"))),
+                     eval_return=_metric(metrics_at.get(s, {}), "eval/episode_reward"),
+                     eval_return_std=_metric(metrics_at.get(s, {}), "eval/episode_reward_std"), tree=params_at[s])
+            for s in sorted(params_at)
+        ]
+        result = TrainResult(env_name=env_name, physics=env.physics, algo=algo, config=config, snapshots=snapshots,
+                             train_kwargs=_plain(kwargs), wall_s=wall, stopped_by_budget=stopped)
     if out_dir is not None:
-        for snap in snapshots:
+        for snap in result.snapshots:
             save_snapshot(os.path.join(out_dir, "snapshots", f"step_{snap.step}"), result, snap)
     return result
+
+
+def _check_same_run(run_dir: str, run_meta: dict) -> None:
+    """Raise unless ``run_meta`` (of the call about to resume) has the saved run's env, algo, config and settings
+    (the SAC state options and ``budget_s`` may differ)."""
+    path = os.path.join(run_dir, RUN_JSON)
+    if not os.path.isfile(path):
+        return  # a state without run.json (written by sac.train directly): sac.train checks the hyperparameters
+    with open(path, encoding="utf-8") as f:
+        old = json.load(f)
+    free = set(sac_loop.STATE_OPTIONS)
+    differ = []
+    for key in ("env", "physics", "algo", "config"):
+        if old.get(key) != run_meta[key]:
+            differ.append(f"{key}: saved {old.get(key)!r}, now {run_meta[key]!r}")
+    old_kwargs, new_kwargs = old.get("train_kwargs", {}), run_meta["train_kwargs"]
+    for key in sorted((set(old_kwargs) | set(new_kwargs)) - free):
+        if old_kwargs.get(key) != new_kwargs.get(key):
+            differ.append(f"train_kwargs[{key!r}]: saved {old_kwargs.get(key)!r}, now {new_kwargs.get(key)!r}")
+    if differ:
+        raise InputError(f"{run_dir}: holds a saved run of other settings ({'; '.join(differ)}); resume it with "
+                         "the same settings, or use a new run_dir")
+
+
+def _drop_progress_after(run_dir: str, step: int) -> None:
+    """Keep only the ``progress.jsonl`` lines up to ``step`` (the saved state's): a killed call's later lines (and
+    a line it cut) are redone by the resumed run."""
+    path = os.path.join(run_dir, PROGRESS_JSONL)
+    if not os.path.isfile(path):
+        return
+    with open(path, encoding="utf-8") as f:
+        lines = f.read().splitlines()
+    kept = []
+    for line in lines:
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(rec, dict) and int(rec.get("step", -1)) <= step:
+            kept.append(line)
+    if kept != lines:
+        write_text_atomic(path, "".join(f"{line}\n" for line in kept))
 
 
 def load_run(run_dir: str) -> TrainResult:
