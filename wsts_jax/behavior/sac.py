@@ -324,6 +324,29 @@ def saved_step(run_dir: str) -> int | None:
     return None if state is None else state.step
 
 
+def check_resume(run_dir: str, kwargs: dict) -> int | None:
+    """The env step :func:`train` on ``run_dir`` with ``kwargs`` would resume from (``None``: a fresh run).
+
+    Raises:
+      InputError: bad ``kwargs``, or a saved state of other hyperparameters (each difference named).
+    """
+    hp, _ = resolve_kwargs(kwargs)
+    state_dir = os.path.join(run_dir, STATE_DIR)
+    saved = read_state(state_dir)
+    if saved is None:
+        return None
+    _check_hyperparameters(saved, hp, state_dir)
+    return saved.step
+
+
+def _check_hyperparameters(saved: StoredState, hp: dict, state_dir: str) -> None:
+    old = saved.meta["hyperparameters"]
+    differ = [f"{k}: saved {old.get(k)!r}, now {v!r}" for k, v in hp.items() if old.get(k) != v]
+    if differ:
+        raise InputError(f"{state_dir}: the saved run has other hyperparameters ({'; '.join(differ)}); "
+                         "resume with the same ones, or use a new run_dir")
+
+
 def state_files(run_dir: str) -> list[str]:
     """Paths of the files of the state in force (each at most ``max_file_bytes``), ``LATEST.json`` first."""
     state_dir = os.path.join(run_dir, STATE_DIR)
@@ -683,11 +706,7 @@ def train(environment, *, network_factory: Callable | None = None, run_dir: str 
     state_dir = None if run_dir is None else os.path.join(run_dir, STATE_DIR)
     saved = None if state_dir is None else read_state(state_dir)
     if saved is not None:
-        differ = [f"{k}: saved {saved.meta['hyperparameters'].get(k)!r}, now {v!r}" for k, v in hp.items()
-                  if saved.meta["hyperparameters"].get(k) != v]
-        if differ:
-            raise InputError(f"{state_dir}: the saved run has other hyperparameters ({'; '.join(differ)}); "
-                             "resume with the same ones, or use a new run_dir")
+        _check_hyperparameters(saved, hp, state_dir)
     start = time.perf_counter()
     sac = _Sac(environment, hp, network_factory)
     schedule = sac.schedule

@@ -166,8 +166,11 @@ def train_behavior_policy(env_name: str, physics: str | None = "gym", algo: str 
     defaults = PPO_DEFAULTS.get(env_name, PPO_DEFAULTS["hopper"]) if algo == "ppo" else SAC_DEFAULTS
     kwargs = {**defaults, "episode_length": env.max_steps, "normalize_observations": True,
               "num_evals": num_evals, "seed": seed, **(train_kwargs or {})}
-    if algo == "sac":
-        sac_loop.resolve_kwargs(kwargs)  # bad names fail here, before anything is written or compiled
+    resume_step = None
+    if algo == "sac":  # bad names, or a saved state of other settings, fail here: before anything is written
+        sac_loop.resolve_kwargs(kwargs)
+        if run_dir is not None and os.path.isdir(run_dir):
+            resume_step = sac_loop.check_resume(run_dir, kwargs)
     config = pol.PolicyConfig(algo=algo, obs_dim=env.obs_dim, act_dim=env.act_dim,
                               normalize_observations=bool(kwargs["normalize_observations"]),
                               network=dict(network or (PPO_NETWORK if algo == "ppo" else SAC_NETWORK)))
@@ -177,11 +180,10 @@ def train_behavior_policy(env_name: str, physics: str | None = "gym", algo: str 
     run_meta = {"env": env_name, "physics": env.physics, "algo": algo, "config": dataclasses.asdict(config),
                 "train_kwargs": _plain(kwargs), "budget_s": budget_s}
     if run_dir is not None:
-        os.makedirs(run_dir, exist_ok=True)
-        resume_step = sac_loop.saved_step(run_dir)
         if resume_step is not None:
             _check_same_run(run_dir, run_meta)
             _drop_progress_after(run_dir, resume_step)
+        os.makedirs(run_dir, exist_ok=True)
         write_json_atomic(os.path.join(run_dir, RUN_JSON), run_meta)
     start = time.perf_counter()
     params_at: dict[int, dict] = {}
