@@ -3,9 +3,11 @@
 Per environment (each in its own try/except; results are written after every stage):
 
 1. random level: uniform random actions, ``--eval-episodes`` episodes -> the random reference return;
-2. train a behaviour policy with Brax (``--algo ppo`` by default, or ``sac``), time-boxed by ``--budget-s``,
-   a snapshot at every Brax evaluation, in ``--train-physics`` (default ``gym-fast``: Gymnasium's model with
-   MJX's solver iterations capped; the levels are then evaluated and the data generated in ``--physics``);
+2. train a behaviour policy (``--algo ppo`` by default: Brax's PPO, or ``sac``: ``wsts_jax.behavior.sac``),
+   time-boxed by ``--budget-s``, a snapshot at every evaluation, in ``--train-physics`` (default ``gym-fast``:
+   Gymnasium's model with MJX's solver iterations capped; the levels are then evaluated and the data generated in
+   ``--physics``). With ``--algo sac --run-dir RUN_DIR``, a ``RUN_DIR/<env>/state/`` left by an earlier call (a
+   call killed at a device time limit, or stopped by ``--budget-s``) is resumed: training continues from it;
 3. levels as D4RL: expert = best snapshot, medium = the earlier snapshot closest to one third of the way from
    random to expert, medium-replay = snapshots from the first to the medium one;
 4. evaluate medium and expert over ``--eval-episodes`` episodes (stochastic actions, as the data are made);
@@ -48,6 +50,7 @@ from wsts_jax.behavior import (
     train_behavior_policy,
     write_dataset,
 )
+from wsts_jax.behavior.sac import STATE_DIR, saved_step
 from wsts_jax.behavior.train import load_run, save_snapshot
 from wsts_jax.cli import behaviour_policies, default_policy_root
 from wsts_jax.envs import make_env
@@ -110,9 +113,14 @@ def run_env(env_name: str, args, results: dict, save) -> None:
         train_physics = None if env_name == "toy" else args.train_physics
         train_env = env if train_physics == physics else make_env(env_name, train_physics)
         run_dir = os.path.join(args.run_dir, env_name) if args.run_dir else None
+        resume_step = saved_step(run_dir) if run_dir and args.algo == "sac" and os.path.isdir(run_dir) else None
+        if resume_step is not None:
+            print(f"[{env_name}] {run_dir}/{STATE_DIR} holds a saved SAC state: training continues from env step "
+                  f"{resume_step}", flush=True)
         result = train_behavior_policy(env_name, train_physics, args.algo, train_kwargs, budget_s=args.budget_s,
                                        num_evals=args.num_evals, seed=args.seed, env=train_env, run_dir=run_dir)
         stages["train"] = time.perf_counter() - t0
+        rec["resumed_from_step"] = resume_step
     rec["training"] = result.summary()
     save()
     if args.train_only:
@@ -204,7 +212,7 @@ def print_table(results: dict) -> None:
     for env_name, rec in results["envs"].items():
         sizes = {k: v["n_transitions"] for k, v in rec.get("datasets", {}).items()}
         for level in ("random", "medium", "expert"):
-            if level in rec:
+            if rec.get(level):  # --train-only records random as None
                 ev = rec[level]
                 print(f"{env_name:<12} {level:<8} {ev['mean']:>11.1f} ± {ev['std']:<8.1f} {ev['n_episodes']:>8}")
         if "error" in rec:
@@ -241,8 +249,9 @@ def main():
     parser.add_argument("--n-streams", type=int, default=None,
                         help="parallel envs in the dataset rollout (default: each runs >= one 1000-step episode)")
     parser.add_argument("--run-dir", default=None,
-                        help="SAC: keep each env's checkpoints and progress log in RUN_DIR/<env>/ as they happen, so "
-                             "that a killed run keeps its snapshots (see --from-run)")
+                        help="SAC: keep each env's checkpoints, progress log and full training state in RUN_DIR/<env>/ "
+                             "as they happen, so that a killed run keeps its snapshots (see --from-run); when "
+                             "RUN_DIR/<env>/state/ holds a state, training continues from it (same settings)")
     parser.add_argument("--train-only", action="store_true", help="train (into --run-dir) and stop: no levels")
     parser.add_argument("--from-run", default=None,
                         help="skip training: take the snapshots of FROM_RUN/<env>/ (a --run-dir of an earlier run, "

@@ -1,11 +1,12 @@
 """Behaviour policies and D4RL-style datasets made in the MJX environments.
 
-- :func:`train_behavior_policy`: Brax PPO / SAC, time-boxed, a snapshot at every evaluation;
+- :func:`train_behavior_policy`: Brax's PPO, or SAC (``sac.train``: a loop of Brax's parts whose full state is
+  saved at every evaluation, so that a run resumes across processes), time-boxed, a snapshot at every evaluation;
   :func:`choose_levels` picks the expert / medium / medium-replay snapshots as D4RL did.
 - :func:`generate_dataset` -> ``OfflineDataset`` (one compiled rollout), :func:`write_dataset` (D4RL hdf5 with
   ``infos/*``), :func:`dataset_path` / :func:`cached_dataset` (make a dataset once).
 - :func:`evaluate_policy`: mean return over whole episodes, vmapped.
-- ``brax_compat.brax_jax_compat``: the ``jax.device_put_replicated`` shim Brax 0.14.2 needs on jax >= 0.10.
+- ``brax_compat.brax_jax_compat``: the ``jax.device_put_replicated`` shim Brax 0.14.2's PPO needs on jax >= 0.10.
 """
 
 import wsts_jax.quiet_mjx  # noqa: F401  (first: before brax imports mujoco.mjx)

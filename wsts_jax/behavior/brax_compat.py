@@ -1,11 +1,12 @@
 """The one place wsts-jax patches JAX for Brax: ``jax.device_put_replicated`` (removed in jax 0.10).
 
 Brax 0.14.2's PPO and SAC trainers call ``jax.device_put_replicated(training_state, devices)`` to put one
-copy of the training state on each local device before their ``pmap``-ed epochs. JAX removed that function;
-:func:`device_put_replicated` re-creates it from public APIs (a stacked copy per device, sharded one slice
-per device along the leading axis), and :func:`brax_jax_compat` installs it on the ``jax`` module for the
-duration of a ``with`` block, only if JAX lacks it, removing it again afterwards. Nothing is patched at
-import time.
+copy of the training state on each local device before their ``pmap``-ed epochs; wsts-jax runs Brax's PPO
+trainer (SAC runs in ``behavior.sac``, a ``jit`` loop of Brax's parts, none of which calls it). JAX removed that
+function; :func:`device_put_replicated` re-creates it from public APIs (a stacked copy per device, sharded one
+slice per device along the leading axis), and :func:`brax_jax_compat` installs it on the ``jax`` module for the
+duration of a ``with`` block, only if JAX lacks it, removing it again afterwards. Nothing is patched at import
+time.
 """
 
 from __future__ import annotations
