@@ -118,9 +118,18 @@ def test_a_run_cut_by_its_budget_and_killed_resumes_to_the_uninterrupted_result(
 
 def test_state_options_may_change_between_calls_and_trade_exactness_for_size(toy, tmp_path):
     """buffer_keep / buffer_dtype / save_env_state: the first call saves 40 float16 transitions and no env
-    states; the resumed call restores that buffer, resets its envs, and runs to the end."""
+    states; the resumed call restores that buffer, resets its envs, and runs to the end. (Before that: a call
+    killed before its first state leaves nothing to resume; its progress line is dropped by the next call.)"""
     run_dir = tmp_path / "small"
+
+    def killed_at_step_0(line):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):  # a call killed before its first state: the next one starts over
+        run(toy, run_dir, log=killed_at_step_0)
+    assert [r["step"] for r in progress(run_dir)] == [0] and sac.saved_step(str(run_dir)) is None
     run(toy, run_dir, budget_s=0.0, buffer_keep=40, buffer_dtype="float16", save_env_state=False)
+    assert [r["step"] for r in progress(run_dir)] == [0, 88]
     state = sac.read_state(str(run_dir / "state"))
     arrays = state.arrays()
     assert state.meta["buffer"] == {"filled": 32 + 4 * 14, "saved": 40, "dtype": "float16"}

@@ -17,8 +17,10 @@ raised from ``progress_fn`` and caught here; SAC: after that evaluation's state 
 are the result.
 
 Resume (SAC with ``run_dir``): a call on a ``run_dir`` that holds a saved state (``<run_dir>/state/``) goes on
-from it; the settings must be those of the saved run, ``progress.jsonl`` loses the lines a killed call wrote
-after its last state, and the result holds the snapshots of all calls.
+from it, and the result holds the snapshots of all calls. A call on a ``run_dir`` of an earlier call (its
+``run.json``) must have that call's settings (``InputError`` otherwise, before anything is written); the lines of
+``progress.jsonl`` after the saved state (all of them when no state was saved: the run starts over, from the
+same seed) are dropped, as the call redoes those evaluations.
 
 Level choice (D4RL's recipe): ``expert`` = the snapshot with the highest evaluation return; ``medium`` = the
 earlier snapshot whose return is closest to ``R_random + (R_expert - R_random) / 3``; ``medium-replay`` uses
@@ -180,9 +182,10 @@ def train_behavior_policy(env_name: str, physics: str | None = "gym", algo: str 
     run_meta = {"env": env_name, "physics": env.physics, "algo": algo, "config": dataclasses.asdict(config),
                 "train_kwargs": _plain(kwargs), "budget_s": budget_s}
     if run_dir is not None:
-        if resume_step is not None:
+        if os.path.isfile(os.path.join(run_dir, RUN_JSON)):  # an earlier call of this run: same settings only
             _check_same_run(run_dir, run_meta)
-            _drop_progress_after(run_dir, resume_step)
+            # lines after the saved state (all of them if the earlier calls saved none) are redone
+            _drop_progress_after(run_dir, -1 if resume_step is None else resume_step)
         os.makedirs(run_dir, exist_ok=True)
         write_json_atomic(os.path.join(run_dir, RUN_JSON), run_meta)
     start = time.perf_counter()
@@ -248,11 +251,9 @@ def train_behavior_policy(env_name: str, physics: str | None = "gym", algo: str 
 
 
 def _check_same_run(run_dir: str, run_meta: dict) -> None:
-    """Raise unless ``run_meta`` (of the call about to resume) has the saved run's env, algo, config and settings
-    (the SAC state options and ``budget_s`` may differ)."""
+    """Raise unless ``run_meta`` (of the call about to go on with the run in ``run_dir``) has the env, algo,
+    config and settings of ``run.json`` there (the SAC state options and ``budget_s`` may differ)."""
     path = os.path.join(run_dir, RUN_JSON)
-    if not os.path.isfile(path):
-        return  # a state without run.json (written by sac.train directly): sac.train checks the hyperparameters
     with open(path, encoding="utf-8") as f:
         old = json.load(f)
     free = set(sac_loop.STATE_OPTIONS)
