@@ -235,3 +235,18 @@ def test_buffer_rows_round_trip_compactly():
     half = sac.compact_rows(rows, columns, stride, "float16")
     assert half["observation"].dtype == np.float16
     np.testing.assert_allclose(sac.expand_rows(half, columns, stride), rows, rtol=2**-11, atol=0)
+
+
+def test_pytrees_round_trip_through_named_arrays():
+    """Env states may hold typed PRNG keys; a template of ShapeDtypeStructs (what a resume has) rebuilds them."""
+    tree = {"keys": jax.random.split(jax.random.key(3, impl="rbg"), 4), "x": np.arange(3, dtype=np.float32)}
+    arrays = sac.tree_to_arrays(tree, "env/")
+    assert arrays["env/keys"].dtype == np.uint32 and arrays["env/keys"].shape == (4, 4)
+    for template in (tree, jax.eval_shape(lambda: tree)):
+        back = sac.tree_from_arrays(template, arrays, "env/", "the test state")
+        assert back["keys"].dtype == tree["keys"].dtype
+        np.testing.assert_array_equal(jax.random.key_data(back["keys"]), jax.random.key_data(tree["keys"]))
+        np.testing.assert_array_equal(back["x"], tree["x"])
+    with pytest.raises(InputError, match=r"the test state does not fit this run: env/x: saved float32\[3\], "
+                                         r"expected float32\[4\]"):
+        sac.tree_from_arrays({"x": np.zeros(4, np.float32)}, arrays, "env/", "the test state")

@@ -369,6 +369,13 @@ def _is_prng_key(x) -> bool:
     return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
+def _key_impl(leaf):
+    """The PRNG implementation of a typed key array, or of a ``ShapeDtypeStruct`` of one (None: JAX's default)."""
+    if isinstance(leaf, jax.Array):
+        return jax.random.key_impl(leaf)
+    return getattr(leaf.dtype, "_impl", None)  # the key dtype's implementation (no public accessor)
+
+
 def tree_to_arrays(tree, prefix: str) -> dict[str, np.ndarray]:
     """``{prefix/path: numpy leaf}`` (typed PRNG keys as their key data)."""
     out = {}
@@ -398,7 +405,7 @@ def tree_from_arrays(template, arrays: dict[str, np.ndarray], prefix: str, what:
         if tuple(got.shape) != want_shape or got.dtype != want_dtype:
             problems.append(f"{name}: saved {got.dtype}{list(got.shape)}, expected {want_dtype}{list(want_shape)}")
             continue
-        leaves.append(jax.random.wrap_key_data(got, impl=jax.random.key_impl(leaf)) if typed else jnp.asarray(got))
+        leaves.append(jax.random.wrap_key_data(got, impl=_key_impl(leaf)) if typed else jnp.asarray(got))
     if problems:
         raise InputError(f"{what} does not fit this run: {'; '.join(problems[:5])}"
                          + (f" (and {len(problems) - 5} more)" if len(problems) > 5 else ""))
