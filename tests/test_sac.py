@@ -72,10 +72,19 @@ def test_a_run_cut_by_its_budget_and_killed_resumes_to_the_uninterrupted_result(
         run(toy, run_dir, log=log)
     assert sac.saved_step(str(run_dir)) == steps[0]
     assert [r["step"] for r in progress(run_dir)] == [0, steps[0], steps[1]]
+    assert sorted(os.listdir(run_dir / "checkpoints")) == [f"{s:012d}" for s in steps[:2]]
 
-    # 3. the next call goes on from epoch 1's state: the killed call's line is dropped, epochs 2 and 3 redone
-    lines = []
-    final = run(toy, run_dir, log=lines.append)
+    # 3. the next call goes on from epoch 1's state: the killed call's line and checkpoint are dropped (seen by
+    # the first evaluation of the call), epochs 2 and 3 redone
+    lines, seen = [], []
+
+    def log(line):
+        if not seen:
+            seen.append((sorted(os.listdir(run_dir / "checkpoints")), [r["step"] for r in progress(run_dir)]))
+        lines.append(line)
+
+    final = run(toy, run_dir, log=log)
+    assert seen[0] == ([f"{steps[0]:012d}"], [0, steps[0]])
     assert any(f"resuming from env step {steps[0]}" in line and "env states restored" in line for line in lines)
     assert not final.stopped_by_budget and [s.step for s in final.snapshots] == steps
     for a, b in zip(final.snapshots, whole.snapshots, strict=True):  # bitwise: policy, normaliser, eval returns

@@ -57,9 +57,14 @@ trade exactness for size (neither changes training, only what a resumed run cont
 - ``buffer_keep=N``: only the latest ``N`` transitions are saved; a resumed run starts with an N-row buffer
   (uniform sampling then over those until it refills), so the oldest data are forgotten early.
 
-With either, a resumed run no longer matches an uninterrupted one bitwise. The rest of the state is about 4
-times the policy + Q parameter count in float32 (hopper with 256x256 networks: ~3 MiB) plus the env states
-(hopper in MJX, 128 envs: ~2 MiB).
+With either, a resumed run no longer matches an uninterrupted one bitwise. The rest of the state is the policy
+(3 copies: params and two Adam moments) and the Q networks (4: params, target, two moments) in float32 (with
+256x256 networks ~3 MiB for hopper and walker2d) plus the env states (MJX, 128 envs: hopper ~2.1 MiB, walker2d
+~3.3 MiB). So a hopper state is ~11 MiB at 100k transitions and ~64 MiB at 1M (float16: ~8 / ~37 MiB); walker2d
+~16 / ~100 MiB (float16: ~11 / ~56 MiB). Writing 1M transitions takes well under a second.
+
+**Time box**: ``budget_s`` counts from the call's start (compiles included); the call stops after the first
+evaluation past it, once that evaluation's state is saved.
 """
 
 from __future__ import annotations

@@ -19,8 +19,8 @@ are the result.
 Resume (SAC with ``run_dir``): a call on a ``run_dir`` that holds a saved state (``<run_dir>/state/``) goes on
 from it, and the result holds the snapshots of all calls. A call on a ``run_dir`` of an earlier call (its
 ``run.json``) must have that call's settings (``InputError`` otherwise, before anything is written); the lines of
-``progress.jsonl`` after the saved state (all of them when no state was saved: the run starts over, from the
-same seed) are dropped, as the call redoes those evaluations.
+``progress.jsonl`` and the checkpoints after the saved state (all of them when no state was saved: the run starts
+over, from the same seed) are dropped, as the call redoes those evaluations.
 
 Level choice (D4RL's recipe): ``expert`` = the snapshot with the highest evaluation return; ``medium`` = the
 earlier snapshot whose return is closest to ``R_random + (R_expert - R_random) / 3``; ``medium-replay`` uses
@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -184,8 +185,8 @@ def train_behavior_policy(env_name: str, physics: str | None = "gym", algo: str 
     if run_dir is not None:
         if os.path.isfile(os.path.join(run_dir, RUN_JSON)):  # an earlier call of this run: same settings only
             _check_same_run(run_dir, run_meta)
-            # lines after the saved state (all of them if the earlier calls saved none) are redone
-            _drop_progress_after(run_dir, -1 if resume_step is None else resume_step)
+            # what came after the saved state (everything if the earlier calls saved none) is redone
+            _drop_after(run_dir, -1 if resume_step is None else resume_step)
         os.makedirs(run_dir, exist_ok=True)
         write_json_atomic(os.path.join(run_dir, RUN_JSON), run_meta)
     start = time.perf_counter()
@@ -270,9 +271,15 @@ def _check_same_run(run_dir: str, run_meta: dict) -> None:
                          "the same settings, or use a new run_dir")
 
 
-def _drop_progress_after(run_dir: str, step: int) -> None:
-    """Keep only the ``progress.jsonl`` lines up to ``step`` (the saved state's): a killed call's later lines (and
-    a line it cut) are redone by the resumed run."""
+def _drop_after(run_dir: str, step: int) -> None:
+    """Keep only the ``progress.jsonl`` lines and the checkpoints up to ``step`` (the saved state's): what a killed
+    call wrote after its last state (and a line it cut) is redone by the resumed run, so the run folder holds one
+    history."""
+    ckpt_dir = os.path.join(run_dir, CHECKPOINTS)
+    if os.path.isdir(ckpt_dir):
+        for name in os.listdir(ckpt_dir):
+            if name.isdigit() and int(name) > step:
+                shutil.rmtree(os.path.join(ckpt_dir, name), ignore_errors=True)
     path = os.path.join(run_dir, PROGRESS_JSONL)
     if not os.path.isfile(path):
         return
