@@ -5,6 +5,12 @@ The campaign's state is the files committed under ``benchmarks/results/campaign/
 
     python -m benchmarks.campaign status     # per env: behaviour policies, datasets, models, planner results
     python -m benchmarks.campaign next       # the next device command
+    python -m benchmarks.campaign pack RUN_DIR OUT.tar.gz   # (on the GPU machine) a SAC run folder to go on from
+
+Behaviour policies train with the resumable SAC loop (``wsts_jax.behavior.sac``). Each call's run folder comes
+back packed (:func:`pack_run`: the progress log, the checkpoints the levels may use, and a reduced state) and is
+committed as ``runs/<env>_run.tar.gz``; the next call unpacks it when its machine holds no newer state of the
+run (a warm machine keeps the full one in /tmp/runs between the calls of a session).
 
 Stages, in order: behaviour policies (expert >= 80% of D4RL's expert return), the nine datasets, one TT per
 dataset, then EM-BS and WSTS on every model.
@@ -16,7 +22,9 @@ import argparse
 import glob
 import json
 import os
+import shutil
 import tarfile
+import tempfile
 from dataclasses import dataclass, field
 
 from wsts_jax.envs.registry import D4RL_REF
@@ -85,7 +93,8 @@ def policy_progress(root: str = ROOT) -> dict[str, PolicyProgress]:
             # a run killed before it wrote its policies left a curve but no snapshot to use
             kept = os.path.exists(os.path.join(os.path.dirname(path), f"{env}_policies.tar.gz"))
             curves.append((env, path, curve if kept else []))
-    for path in sorted(glob.glob(os.path.join(root, "policies_*", "*_run.tar.gz"))):
+    runs = glob.glob(os.path.join(root, "policies_*", "*_run.tar.gz")) + glob.glob(os.path.join(root, RUNS, "*"))
+    for path in sorted(p for p in runs if p.endswith("_run.tar.gz")):
         env, curve = _curve_from_run(path)
         curves.append((env, path, curve))
     for env, path, curve in curves:
@@ -100,21 +109,120 @@ def policy_progress(root: str = ROOT) -> dict[str, PolicyProgress]:
     return progress
 
 
-#: Per env, the settings of its next policies call. One env a call: without MPS the kernels of several processes
-#: do not overlap on a GPU. Evaluations every ~30k env steps for halfcheetah, so that the snapshots up to
-#: ``medium`` (medium-replay's policies) are more than one (RESULTS.md, "Behaviour policies on the GPU").
+#: Folder (under the campaign's root) of the resumable SAC runs, one ``<env>_run.tar.gz`` each (:func:`pack_run`).
+RUNS = "runs"
+
+#: Per env, the settings of its policies calls: the same each call, as a resumed run must keep its
+#: hyperparameters (``num_timesteps`` is an upper bound; the 80% target usually ends the run first). One env a
+#: call: without MPS the kernels of several processes do not overlap on a GPU. An evaluation (and a snapshot)
+#: every ~30k env steps, so that the snapshots up to ``medium`` (medium-replay's policies) are more than one.
+#: Rates measured with Brax's SAC on an H200, alone (2026-12-21): halfcheetah 128 envs x 64 updates ~3,400 env
+#: steps/s; hopper and walker2d 256 x 128 ~1,850 once they stand (~450 in the first 100k steps).
 POLICY_CALLS = {
-    "halfcheetah": "STAGE=policies ENVS=halfcheetah TOTAL_S=540 MAX_T=1200000 NUM_EVALS=41 NUM_ENVS=128 UPDATES=64",
-    # hopper trained at 634 env steps/s with 256 envs x 128 updates (call 2, H100), 313 with 128 x 128 (call 3, H200)
-    "hopper": "STAGE=policies ENVS=hopper TOTAL_S=540 MAX_T=1000000 NUM_EVALS=31 NUM_ENVS=256 UPDATES=128",
-    "walker2d": "STAGE=policies ENVS=walker2d TOTAL_S=540 MAX_T=1000000 NUM_EVALS=31 NUM_ENVS=256 UPDATES=128",
+    "halfcheetah": "STAGE=policies ENVS=halfcheetah MAX_T=3000000 NUM_EVALS=101 NUM_ENVS=128 UPDATES=64",
+    "hopper": "STAGE=policies ENVS=hopper MAX_T=3000000 NUM_EVALS=91 NUM_ENVS=256 UPDATES=128",
+    "walker2d": "STAGE=policies ENVS=walker2d MAX_T=3000000 NUM_EVALS=91 NUM_ENVS=256 UPDATES=128",
 }
 
+#: ``pack_run`` keeps the checkpoints a level may use: every one whose evaluation return is at most this fraction
+#: of D4RL's expert return (medium sits a third of the way from random to expert, and medium-replay's policies
+#: before it) and the ``KEEP_BEST`` best.
+PACK_BELOW_FRACTION = 0.5
+KEEP_BEST = 3
+#: The reduced state a packed run carries (``wsts_jax.behavior.sac.reduce_state``): the latest transitions in
+#: float16, no env states. ~3 MiB of networks and optimisers + 34 (hopper) to 52 (walker2d, halfcheetah) bytes a
+#: transition: 6-8 MiB, so that a run fits the 16 MiB a file that comes back and the 64 MiB that travels.
+PACK_BUFFER_KEEP = 100_000
 
-def next_command(progress: dict[str, PolicyProgress]) -> str:
-    """The next device command of the campaign (carry .whl): the unfinished env closest to its target first."""
+
+def _read_progress(run_dir: str) -> list[dict]:
+    out = []
+    path = os.path.join(run_dir, "progress.jsonl")
+    if os.path.isfile(path):
+        with open(path, encoding="utf-8") as f:
+            for line in f:
+                try:
+                    out.append(json.loads(line))
+                except json.JSONDecodeError:  # a line cut by a kill
+                    continue
+    return out
+
+
+def checkpoints_to_keep(progress: list[dict], ceiling: float, best: int = KEEP_BEST) -> set[int]:
+    """Env steps whose checkpoints a level may use: evaluation return <= ``ceiling``, and the ``best`` best."""
+    scored = [(int(r["step"]), float(r.get("eval/episode_reward", float("nan")))) for r in progress
+              if int(r["step"]) > 0]
+    scored = [(s, r) for s, r in scored if r == r]  # NaN: no evaluation, no level
+    keep = {s for s, r in scored if r <= ceiling}
+    keep |= {s for s, _ in sorted(scored, key=lambda sr: -sr[1])[:best]}
+    return keep
+
+
+def pack_run(run_dir: str, out_path: str, *, state: bool = True, buffer_keep: int = PACK_BUFFER_KEEP,
+             max_bytes: int = 16 * 2**20) -> dict:
+    """Pack a SAC run folder into ``out_path`` (``<env>/...`` inside, as the next call unpacks it).
+
+    The archive holds ``run.json``, ``progress.jsonl``, the checkpoints :func:`checkpoints_to_keep` picks and,
+    with ``state``, a reduced copy of the saved state (``sac.reduce_state``). Returns what was packed.
+
+    Raises:
+      ValueError: ``run_dir`` is not a run folder, or the archive is over ``max_bytes``.
+    """
+    from wsts_jax.behavior import sac
+    from wsts_jax.io import atomic_path
+
+    meta_path = os.path.join(run_dir, "run.json")
+    if not os.path.isfile(meta_path):
+        raise ValueError(f"{run_dir}: not a behaviour-training run folder (no run.json)")
+    with open(meta_path, encoding="utf-8") as f:
+        env = json.load(f)["env"]
+    progress = _read_progress(run_dir)
+    ceiling = PACK_BELOW_FRACTION * D4RL_REF[env][1] if env in D4RL_REF else float("inf")
+    keep = checkpoints_to_keep(progress, ceiling)
+    ckpt_dir = os.path.join(run_dir, "checkpoints")
+    kept = sorted(int(n) for n in (os.listdir(ckpt_dir) if os.path.isdir(ckpt_dir) else []) if n.isdigit()
+                  and int(n) in keep)
+    packed = {"env": env, "checkpoints": kept, "state_step": None}
+    with tempfile.TemporaryDirectory() as tmp:
+        if state and sac.saved_step(run_dir) is not None:
+            reduced = sac.reduce_state(run_dir, os.path.join(tmp, "state"), buffer_keep=buffer_keep)
+            packed["state_step"] = reduced.step
+        with atomic_path(out_path, suffix=".tar.gz") as tmp_out, tarfile.open(tmp_out, "w:gz") as tar:
+            for name in ("run.json", "progress.jsonl"):
+                if os.path.isfile(os.path.join(run_dir, name)):
+                    tar.add(os.path.join(run_dir, name), f"{env}/{name}")
+            for step in kept:
+                tar.add(os.path.join(ckpt_dir, f"{step:012d}"), f"{env}/checkpoints/{step:012d}")
+            if packed["state_step"] is not None:
+                tar.add(os.path.join(tmp, "state"), f"{env}/state")
+        size = os.path.getsize(out_path)
+    packed["bytes"] = size
+    if size > max_bytes:
+        raise ValueError(f"{out_path}: {size} bytes, over the {max_bytes} a returned file may have; pack with a "
+                         "smaller buffer_keep")
+    return packed
+
+
+def unpack_run(archive: str, runs_dir: str) -> str:
+    """Unpack a :func:`pack_run` archive into ``runs_dir`` (replacing that env's folder); returns the folder."""
+    with tarfile.open(archive) as tar:
+        names = tar.getnames()
+        env = names[0].split("/")[0]
+        bad = [n for n in names if n.split("/")[0] != env or ".." in n.split("/") or n.startswith("/")]
+        if bad:
+            raise ValueError(f"{archive}: not a packed run (entries outside {env}/: {bad[:3]})")
+        target = os.path.join(runs_dir, env)
+        shutil.rmtree(target, ignore_errors=True)
+        tar.extractall(runs_dir, filter="data")
+    return target
+
+
+def next_command(progress: dict[str, PolicyProgress], root: str = ROOT) -> str:
+    """The next device command of the campaign (carry .whl): an unfinished env whose resumable run is committed
+    first (so that one run's state at a time travels), then the one closest to its target."""
+    resumable = {env for env in ENVS if os.path.isfile(os.path.join(root, RUNS, f"{env}_run.tar.gz"))}
     todo = sorted((env for env in ENVS if not progress[env].done),
-                  key=lambda env: -progress[env].best_return / progress[env].target)
+                  key=lambda env: (env not in resumable, -progress[env].best_return / progress[env].target))
     if todo:
         return f"{POLICY_CALLS[todo[0]]} bash benchmarks/campaign.sh"
     return "the policies are done: the datasets stage comes next (not yet written in campaign.sh)"
@@ -129,19 +237,27 @@ def status_lines(root: str = ROOT) -> list[str]:
         best = f"{p.best_return:.0f}" if p.calls else "-"
         lines.append(f"  {env:<12} {best:>16} {p.target:>8.0f} {'yes' if p.done else 'no':>5} {p.env_steps:>10}  "
                      f"{p.best_source or '(no committed run)'}")
-    lines.append(f"next: {next_command(progress)}")
+    lines.append(f"next: {next_command(progress, root)}")
     return lines
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("what", choices=("status", "next"))
+    parser.add_argument("what", choices=("status", "next", "pack", "unpack"))
+    parser.add_argument("paths", nargs="*", help="pack: RUN_DIR OUT.tar.gz; unpack: ARCHIVE RUNS_DIR")
     parser.add_argument("--root", default=ROOT, help="the campaign's results folder")
+    parser.add_argument("--no-state", action="store_true", help="pack: leave the saved state out (a finished run)")
     args = parser.parse_args(argv)
+    if args.what in ("pack", "unpack") and len(args.paths) != 2:
+        parser.error(f"{args.what} takes two paths")
     if args.what == "status":
         print("\n".join(status_lines(args.root)))
+    elif args.what == "next":
+        print(next_command(policy_progress(args.root), args.root))
+    elif args.what == "pack":
+        print(json.dumps(pack_run(*args.paths, state=not args.no_state)))
     else:
-        print(next_command(policy_progress(args.root)))
+        print(unpack_run(*args.paths))
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Fetch, on this machine, the Python 3.12 x86-64 wheels that a GPU machine's image lacks into .whl/ (about 38 MB),
+# Fetch, on this machine, the Python 3.12 x86-64 wheels that a GPU machine's image lacks into .whl/ (about 35 MB),
 # for gpu_env.sh to install there. The image has jax, flax, optax, numpy, scipy, etils, orbax-checkpoint, ...
 # but not the physics stack: mujoco, mujoco-mjx, brax, jaxopt, gymnasium and the needs of theirs it lacks
 # (brax's web viewer, flask, is not needed). mujoco, mujoco-mjx, brax, jaxopt and gymnasium take
@@ -21,7 +21,9 @@ assert len(found) == len(wanted), f"pyproject.toml lacks some of {sorted(wanted)
 print(" ".join(found))
 EOF
 )
-extra="glfw pyopengl websockets trimesh tensorboardx ml-collections farama-notifications importlib-resources"
+# Only what importing mujoco, mjx, brax's envs and training parts needs: pyopengl (rendering), websockets and
+# tensorboardx (brax's viewer and logging) stay behind, 3.4 MB less in the 64 MiB that travels to a call.
+extra="glfw trimesh ml-collections farama-notifications importlib-resources"
 platforms="--platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64
            --platform manylinux2014_x86_64 --platform manylinux1_x86_64"
 # shellcheck disable=SC2086

@@ -2,6 +2,7 @@
 MPC benchmarks' random discretizer, the kernel counter's compiler options, the suite's cases."""
 
 import argparse
+import os
 
 import jax
 import jax.numpy as jnp
@@ -161,6 +162,44 @@ def test_campaign_status_reads_both_kinds_of_policy_calls(tmp_path):
     nxt = campaign.next_command(progress)
     assert "ENVS=hopper" in nxt  # 700 / 2587 of the way, ahead of walker2d's nothing
     assert any("walker2d" in line and "no committed run" in line for line in campaign.status_lines(str(tmp_path)))
+
+
+def test_campaign_packs_a_sac_run_that_the_next_call_unpacks_and_resumes(tmp_path):
+    """campaign pack / unpack: a budget-stopped toy SAC run packed (progress, checkpoints, reduced state),
+    unpacked elsewhere, resumed to its end; status reads a committed runs/<env>_run.tar.gz; the checkpoints kept
+    are those a level may use."""
+    from benchmarks import campaign
+    from wsts_jax.behavior import sac, train_behavior_policy
+    from wsts_jax.envs import make_env
+
+    toy = make_env("toy", max_steps=20)
+    kwargs = dict(num_timesteps=200, num_envs=4, batch_size=8, min_replay_size=32, max_replay_size=1024,
+                  grad_updates_per_step=1, num_eval_envs=4, learning_rate=1e-3, discounting=0.97)
+    net = dict(hidden_layer_sizes=[8, 8], activation="relu")
+    go = lambda run_dir: train_behavior_policy("toy", None, "sac", kwargs, num_evals=4, network=net, env=toy,  # noqa: E731
+                                               log=lambda *_: None, run_dir=str(run_dir), budget_s=0.0)
+    go(tmp_path / "gpu" / "toy")
+    archive = tmp_path / "toy_run.tar.gz"
+    packed = campaign.pack_run(str(tmp_path / "gpu" / "toy"), str(archive), buffer_keep=40)
+    assert packed["state_step"] == 88 and packed["checkpoints"] == [88]
+    with pytest.raises(ValueError, match="over the 1000 a returned file may have"):
+        campaign.pack_run(str(tmp_path / "gpu" / "toy"), str(tmp_path / "big.tar.gz"), max_bytes=1000)
+    run_dir = campaign.unpack_run(str(archive), str(tmp_path / "next"))
+    assert sac.read_state(os.path.join(run_dir, "state")).meta["buffer"]["saved"] == 40
+    result = go(run_dir)  # the next call: goes on from the reduced state (one epoch more)
+    assert [s.step for s in result.snapshots] == [88, 144]
+    (tmp_path / "root" / "runs").mkdir(parents=True)
+    campaign.pack_run(run_dir, str(tmp_path / "root" / "runs" / "hopper_run.tar.gz"), state=False)
+    progress = campaign.policy_progress(str(tmp_path / "root"))
+    assert progress["hopper"].env_steps == 144 and progress["hopper"].calls == ["runs/hopper_run.tar.gz"]
+    assert "ENVS=hopper" in campaign.next_command(progress, str(tmp_path / "root"))  # its run goes on first
+
+    keep = campaign.checkpoints_to_keep(
+        [{"step": 0, "eval/episode_reward": 5.0}, {"step": 10, "eval/episode_reward": 100.0},
+         {"step": 20, "eval/episode_reward": 900.0}, {"step": 30, "eval/episode_reward": float("nan")},
+         {"step": 40, "eval/episode_reward": 2000.0}, {"step": 50, "eval/episode_reward": 1500.0},
+         {"step": 60, "eval/episode_reward": 3000.0}, {"step": 70, "eval/episode_reward": 2500.0}], ceiling=1000.0)
+    assert keep == {10, 20, 60, 70, 40}  # <= 1000, and the 3 best (step 0 has no checkpoint, NaN no evaluation)
 
 
 def test_bench_suite_names_its_cases_and_their_flags():

@@ -152,6 +152,40 @@ def test_state_options_may_change_between_calls_and_trade_exactness_for_size(toy
     assert meta["buffer"] == {"filled": 40 + 2 * 4 * 14, "saved": 40 + 2 * 4 * 14, "dtype": "float32"}
 
 
+def test_a_reduced_state_keeps_the_train_state_and_the_buffer_tail_and_resumes(toy, tmp_path):
+    """reduce_state (what a device call sends on when the full state is too big to travel): the train state and
+    keys exactly, the last 40 transitions (float16 observations and actions, next observations renumbered), no
+    env states; a run folder holding it resumes and runs to the end."""
+    import shutil
+
+    run_dir = tmp_path / "full"
+    run(toy, run_dir, budget_s=0.0)  # stops after its first epoch, the full float32 state saved
+    full = sac.read_state(str(run_dir / "state"))
+    reduced_dir = tmp_path / "reduced"
+    shutil.copytree(run_dir, reduced_dir, ignore=shutil.ignore_patterns("state"))
+    small = sac.reduce_state(str(run_dir), str(reduced_dir / "state"), buffer_keep=40)
+    a, b = full.arrays(), small.arrays()
+    assert small.step == full.step and small.meta["buffer"] == {**full.meta["buffer"], "saved": 40,
+                                                                "dtype": "float16"}
+    assert not small.meta["env_state_saved"] and not any(k.startswith("env/") for k in b)
+    for name in a:
+        if name.startswith(("train/", "key/")) or name == "buffer/key":
+            np.testing.assert_array_equal(b[name], a[name], err_msg=name)
+    columns = {"observation": (0, 2), "action": (2, 3), "reward": (3, 4), "discount": (4, 5),
+               "next_observation": (5, 7), "extras/state_extras/truncation": (7, 8)}
+    strip = lambda arrays: {k.removeprefix("buffer/"): v for k, v in arrays.items()  # noqa: E731
+                            if k.startswith("buffer/")}
+    rows_full = sac.expand_rows(strip(a), columns, KWARGS["num_envs"])
+    rows_small = sac.expand_rows(strip(b), columns, KWARGS["num_envs"])
+    np.testing.assert_allclose(rows_small, rows_full[-40:], rtol=2**-11, atol=1e-7)
+    lines = []
+    final = run(toy, reduced_dir, log=lines.append)
+    assert any("buffer 40 of 88 transitions, float16; env states reset afresh" in line for line in lines)
+    assert len(final.snapshots) == NUM_EVALS - 1 and np.all(np.isfinite(final.returns))
+    with pytest.raises(InputError, match="no saved SAC state"):
+        sac.reduce_state(str(tmp_path / "nothing"), str(tmp_path / "out"))
+
+
 def test_bad_keyword_arguments_are_named(toy, tmp_path):
     with pytest.raises(InputError, match=r"unknown keyword argument\(s\) \['batchsize', 'num_timestep'\]"):
         train_behavior_policy("toy", None, "sac", {"num_timestep": 100, "batchsize": 8}, env=toy,

@@ -820,3 +820,47 @@ def train(environment, *, network_factory: Callable | None = None, run_dir: str 
                       train_state=jax.device_get(ts), env_steps=schedule.env_steps_after(epochs_done),
                       epochs_done=epochs_done, schedule=schedule, stopped_by_budget=stopped,
                       resumed_from=resumed_from, metrics=metrics)
+
+
+def reduce_state(run_dir: str, out_state_dir: str, *, buffer_keep: int | None = None,
+                 buffer_dtype: str = "float16", save_env_state: bool = False,
+                 max_file_bytes: int = STATE_OPTIONS["max_file_bytes"]) -> StoredState:
+    """Write a smaller copy of ``run_dir``'s state in force to ``out_state_dir`` (a ``state/`` folder).
+
+    What a device call sends on to a later one when the full state is too big to travel: only the latest
+    ``buffer_keep`` transitions, observations and actions in ``buffer_dtype``, the env states dropped unless
+    ``save_env_state`` (the envs are then reset on resume). The same trade-offs as the state options of
+    :func:`train` (see the module docstring); the train state (networks, optimisers, temperature, normaliser,
+    keys) is copied exactly.
+
+    Raises:
+      InputError: ``run_dir`` holds no state, or a bad option.
+    """
+    resolve_kwargs({"num_timesteps": 1, "buffer_keep": buffer_keep, "buffer_dtype": buffer_dtype,
+                    "max_file_bytes": max_file_bytes})
+    saved = read_state(os.path.join(run_dir, STATE_DIR))
+    if saved is None:
+        raise InputError(f"{run_dir}: no saved SAC state under {STATE_DIR}/ to reduce")
+    arrays = saved.arrays()
+    m = arrays["buffer/observation"].shape[0]
+    first = 0 if buffer_keep is None else max(m - int(buffer_keep), 0)
+    out = {}
+    for name, arr in arrays.items():
+        if name.startswith("env/") and not save_env_state:
+            continue
+        if name in ("buffer/next_observation/rows", "buffer/next_observation/values"):
+            continue
+        if name.startswith("buffer/") and name != "buffer/key":
+            arr = arr[first:]
+            if name in ("buffer/observation", "buffer/action"):
+                arr = arr.astype(buffer_dtype)
+        out[name] = arr
+    rows = arrays["buffer/next_observation/rows"]
+    tail = rows >= first  # the exceptions of the kept rows, renumbered from the first kept one
+    out["buffer/next_observation/rows"] = (rows[tail] - first).astype(np.int32)
+    out["buffer/next_observation/values"] = arrays["buffer/next_observation/values"][tail].astype(buffer_dtype)
+    meta = dict(saved.meta)
+    meta["buffer"] = {**meta["buffer"], "saved": int(m - first), "dtype": buffer_dtype}
+    meta["env_state_saved"] = bool(save_env_state and saved.meta.get("env_state_saved"))
+    write_state(out_state_dir, out, meta, max_file_bytes)
+    return read_state(out_state_dir)
