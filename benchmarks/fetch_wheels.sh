@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Fetch, on this machine, the Python 3.12 x86-64 wheels that a GPU machine's image lacks into .whl/ (about 35 MB),
+# Fetch, on this machine, the Python 3.12 x86-64 wheels that a GPU machine's image lacks into .whl/ (about 20 MB, slimmed),
 # for gpu_env.sh to install there. The image has jax, flax, optax, numpy, scipy, etils, orbax-checkpoint, ...
 # but not the physics stack: mujoco, mujoco-mjx, brax, jaxopt, gymnasium and the needs of theirs it lacks
 # (brax's web viewer, flask, is not needed). mujoco, mujoco-mjx, brax, jaxopt and gymnasium take
@@ -29,5 +29,6 @@ platforms="--platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --p
 # shellcheck disable=SC2086
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp $platforms \
     -d .whl $pinned $extra
+python3 benchmarks/slim_wheels.py .whl  # what simulation never loads leaves mujoco's and mjx's wheels
 ls .whl
 du -sh .whl

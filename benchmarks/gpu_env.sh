@@ -25,5 +25,7 @@ if [ ${#missing[@]} -gt 0 ]; then
 fi
 export PYTHONPATH=/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}
 export PYTHONUNBUFFERED=1
+python3 -c "import mujoco.mjx, brax.envs, jaxopt" 2>&1 | grep -v -i "warp" | grep . \
+  && echo "gpu_env.sh: the physics stack does not import (above); the wheels in .whl/ are broken" >&2
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 python3 -c "import jax, flax, optax; print('jax', jax.__version__, 'flax', flax.__version__, 'optax', optax.__version__, jax.devices())"
