@@ -203,6 +203,53 @@ def pack_run(run_dir: str, out_path: str, *, state: bool = True, buffer_keep: in
     return packed
 
 
+#: The campaign's datasets: name -> {"sha256", "command"} (recorded from the first ``STAGE=tt`` call that made it).
+DATASETS_JSON = "datasets.json"
+
+
+def check_digest(name: str, path: str, root: str = ROOT) -> tuple[str, str | None]:
+    """The sha256 of the dataset file at ``path`` and the one ``datasets.json`` records for ``name`` (or None).
+
+    Raises:
+      ValueError: the two differ (the same command no longer makes the same file).
+    """
+    from wsts_jax.io import file_digest
+
+    digest = file_digest(path)
+    recorded = None
+    record_path = os.path.join(root, DATASETS_JSON)
+    if os.path.isfile(record_path):
+        with open(record_path, encoding="utf-8") as f:
+            recorded = json.load(f).get(name, {}).get("sha256")
+    if recorded is not None and recorded != digest:
+        raise ValueError(f"{path}: sha256 {digest}, but {record_path} records {recorded} for {name}: the "
+                         "generator no longer makes the same file (policies, physics or code changed)")
+    return digest, recorded
+
+
+def annotate_result(result_path: str, model_dir: str, commit: str, root: str = ROOT) -> dict:
+    """Add what the campaign's result JSONs must record beside what ``evaluate`` writes: the commit (the GPU
+    machine's copy has no .git: the caller passes it), the model's training-data digest (``train.json``) and the
+    dataset file's sha256 (``datasets.json``). Rewrites ``result_path`` atomically; returns the added fields."""
+    from wsts_jax.io import write_json_atomic
+
+    with open(result_path, encoding="utf-8") as f:
+        result = json.load(f)
+    train_json = os.path.join(model_dir, "train.json")
+    train = json.load(open(train_json, encoding="utf-8")) if os.path.isfile(train_json) else {}
+    name = result.get("dataset")
+    record_path = os.path.join(root, DATASETS_JSON)
+    datasets = json.load(open(record_path, encoding="utf-8")) if os.path.isfile(record_path) else {}
+    model_json = os.path.join(model_dir, "model.json")
+    model_meta = json.load(open(model_json, encoding="utf-8"))["metadata"] if os.path.isfile(model_json) else {}
+    added = {"commit": commit, "dataset_digest": train.get("dataset_digest"),
+             "dataset_sha256": datasets.get(name, {}).get("sha256"), "model_steps": model_meta.get("steps"),
+             "model_planned_steps": train.get("schedule", {}).get("total_steps"),
+             "model_holdout_nll": model_meta.get("calibration", {}).get("nll_after")}
+    write_json_atomic(result_path, {**result, "campaign": added})
+    return added
+
+
 def unpack_run(archive: str, runs_dir: str) -> str:
     """Unpack a :func:`pack_run` archive into ``runs_dir`` (replacing that env's folder); returns the folder."""
     with tarfile.open(archive) as tar:
@@ -243,12 +290,15 @@ def status_lines(root: str = ROOT) -> list[str]:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("what", choices=("status", "next", "pack", "unpack"))
-    parser.add_argument("paths", nargs="*", help="pack: RUN_DIR OUT.tar.gz; unpack: ARCHIVE RUNS_DIR")
+    parser.add_argument("what", choices=("status", "next", "pack", "unpack", "digest", "annotate"))
+    parser.add_argument("paths", nargs="*",
+                        help="pack: RUN_DIR OUT.tar.gz; unpack: ARCHIVE RUNS_DIR; digest: NAME DATASET.hdf5; "
+                             "annotate: RESULT.json MODEL_DIR")
+    parser.add_argument("--commit", default=os.environ.get("COMMIT", "unknown"), help="annotate: the commit run")
     parser.add_argument("--root", default=ROOT, help="the campaign's results folder")
     parser.add_argument("--no-state", action="store_true", help="pack: leave the saved state out (a finished run)")
     args = parser.parse_args(argv)
-    if args.what in ("pack", "unpack") and len(args.paths) != 2:
+    if args.what in ("pack", "unpack", "digest", "annotate") and len(args.paths) != 2:
         parser.error(f"{args.what} takes two paths")
     if args.what == "status":
         print("\n".join(status_lines(args.root)))
@@ -256,6 +306,15 @@ def main(argv: list[str] | None = None) -> None:
         print(next_command(policy_progress(args.root), args.root))
     elif args.what == "pack":
         print(json.dumps(pack_run(*args.paths, state=not args.no_state)))
+    elif args.what == "digest":
+        try:
+            digest, recorded = check_digest(*args.paths, root=args.root)
+        except ValueError as err:
+            raise SystemExit(f"campaign digest: {err}") from None
+        print(json.dumps({"name": args.paths[0], "sha256": digest,
+                          "matches": "not recorded yet" if recorded is None else "yes"}))
+    elif args.what == "annotate":
+        print(json.dumps(annotate_result(*args.paths, commit=args.commit, root=args.root)))
     else:
         print(unpack_run(*args.paths))
 

@@ -11,14 +11,34 @@
 #       evaluation after BUDGET_S (its state saved); TOTAL_S kills it in any case. Returns <env>_run.tar.gz
 #       (python -m benchmarks.campaign pack: progress, the checkpoints a level may use, a reduced state), to be
 #       committed as benchmarks/results/campaign/runs/<env>_run.tar.gz.
+#
+#   STAGE=levels ENVS=hopper bash benchmarks/campaign.sh
+#       The D4RL levels of a committed run (runs/<env>_run.tar.gz, or RUN_ARCHIVE=...): random / medium / expert
+#       over 128 episodes in gym physics, the policy tree. Returns <env>_policies.tar.gz, <env>_returns.png and
+#       levels_results.json (ship the tree as wsts_jax/assets/policies/<env>/).
+#
+#   STAGE=tt NAME=hopper-medium-replay TT_BUDGET_S=420 bash benchmarks/campaign.sh
+#       One TT: the dataset generated from the shipped policies (wsts-jax generate, D4RL's size; its sha256 must
+#       equal the one in results/campaign/datasets.json when that records it), then TT's config trained for
+#       TT_BUDGET_S more seconds, resumed from this machine's /tmp/tt/<NAME> or from the committed
+#       results/campaign/models/<NAME>/train_state.tgz.part-*. Returns <NAME>_model.tar.gz (the exported model
+#       at the step reached: model.json, discretizer, params, calibration, train.json, metrics) and the training
+#       state in parts of 15 MiB (<NAME>_state.tgz.part-aa, ...).
+#
+#   STAGE=plan NAME=hopper-medium-replay PLANNER=wsts DELTAS=0.1,0.5,1,2,5 TAG=sweep bash benchmarks/campaign.sh
+#       15 seeds x 1000 MPC steps of a committed model (results/campaign/models/<NAME>/), the deltas vmapped;
+#       EVAL_FLAGS adds planner options (e.g. "--plan-covariance tree"). Returns <NAME>_<PLANNER>_<TAG>*.json,
+#       each with the commit (pass COMMIT=$(git rev-parse HEAD): the machine's copy has no .git), the model's
+#       and the dataset's digests.
 set -u
 source benchmarks/gpu_env.sh
-STAGE=${STAGE:?set STAGE (policies)}
-ENVS=${ENVS:?set ENVS (one env a call: python -m benchmarks.campaign next)}
+STAGE=${STAGE:?set STAGE (policies, levels, tt or plan)}
+CAMPAIGN=benchmarks/results/campaign
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
 
 case "$STAGE" in
 policies)
+  ENVS=${ENVS:?set ENVS (one env a call: python -m benchmarks.campaign next)}
   # The levels (random / medium / expert over 128 episodes, the policy tree) are made afterwards on any machine:
   #   python -m benchmarks.gen_datasets --envs hopper --algo sac --from-run RUNS --physics gym --out DIR
   TOTAL_S=${TOTAL_S:-540}; BUDGET_S=${BUDGET_S:-$((TOTAL_S - 100))}
@@ -49,5 +69,51 @@ policies)
   done
   ls -la "$OUT"
   ;;
-*) echo "campaign.sh: unknown STAGE=$STAGE (known: policies)" >&2; exit 2 ;;
+levels)
+  ENVS=${ENVS:?set ENVS}
+  mkdir -p /tmp/levels_runs
+  for env in $ENVS; do
+    archive=${RUN_ARCHIVE:-$CAMPAIGN/runs/${env}_run.tar.gz}
+    python3 -m benchmarks.campaign unpack "$archive" /tmp/levels_runs || exit 1
+    timeout "${TOTAL_S:-540}" python3 -m benchmarks.gen_datasets --out "$OUT" --envs "$env" --algo sac \
+        --from-run /tmp/levels_runs --physics gym --eval-episodes 128 2>&1 | grep -v -i warning | tail -20
+    [ -f "$OUT/results.json" ] && mv "$OUT/results.json" "$OUT/${env}_levels_results.json"
+  done
+  ls -la "$OUT"
+  ;;
+tt)
+  NAME=${NAME:?set NAME, e.g. hopper-medium-replay}; env=${NAME%%-*}; kind=${NAME#*-}
+  TT_BUDGET_S=${TT_BUDGET_S:-420}
+  data=/tmp/data/$NAME.hdf5; model=/tmp/tt/$NAME; mkdir -p /tmp/data /tmp/tt
+  if [ ! -f "$data" ]; then
+    python3 -m wsts_jax.cli --no-compile-cache generate --env "$env" --dataset "$kind" --out "$data" 2>&1 \
+        | grep -v -i warning | tail -3
+  fi
+  python3 -m benchmarks.campaign digest "$NAME" "$data" || exit 1
+  committed=$CAMPAIGN/models/$NAME
+  if [ ! -d "$model/train_state" ] && ls "$committed"/train_state.tgz.part-* >/dev/null 2>&1; then
+    echo "== $NAME: going on from $committed"; mkdir -p "$model"; cat "$committed"/train_state.tgz.part-* | tar -xz -C "$model"
+    cp "$committed"/train.json "$committed"/metrics.jsonl "$model"/ 2>/dev/null
+  fi
+  preset=(--preset "${PRESET-$NAME}"); [ -z "${PRESET-$NAME}" ] && preset=()
+  timeout "${TOTAL_S:-560}" python3 -m wsts_jax.cli train --dataset "$data" --out "$model" "${preset[@]}" \
+      --time-budget-s "$TT_BUDGET_S" --no-progress ${TT_FLAGS:-} 2>&1 | grep -v -i warning | tail -12
+  (cd "$model" && tar -czf "$OUT/${NAME}_model.tar.gz" --exclude=train_state .)
+  (cd "$model" && tar -cz train_state | split -b 15M - "$OUT/${NAME}_state.tgz.part-")
+  ls -la "$OUT"
+  ;;
+plan)
+  NAME=${NAME:?set NAME}; PLANNER=${PLANNER:?set PLANNER (embs or wsts)}; TAG=${TAG:-default}
+  out=/tmp/plan/${NAME}_${PLANNER}_${TAG}.json; mkdir -p /tmp/plan
+  deltas=(); [ -n "${DELTAS:-}" ] && deltas=(--deltas "$DELTAS")
+  preset=(--preset "${PRESET-$NAME}"); [ -z "${PRESET-$NAME}" ] && preset=()
+  timeout "${TOTAL_S:-560}" python3 -m wsts_jax.cli evaluate --model "${MODEL:-$CAMPAIGN/models/$NAME}" "${preset[@]}" \
+      --planner "$PLANNER" "${deltas[@]}" --out "$out" --no-progress ${EVAL_FLAGS:-} 2>&1 | grep -v -i warning | tail -12
+  for f in /tmp/plan/"${NAME}_${PLANNER}_${TAG}"*.json; do
+    python3 -m benchmarks.campaign annotate "$f" "${MODEL:-$CAMPAIGN/models/$NAME}" --commit "${COMMIT:-unknown}"
+    cp "$f" "$OUT/"
+  done
+  ls -la "$OUT"
+  ;;
+*) echo "campaign.sh: unknown STAGE=$STAGE (known: policies, levels, tt, plan)" >&2; exit 2 ;;
 esac

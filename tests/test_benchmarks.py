@@ -202,6 +202,35 @@ def test_campaign_packs_a_sac_run_that_the_next_call_unpacks_and_resumes(tmp_pat
     assert keep == {10, 20, 60, 70, 40}  # <= 1000, and the 3 best (step 0 has no checkpoint, NaN no evaluation)
 
 
+def test_campaign_checks_dataset_digests_and_annotates_results(tmp_path):
+    """campaign digest: a regenerated dataset must match the recorded sha256; campaign annotate: a result JSON
+    gains the commit, the model's data digest and steps, and the dataset's recorded sha256."""
+    import json
+
+    from benchmarks import campaign
+    from wsts_jax.io import file_digest
+
+    data = tmp_path / "hopper-medium.hdf5"
+    data.write_bytes(b"rows")
+    assert campaign.check_digest("hopper-medium", str(data), root=str(tmp_path)) == (file_digest(str(data)), None)
+    (tmp_path / "datasets.json").write_text(json.dumps({"hopper-medium": {"sha256": file_digest(str(data))}}))
+    assert campaign.check_digest("hopper-medium", str(data), root=str(tmp_path))[1] == file_digest(str(data))
+    data.write_bytes(b"other rows")
+    with pytest.raises(ValueError, match="no longer makes the same file"):
+        campaign.check_digest("hopper-medium", str(data), root=str(tmp_path))
+    model = tmp_path / "model"
+    model.mkdir()
+    (model / "train.json").write_text(json.dumps({"dataset_digest": "d1", "schedule": {"total_steps": 100}}))
+    (model / "model.json").write_text(json.dumps({"metadata": {"steps": 30, "calibration": {"nll_after": 1.5}}}))
+    result = tmp_path / "r.json"
+    result.write_text(json.dumps({"dataset": "hopper-medium", "seeds": []}))
+    campaign.annotate_result(str(result), str(model), "c0ffee", root=str(tmp_path))
+    assert json.loads(result.read_text()) == {"dataset": "hopper-medium", "seeds": [], "campaign": {
+        "commit": "c0ffee", "dataset_digest": "d1",
+        "dataset_sha256": json.loads((tmp_path / "datasets.json").read_text())["hopper-medium"]["sha256"],
+        "model_steps": 30, "model_planned_steps": 100, "model_holdout_nll": 1.5}}
+
+
 def test_bench_suite_names_its_cases_and_their_flags():
     """``benchmarks/bench.sh``'s dry run prints one command per named case, each flag one its module defines;
     an unknown case is refused before anything runs."""
