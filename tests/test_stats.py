@@ -189,6 +189,21 @@ def test_results_table_exact():
     assert only_embs.endswith("| average | | 70.0 | - | |\n")
 
 
+def test_paper_comparison_sets_ours_beside_the_papers_table():
+    """Every row of the paper's Table 1, ours beside it where we have results (a gen- dataset matched to the D4RL
+    name it imitates), the WSTS - EM-BS differences of both; a dataset the paper lacks gets a row of its own."""
+    gen = [dict(r, dataset="gen-" + r["dataset"]) for r in SYNTHETIC] + [_result("toy", "toy", "embs", None, [1.0])]
+    table = report.paper_comparison(gen)
+    lines = table.splitlines()
+    assert len(lines) == 2 + 9 + 1
+    assert "| hopper-medium | 70.0 ± 5.8 | 67.0 ± 0.6 | 0.5 | -3.0 | 67.4 ± 2.9 | 67.0 ± 4.7 | -0.4 |" in lines
+    assert "| walker2d-medium-replay | 82.0 ± 1.2 | 86.0 ± 0.6 | 2.0 | +4.0 | 82.6 ± 6.9 | 86.1 ± 3.8 | +3.5 |" in lines
+    assert "| halfcheetah-medium | - | - |  | - | 46.9 ± 0.4 | 47.6 ± 0.2 | +0.7 |" in lines
+    assert lines[-1] == "| toy | 1.0 (1 seed) | - |  | - | - | - | - |"
+    assert report.planner_differences(gen) == pytest.approx({"gen-hopper-medium": -3.0,
+                                                             "gen-walker2d-medium-replay": 4.0})
+
+
 def test_load_results_and_errors(tmp_path):
     good = tmp_path / "good.json"
     report.save_result(SYNTHETIC[0], good)

@@ -247,6 +247,20 @@ WSTS_DELTA: dict[str, float] = {
     "walker2d-medium-expert": 0.1,
 }
 
+#: The paper's Table 1 (D4RL Gym-MuJoCo v2, normalized score x100, mean and standard error over 15 seeds, one TT
+#: model for both planners): dataset -> ((EM-BS mean, s.e.), (WSTS mean, s.e.)) at ``WSTS_DELTA``'s delta.
+PAPER_TABLE1: dict[str, tuple[tuple[float, float], tuple[float, float]]] = {
+    "halfcheetah-medium-replay": ((41.9, 2.5), (44.8, 0.3)),
+    "hopper-medium-replay": ((91.5, 3.6), (94.2, 2.6)),
+    "walker2d-medium-replay": ((82.6, 6.9), (86.1, 3.8)),
+    "halfcheetah-medium": ((46.9, 0.4), (47.6, 0.2)),
+    "hopper-medium": ((67.4, 2.9), (67.0, 4.7)),
+    "walker2d-medium": ((79.0, 2.8), (82.1, 0.8)),
+    "halfcheetah-medium-expert": ((95.0, 0.2), (94.4, 0.3)),
+    "hopper-medium-expert": ((110.0, 2.7), (111.0, 1.6)),
+    "walker2d-medium-expert": ((101.9, 6.8), (107.0, 1.5)),
+}
+
 #: D4RL dataset sizes used by TT's epoch rule (50 * 1e6 / size).
 _D4RL_SIZES = {
     "medium": 1_000_000,

@@ -19,7 +19,15 @@ from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from wsts_jax.configs import PLANNER_COMPUTE_FIELDS, WSTS_DELTA, EvalConfig, PlannerConfig, json_changes, to_dict
+from wsts_jax.configs import (
+    PAPER_TABLE1,
+    PLANNER_COMPUTE_FIELDS,
+    WSTS_DELTA,
+    EvalConfig,
+    PlannerConfig,
+    json_changes,
+    to_dict,
+)
 from wsts_jax.errors import InputError
 from wsts_jax.evaluation import plots, stats
 from wsts_jax.io import write_json_atomic, write_text_atomic
@@ -336,6 +344,55 @@ def _table(chosen: Mapping) -> str:
         lines.append("\n† incomplete evaluation: episodes were cut before their end (partial returns).")
     if notes["post_hoc"]:
         lines.append("\n* delta chosen after seeing the scores (highest mean of those evaluated): optimistic.")
+    return "\n".join(lines) + "\n"
+
+
+def planner_differences(results: Sequence[Mapping], deltas: Mapping[str, float] | None = None) -> dict[str, float]:
+    """dataset -> WSTS mean score - EM-BS mean score, over the datasets with results of both planners (the cells
+    :func:`select_results` chooses)."""
+    chosen = select_results(results, deltas)
+    return {d: float(_scores(chosen[(d, "wsts")]).mean() - _scores(chosen[(d, "embs")]).mean())
+            for d, p in sorted(chosen) if p == "embs" and (d, "wsts") in chosen}
+
+
+def paper_comparison(results: Sequence[Mapping], deltas: Mapping[str, float] | None = None) -> str:
+    """Markdown table of this project's EM-BS and WSTS beside the paper's Table 1 (``configs.PAPER_TABLE1``).
+
+    One row per D4RL dataset name either side has (a ``gen-`` prefix, this project's generated data, is matched
+    to the D4RL name it imitates); the WSTS - EM-BS difference of means for both; ``-`` where a cell has no
+    result. The WSTS cell is :func:`select_results`' choice (the paper's delta where it was evaluated).
+    """
+    chosen = select_results(results, deltas)
+    ours: dict[str, dict] = {}
+    for (dataset, planner), r in chosen.items():
+        ours.setdefault(dataset.removeprefix("gen-"), {})[planner] = r
+    lines = ["| dataset | EM-BS (ours) | WSTS (ours) | delta | WSTS - EM-BS (ours) | EM-BS (paper) | WSTS (paper) "
+             "| WSTS - EM-BS (paper) |", "|---|---|---|---|---|---|---|---|"]
+    names = list(PAPER_TABLE1) + sorted(set(ours) - set(PAPER_TABLE1))
+    for name in names:
+        row = ours.get(name, {})
+        means = {}
+        cells = []
+        for planner in PLANNERS:
+            r = row.get(planner)
+            if r is None:
+                cells.append("-")
+                continue
+            mean, se = stats.mean_and_stderr(_scores(r))
+            means[planner] = mean
+            cells.append(f"{mean:.1f} ± {se:.1f}" if len(r["seeds"]) > 1 else f"{mean:.1f} (1 seed)")
+        if not means and name not in PAPER_TABLE1:
+            continue
+        wsts = row.get("wsts")
+        delta = _fmt_delta(wsts["delta"]) + (" *" if wsts.get("post_hoc_delta") else "") if wsts else ""
+        diff = f"{means['wsts'] - means['embs']:+.1f}" if len(means) == 2 else "-"
+        paper = PAPER_TABLE1.get(name)
+        if paper is None:
+            lines.append(f"| {name} | {cells[0]} | {cells[1]} | {delta} | {diff} | - | - | - |")
+        else:
+            (pe, pes), (pw, pws) = paper
+            lines.append(f"| {name} | {cells[0]} | {cells[1]} | {delta} | {diff} | {pe:.1f} ± {pes:.1f} | "
+                         f"{pw:.1f} ± {pws:.1f} | {pw - pe:+.1f} |")
     return "\n".join(lines) + "\n"
 
 
