@@ -22,9 +22,13 @@ def default_cache_dir() -> str:
 
 def enable_compile_cache(directory: str | None = None) -> str:
     """Turn JAX's persistent compilation cache on in ``directory`` (default: ``$JAX_COMPILATION_CACHE_DIR``, else
-    :func:`default_cache_dir`) and return the folder. Programs that compile in under a second are not stored
-    (JAX's own threshold)."""
+    :func:`default_cache_dir`) and return the folder.
+
+    Every program is stored, however fast it compiled (JAX's own threshold is one second): building an MJX env
+    compiles ~50 tiny copies of its model's arrays (Brax's ``mjcf.load_model``), each 50-100 ms on a 2-core CPU,
+    several seconds of every start that the cache then saves."""
     directory = directory or os.environ.get(ENV_VAR) or default_cache_dir()
     os.makedirs(directory, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", directory)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return directory
