@@ -14,6 +14,8 @@
 #   kernels   kernels per planning call for an H100 / H200, compiled without a GPU (aot_kernels; needs
 #             jax's CUDA plugin installed, runs on the CPU)
 #   profile   kernels and kernel time per planning call from a jax.profiler trace, GPU (profile_planning)
+#   levers    the planner's queued speed levers (bf16 compute, bf16 cache, split-K off, the shared base cache),
+#             each beside the default, hopper 1 and 15 contexts, one process each (bench_levers; issue 35)
 #   startup   whole-process wall time of a tiny `wsts-jax evaluate` (gym halfcheetah, 1 seed, 2 steps), cold then
 #             warm compilation cache, on whatever device runs it (bench_startup; issue 35's CPU targets)
 # Knobs (environment): OUT (default /tmp/bench), CASE_S (each case's time box, s; default per case below),
@@ -38,6 +40,7 @@ command_of() {  # case -> "box_s command..."
     physics) echo 120 python3 -m benchmarks.bench_physics --env hopper --envs 15 --steps 100 ;;
     kernels) echo 300 env JAX_PLATFORMS=cpu python3 -m benchmarks.aot_kernels --configs "$CONFIGS" \
                --method "$METHODS" --batches "$BATCHES" --target "$TARGET" ;;
+    levers) echo 520 python3 -m benchmarks.bench_levers ;;
     startup) echo 400 python3 -m benchmarks.bench_startup --runs 3 ;;
     profile) echo 240 python3 -m benchmarks.profile_planning --configs "$CONFIGS" --method "$METHODS" \
                --batches "$BATCHES" --top 25 ;;

@@ -239,7 +239,7 @@ def test_bench_suite_names_its_cases_and_their_flags():
     import subprocess
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    cases = ["planning", "mpc", "training", "physics", "kernels", "profile", "startup"]
+    cases = ["planning", "mpc", "training", "physics", "kernels", "profile", "startup", "levers"]
     env = dict(os.environ, DRY="1", CASES=" ".join(cases), OUT="/tmp/b")
     proc = subprocess.run(["bash", "benchmarks/bench.sh"], cwd=root, env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
