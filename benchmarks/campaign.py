@@ -264,15 +264,66 @@ def unpack_run(archive: str, runs_dir: str) -> str:
     return target
 
 
+#: Where the later stages' committed files go (under the campaign's root).
+LEVELS = "levels"  # <env>_levels_results.json (STAGE=levels; the tree itself is shipped in wsts_jax/assets)
+MODELS = "models"  # <env>-<kind>/ (STAGE=tt: model.json, params/, discretizer, calibration, train.json, ...)
+RESULTS = "results"  # <env>-<kind>_<planner>_<tag>*.json (STAGE=plan)
+KINDS = ("medium-replay", "medium", "medium-expert")
+#: The dataset of the training-length study (the issue's "start with one dataset"): the one point measured before.
+CURVE_DATASET = "halfcheetah-medium-replay"
+#: The planners' calls per model: EM-BS, and WSTS over the delta sweep (the paper's delta is one of them).
+PLAN_CALLS = {"embs": "PLANNER=embs TAG=paper", "wsts": "PLANNER=wsts DELTAS=0.1,0.5,1,2,5 TAG=sweep"}
+
+
+def dataset_names() -> list[str]:
+    """The nine datasets, the training-length study's first."""
+    names = [f"{env}-{kind}" for kind in KINDS for env in ENVS]
+    return [CURVE_DATASET] + [n for n in names if n != CURVE_DATASET]
+
+
+def model_steps(name: str, root: str = ROOT) -> tuple[int, int] | None:
+    """(steps trained, steps planned by TT's schedule) of the committed model ``name``, or None."""
+    folder = os.path.join(root, MODELS, name)
+    try:
+        with open(os.path.join(folder, "model.json"), encoding="utf-8") as f:
+            steps = int(json.load(f)["metadata"]["steps"])
+        with open(os.path.join(folder, "train.json"), encoding="utf-8") as f:
+            planned = int(json.load(f)["schedule"]["total_steps"])
+    except (OSError, KeyError, ValueError):
+        return None
+    return steps, planned
+
+
+def result_files(name: str, planner: str, root: str = ROOT) -> list[str]:
+    return sorted(glob.glob(os.path.join(root, RESULTS, f"{name}_{planner}_*.json")))
+
+
 def next_command(progress: dict[str, PolicyProgress], root: str = ROOT) -> str:
-    """The next device command of the campaign (carry .whl): an unfinished env whose resumable run is committed
-    first (so that one run's state at a time travels), then the one closest to its target."""
+    """The next device command of the campaign (carry .whl), stage by stage:
+
+    1. policies: an unfinished env whose resumable run is committed first (so that one run's state at a time
+       travels), then the one closest to its target;
+    2. levels: an env with its policies done and no committed levels;
+    3. tt: the first dataset (``dataset_names``' order) of an env with levels whose model is not committed;
+    4. plan: the first committed model lacking a planner's results.
+    """
     resumable = {env for env in ENVS if os.path.isfile(os.path.join(root, RUNS, f"{env}_run.tar.gz"))}
     todo = sorted((env for env in ENVS if not progress[env].done),
                   key=lambda env: (env not in resumable, -progress[env].best_return / progress[env].target))
     if todo:
         return f"{POLICY_CALLS[todo[0]]} bash benchmarks/campaign.sh"
-    return "the policies are done: the datasets stage comes next (not yet written in campaign.sh)"
+    leveled = {env for env in ENVS if os.path.isfile(os.path.join(root, LEVELS, f"{env}_levels_results.json"))}
+    if len(leveled) < len(ENVS):
+        env = next(e for e in ENVS if e not in leveled)
+        return f"STAGE=levels ENVS={env} bash benchmarks/campaign.sh"
+    for name in dataset_names():
+        if model_steps(name, root) is None:
+            return f"STAGE=tt NAME={name} TT_BUDGET_S=420 bash benchmarks/campaign.sh"
+    for name in dataset_names():
+        for planner, settings in PLAN_CALLS.items():
+            if not result_files(name, planner, root):
+                return f"COMMIT=$(git rev-parse HEAD) STAGE=plan NAME={name} {settings} bash benchmarks/campaign.sh"
+    return "the campaign's calls are all done: render notebooks/paper_results.ipynb"
 
 
 def status_lines(root: str = ROOT) -> list[str]:
@@ -284,6 +335,16 @@ def status_lines(root: str = ROOT) -> list[str]:
         best = f"{p.best_return:.0f}" if p.calls else "-"
         lines.append(f"  {env:<12} {best:>16} {p.target:>8.0f} {'yes' if p.done else 'no':>5} {p.env_steps:>10}  "
                      f"{p.best_source or '(no committed run)'}")
+    leveled = [env for env in ENVS if os.path.isfile(os.path.join(root, LEVELS, f"{env}_levels_results.json"))]
+    lines.append(f"stage 2, D4RL levels in gym physics: {', '.join(leveled) or 'none yet'}")
+    lines.append("stages 3-4, one TT per dataset, then EM-BS and WSTS (15 seeds x 1000 steps):")
+    for name in dataset_names():
+        steps = model_steps(name, root)
+        model = f"{steps[0]} of {steps[1]} steps" if steps else "no model"
+        done = {p: len(result_files(name, p, root)) for p in PLAN_CALLS}
+        lines.append(f"  {name:<26} {model:<24} results: " + ", ".join(f"{p} {n}" for p, n in done.items()))
+    lines.append(f"  (the training-length study: plan with {CURVE_DATASET}'s model after each tt call, at ~10%, 30% "
+                 "and 100% of its schedule, before the next call overwrites it)")
     lines.append(f"next: {next_command(progress, root)}")
     return lines
 

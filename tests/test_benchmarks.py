@@ -231,6 +231,35 @@ def test_campaign_checks_dataset_digests_and_annotates_results(tmp_path):
         "model_steps": 30, "model_planned_steps": 100, "model_holdout_nll": 1.5}}
 
 
+def test_campaign_next_walks_the_stages_in_order(tmp_path):
+    """With every policy at its target: levels per env, then a TT per dataset (the study's dataset first), then
+    EM-BS and WSTS per model, then nothing."""
+    import json
+
+    from benchmarks import campaign
+
+    progress = {env: campaign.PolicyProgress(env, best_return=1e6, calls=["x"]) for env in campaign.ENVS}
+    root = tmp_path
+    assert campaign.next_command(progress, str(root)) == "STAGE=levels ENVS=hopper bash benchmarks/campaign.sh"
+    (root / "levels").mkdir()
+    for env in campaign.ENVS:
+        (root / "levels" / f"{env}_levels_results.json").write_text("{}")
+    assert "STAGE=tt NAME=halfcheetah-medium-replay " in campaign.next_command(progress, str(root))
+    for name in campaign.dataset_names():
+        (root / "models" / name).mkdir(parents=True)
+        (root / "models" / name / "model.json").write_text(json.dumps({"metadata": {"steps": 10}}))
+        (root / "models" / name / "train.json").write_text(json.dumps({"schedule": {"total_steps": 100}}))
+    assert campaign.model_steps("hopper-medium", str(root)) == (10, 100)
+    nxt = campaign.next_command(progress, str(root))
+    assert "STAGE=plan NAME=halfcheetah-medium-replay PLANNER=embs" in nxt
+    (root / "results").mkdir()
+    for name in campaign.dataset_names():
+        for planner in ("embs", "wsts"):
+            (root / "results" / f"{name}_{planner}_x.json").write_text("{}")
+    assert "all done" in campaign.next_command(progress, str(root))
+    assert any("hopper-medium " in line and "10 of 100 steps" in line for line in campaign.status_lines(str(root)))
+
+
 def test_bench_suite_names_its_cases_and_their_flags():
     """``benchmarks/bench.sh``'s dry run prints one command per named case, each flag one its module defines;
     an unknown case is refused before anything runs."""
