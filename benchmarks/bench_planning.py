@@ -9,6 +9,7 @@ Random weights at TT's D4RL model size (4 layers, 4 heads, width 128), TT's plan
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import jax
@@ -66,6 +67,10 @@ def main():
                         help="decode attention (default: the backend's)")
     add_cache_dtype_option(parser)
     add_unroll_option(parser)
+    parser.add_argument("--covariance", default=None, choices=("diagonal", "qp", "tree"),
+                        help="WSTS's covariance of the candidates' returns (default: the planner config's)")
+    parser.add_argument("--risk", default=None, choices=("variance", "semivariance"),
+                        help="WSTS's risk of a token (default: the planner config's)")
     parser.add_argument("--tag", default="", help="a label stored with every case (e.g. an XLA flag set)")
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--deadline-s", type=float, default=480.0, help="stop starting new cases after this")
@@ -81,6 +86,9 @@ def main():
         model_cfg, layout, params, centers = random_model(preset, args.dtype)
         for method in args.methods.split(","):
             plan_cfg = planner_preset(preset, method)
+            if method == "wsts":  # the WSTS variants (issue 34); EM-BS has neither
+                plan_cfg = dataclasses.replace(plan_cfg, **{k: v for k, v in (("covariance", args.covariance),
+                                                                             ("risk", args.risk)) if v})
             for naive in (False, True):
                 batches = args.naive_batches if naive else args.batches
                 for batch in [int(b) for b in batches.split(",") if b]:
@@ -96,6 +104,7 @@ def main():
                     case = {"config": name, "method": method, "naive": naive, "batch": batch,
                             "horizon": plan_cfg.horizon, "beam_width": plan_cfg.beam_width,
                             "n_expand": plan_cfg.n_expand, "dtype": args.dtype,
+                            "covariance": plan_cfg.covariance, "risk": plan_cfg.risk,
                             "cache_dtype": args.cache_dtype or args.dtype,
                             "share_prefix": share, "attention": args.attention or
                             default_attention(), "unroll": args.unroll, "tag": args.tag, **timing,
