@@ -1,4 +1,4 @@
-"""GPT: the KV-cached decode equals the full forward; the mask hides value columns."""
+"""GPT and its decode: the KV-cached decode equals the full forward; the mask hides value columns."""
 
 import dataclasses
 import itertools
@@ -9,16 +9,18 @@ import numpy as np
 import pytest
 
 from wsts_jax.configs import ModelConfig
-from wsts_jax.model.gpt import (
-    GPT,
-    Block,
+from wsts_jax.model.decode import (
     DecodeCache,
-    attention_mask,
-    init_params,
-    layout_of,
+    DecodeWeights,
+    cache_from_layers,
+    decode,
+    decode_branch,
+    encode,
+    folded_norm_dense,
     new_branch,
     prepare_decode,
 )
+from wsts_jax.model.gpt import GPT, Block, attention_mask, init_params, layout_of
 
 # Tiny layout: obs 2, act 1 -> T = 5; window of 4 transitions.
 CFG = ModelConfig(obs_dim=2, act_dim=1, n_bins=7, seq_transitions=4, n_layer=2, n_head=2, n_embd=16, dropout=0.1)
@@ -27,6 +29,12 @@ CFG = ModelConfig(obs_dim=2, act_dim=1, n_bins=7, seq_transitions=4, n_layer=2, 
 @pytest.fixture(scope="module")
 def params():
     return init_params(CFG, jax.random.PRNGKey(0))
+
+
+def _forward_cache(model, params, tokens):
+    """The full forward's logits ``[L, K]`` and its keys and values as a :class:`DecodeCache` of ``L`` slots."""
+    logits, ks, vs = model.apply({"params": params}, tokens, method=GPT.forward)
+    return logits, cache_from_layers(ks, vs)
 
 
 def _random_tokens(key, shape, with_stop=True):
@@ -65,11 +73,12 @@ def test_cached_decode_matches_full_forward(params, attention):
     full = model.apply({"params": params}, tokens)
     capacity = 19
     padded = jnp.zeros((capacity,), jnp.int32).at[:prefix].set(tokens[:prefix])
-    logits, cache = model.apply({"params": params}, padded, method=GPT.forward)
+    logits, cache = _forward_cache(model, params, padded)
     np.testing.assert_allclose(logits[:prefix], full[:prefix], atol=2e-5)
+    weights = prepare_decode(params, CFG, fold=False)  # the LayerNorms and matmuls themselves
 
     def step(cache, pos):
-        out, cache = model.apply({"params": params}, tokens[pos], pos, cache, attention, method=GPT.decode)
+        out, cache = decode(weights, tokens[pos], pos, cache, attention)
         return cache, out
 
     _, decoded = jax.lax.scan(step, cache, jnp.arange(prefix, length))
@@ -91,39 +100,41 @@ def _with_random_layernorms(params, key):
 
 
 @pytest.mark.parametrize("attention", ["dot", "reduce"])
-def test_prepared_decode_params_give_the_same_model(params, attention):
-    """With :func:`prepare_decode`'s fused QKV and folded LayerNorms, the full forward and the cached decode
-    equal the plain model's full forward (with non-trivial LayerNorm weights); and the blocks really read each
-    prepared weight."""
+def test_folded_decode_weights_give_the_same_model(params, attention):
+    """With :func:`prepare_decode`'s fused QKV and folded LayerNorms, the encode and the cached decode equal the
+    full forward (with non-trivial LayerNorm weights); and the decode really reads each of those weights."""
     model = GPT(CFG)
     params = _with_random_layernorms(params, jax.random.PRNGKey(21))
-    prepared = prepare_decode(params, CFG.n_layer)
-    assert prepared["block_0"]["qkv_kernel"].shape == (CFG.n_embd, 3 * CFG.n_embd)
-    assert prepared["block_0"]["ln2_fc_kernel"].shape == (CFG.n_embd, 4 * CFG.n_embd)
-    assert "qkv_kernel" not in params["block_0"]  # the input is not modified
+    weights = prepare_decode(params, CFG)
+    assert isinstance(weights, DecodeWeights) and weights.fold and len(weights.blocks) == CFG.n_layer
+    d = CFG.n_embd
+    block = weights.blocks[0]
+    assert block.qkv.kernel.shape == block.ln1_qkv.kernel.shape == (d, 3 * d) and block.ln1_qkv.colsum.shape == (3 * d,)
+    assert block.ln2_fc.kernel.shape == (d, 4 * d) and block.ln2_fc.bias.shape == (4 * d,)
     length, prefix = 19, 7
     tokens = _random_tokens(jax.random.PRNGKey(12), (length,))
     full = model.apply({"params": params}, tokens)
 
-    def decode_all(p):
+    @jax.jit
+    def decode_all(w):  # the encode of the first ``prefix`` tokens, then a decode of each further token
         padded = jnp.zeros((length,), jnp.int32).at[:prefix].set(tokens[:prefix])
-        _, cache = model.apply({"params": p}, padded, method=GPT.forward)
-        out = []
-        for pos in range(prefix, length):
-            logits, cache = model.apply({"params": p}, tokens[pos], jnp.int32(pos), cache, attention,
-                                        method=GPT.decode)
+        first, cache = encode(w, padded, jnp.int32(prefix))
+        out = [first]
+        for pos in range(prefix, length - 1):
+            logits, cache = decode(w, tokens[pos], jnp.int32(pos), cache, attention)
             out.append(logits)
         return jnp.stack(out)
 
-    np.testing.assert_allclose(model.apply({"params": prepared}, tokens), full, atol=2e-5)
-    np.testing.assert_allclose(decode_all(prepared), full[prefix:], atol=2e-5)
-    for name in ("qkv_kernel", "ln1_qkv_kernel", "ln1_qkv_colsum", "ln2_fc_kernel", "ln2_fc_bias"):
-        block = prepared["block_1"]
-        noise = 0.5 * jax.random.normal(jax.random.PRNGKey(7), block[name].shape)  # a constant would not show
-        broken = {**prepared, "block_1": {**block, name: block[name] + noise}}
-        moved = decode_all(broken) if name.startswith("ln1") else model.apply({"params": broken}, tokens)
-        reference = full[prefix:] if name.startswith("ln1") else full
-        assert not np.allclose(moved, reference, atol=1e-3), name
+    np.testing.assert_allclose(decode_all(weights), full[prefix - 1:-1], atol=2e-5)
+    last = weights.blocks[-1]  # the encode's last block reads qkv itself; the decode reads the folded ones
+    for name, leaf in (("qkv.kernel", last.qkv.kernel), ("ln1_qkv.kernel", last.ln1_qkv.kernel),
+                       ("ln1_qkv.colsum", last.ln1_qkv.colsum), ("ln2_fc.kernel", last.ln2_fc.kernel),
+                       ("ln2_fc.bias", last.ln2_fc.bias)):
+        noise = 0.5 * jax.random.normal(jax.random.PRNGKey(7), leaf.shape)  # a constant would not show
+        field, part = name.split(".")
+        moved = getattr(last, field)._replace(**{part: leaf + noise})
+        broken = weights.replace(blocks=(*weights.blocks[:-1], last.replace(**{field: moved})))
+        assert not np.allclose(decode_all(broken), full[prefix - 1:-1], atol=1e-3), name
 
 
 # The two matmuls a LayerNorm is folded into, computed the plain way: name -> (block, x) -> LN(x) @ W + b.
@@ -138,13 +149,13 @@ def test_folded_layernorm_matmul_with_a_large_mean(params):
     (the case where the fold's subtraction after the matmul loses precision): within 1e-4 at mean 30 std."""
     block = Block(CFG)
     params = _with_random_layernorms(params, jax.random.PRNGKey(22))
-    prepared = prepare_decode(params, CFG.n_layer)["block_0"]
+    prepared = prepare_decode(params, CFG).blocks[0]
     key = jax.random.PRNGKey(3)
     for mean in (0.0, 3.0, 30.0):
         x = mean + jax.random.normal(key, (64, CFG.n_embd))
         for name, plain in PLAIN_LN_MATMULS:
             want = block.apply({"params": params["block_0"]}, x, method=plain)
-            got = block.apply({"params": prepared}, x, method=lambda m, x, name=name: m._ln_matmul(x, name))
+            got = folded_norm_dense(getattr(prepared, name), x)
             scale = float(jnp.abs(want).max())
             np.testing.assert_allclose(got, want, atol=1e-4 * scale, err_msg=f"{name}, mean {mean}")
 
@@ -158,34 +169,37 @@ def test_bfloat16_models_fold_their_layernorms_in_float32(params):
     cfg = dataclasses.replace(CFG, dtype="bfloat16")
     params = _with_random_layernorms(params, jax.random.PRNGKey(24))
     prepared = gpt_decoder(cfg).prepared(params)
-    assert {"qkv_kernel", "ln1_qkv_kernel", "ln2_fc_kernel"} <= set(prepared["block_0"])
+    assert prepared.fold and prepared.config == cfg
     exact, half = Block(CFG), Block(cfg)
     for (name, plain), mean in itertools.product(PLAIN_LN_MATMULS, (0.0, 3.0, 30.0)):
         x = (mean + jax.random.normal(jax.random.PRNGKey(4), (64, CFG.n_embd))).astype(jnp.bfloat16)
         want = exact.apply({"params": params["block_0"]}, x.astype(jnp.float32), method=plain)
-        got = half.apply({"params": prepared["block_0"]}, x, method=lambda m, x, name=name: m._ln_matmul(x, name))
+        got = folded_norm_dense(getattr(prepared.blocks[0], name), x)
         ref = half.apply({"params": params["block_0"]}, x, method=plain)
         assert got.dtype == jnp.bfloat16
         err, ref_err = (float(jnp.abs(a.astype(jnp.float32) - want).max()) for a in (got, ref))
         assert err <= ref_err + 1e-6, (name, mean, err, ref_err)
         assert err <= 1e-2 * float(jnp.abs(want).max()), (name, mean, err)
     tokens = _random_tokens(jax.random.PRNGKey(23), (12,))
-    model = GPT(cfg)
-    np.testing.assert_allclose(model.apply({"params": prepared}, tokens), model.apply({"params": params}, tokens),
-                               atol=2e-2)
+    plain = prepare_decode(params, cfg, fold=False)
+    for w in (prepared, plain):
+        logits, cache = encode(w, tokens, jnp.int32(8))
+        np.testing.assert_allclose(logits, GPT(cfg).apply({"params": params}, tokens)[7], atol=2e-2)
+    np.testing.assert_allclose(decode(prepared, tokens[8], jnp.int32(8), encode(prepared, tokens, 8)[1])[0],
+                               decode(plain, tokens[8], jnp.int32(8), encode(plain, tokens, 8)[1])[0], atol=2e-2)
 
 
 @pytest.mark.parametrize("length", [1, 4, 5, 9, 12])
 def test_encode_equals_full_forward(params, length):
-    """GPT.encode (the last block only at ``length - 1``) gives the full forward's logits at ``length - 1``
+    """decode.encode (the last block only at ``length - 1``) gives the full forward's logits at ``length - 1``
     and its keys/values in the first ``S`` slots, zeros after; decoding on from it matches the forward too."""
     model = GPT(CFG)
     size, capacity, total = 12, 19, 16
     tokens = _random_tokens(jax.random.PRNGKey(length), (total,))
     window = jnp.where(jnp.arange(size) < length, tokens[:size], 0)
-    logits, cache = model.apply({"params": params}, window, method=GPT.forward)
-    enc_logits, enc = jax.jit(lambda t, n: model.apply({"params": params}, t, n, capacity, method=GPT.encode))(
-        window, jnp.int32(length))
+    logits, cache = _forward_cache(model, params, window)
+    weights = prepare_decode(params, CFG)
+    enc_logits, enc = jax.jit(lambda t, n: encode(weights, t, n, capacity))(window, jnp.int32(length))
     np.testing.assert_allclose(enc_logits, logits[length - 1], atol=2e-5)
     for got, want in ((enc.k, cache.k), (enc.v, cache.v)):
         assert got.shape == (CFG.n_layer, CFG.n_head, capacity, CFG.n_embd // CFG.n_head)
@@ -195,7 +209,7 @@ def test_encode_equals_full_forward(params, length):
     full = model.apply({"params": params}, tokens)
 
     def step(cache, pos):
-        out, cache = model.apply({"params": params}, tokens[pos], pos, cache, method=GPT.decode)
+        out, cache = decode(weights, tokens[pos], pos, cache)
         return cache, out
 
     _, decoded = jax.lax.scan(step, enc, jnp.arange(length, total))
@@ -203,11 +217,11 @@ def test_encode_equals_full_forward(params, length):
 
 
 def test_encode_rejects_bad_sizes(params):
-    model = GPT(CFG)
+    weights = prepare_decode(params, CFG)
     with pytest.raises(ValueError, match="one stream of tokens"):
-        model.apply({"params": params}, jnp.zeros((2, 5), jnp.int32), 3, method=GPT.encode)
+        encode(weights, jnp.zeros((2, 5), jnp.int32), 3)
     with pytest.raises(ValueError, match="8 tokens into 6 slots"):
-        model.apply({"params": params}, jnp.zeros((8,), jnp.int32), 3, 6, method=GPT.encode)
+        encode(weights, jnp.zeros((8,), jnp.int32), 3, 6)
 
 
 @pytest.mark.parametrize("attention", ["dot", "reduce"])
@@ -219,19 +233,19 @@ def test_branch_decode_matches_full_forward(params, attention):
     tokens = _random_tokens(jax.random.PRNGKey(5), (length,))
     full = model.apply({"params": params}, tokens)
     padded = jnp.zeros((capacity,), jnp.int32).at[:prefix].set(tokens[:prefix])
-    _, base = model.apply({"params": params}, padded, method=GPT.forward)
+    _, base = _forward_cache(model, params, padded)
     branch = new_branch(base, jnp.int32(prefix), length - prefix)
+    weights = prepare_decode(params, CFG)
 
     def step(branch, pos):
-        out, branch = model.apply({"params": params}, tokens[pos], pos, base, branch, attention,
-                                  method=GPT.decode_branch)
+        out, branch = decode_branch(weights, tokens[pos], pos, base, branch, attention)
         return branch, out
 
     _, decoded = jax.jit(lambda b: jax.lax.scan(step, b, jnp.arange(prefix, length)))(branch)
     np.testing.assert_allclose(decoded, full[prefix:], atol=2e-5)
 
     def plain(cache, pos):
-        out, cache = model.apply({"params": params}, tokens[pos], pos, cache, method=GPT.decode)
+        out, cache = decode(weights, tokens[pos], pos, cache)
         return cache, out
 
     _, plain_out = jax.lax.scan(plain, base, jnp.arange(prefix, length))
@@ -239,10 +253,9 @@ def test_branch_decode_matches_full_forward(params, attention):
 
 
 def test_unknown_decode_attention_is_an_error(params):
-    model = GPT(CFG)
-    _, cache = model.apply({"params": params}, jnp.zeros((10,), jnp.int32), method=GPT.forward)
+    _, cache = _forward_cache(GPT(CFG), params, jnp.zeros((10,), jnp.int32))
     with pytest.raises(ValueError, match="decode attention 'flash'"):
-        model.apply({"params": params}, jnp.int32(1), jnp.int32(3), cache, "flash", method=GPT.decode)
+        decode(prepare_decode(params, CFG), jnp.int32(1), jnp.int32(3), cache, "flash")
 
 
 def test_decode_jit_and_batched_forward(params):
@@ -255,8 +268,8 @@ def test_decode_jit_and_batched_forward(params):
     assert batched.shape == (3, 10, CFG.n_bins + 1)
     dh = CFG.n_embd // CFG.n_head
     cache = DecodeCache(k=jnp.full((2, 2, 10, dh), 7.0), v=jnp.full((2, 2, 10, dh), -7.0))  # poisoned slots
-    decode = jax.jit(lambda p, t, i, c: model.apply({"params": p}, t, i, c, method=GPT.decode))
-    out, _ = decode(params, tokens[0, 0], jnp.int32(0), cache)
+    step = jax.jit(lambda p, t, i, c: decode(prepare_decode(p, CFG), t, i, c))
+    out, _ = step(params, tokens[0, 0], jnp.int32(0), cache)
     assert out.shape == (CFG.n_bins + 1,) and out.dtype == jnp.float32
     np.testing.assert_allclose(out, batched[0, 0], atol=2e-5)
 

@@ -465,11 +465,12 @@ def test_every_decoder_callback_applies_the_temperature(params, attention):
     out = {}
     for temperature in (1.0, 2.5):
         dec = gpt_decoder(MODEL, temperature, branch_slots=3, attention=attention)
-        enc, cache = dec.encode(params, tokens, length)
-        pre, _ = dec.encode_within(params, tokens, length, tokens.shape[-1] - LAYOUT.transition_dim)
-        step, cache = dec.decode(params, jnp.int32(1), length, cache)
+        weights = dec.prepared(params)
+        enc, cache = dec.encode(weights, tokens, length)
+        pre, _ = dec.encode_within(weights, tokens, length, tokens.shape[-1] - LAYOUT.transition_dim)
+        step, cache = dec.decode(weights, jnp.int32(1), length, cache)
         branch = dec.make_branch(cache, length + 1)
-        br, _ = dec.step_branch(params, jnp.int32(2), length + 1, cache, branch)
+        br, _ = dec.step_branch(weights, jnp.int32(2), length + 1, cache, branch)
         out[temperature] = (enc, pre, step, br)
     for one, hot in zip(out[1.0], out[2.5], strict=True):
         np.testing.assert_allclose(hot, one / 2.5, rtol=1e-5, atol=1e-6)
@@ -563,15 +564,16 @@ def test_encode_within_equals_encode(params):
     tokens, length = _window(3, key=4)  # 3 past transitions + obs: 24 valid slots of C + 1 = 35
     tokens, length = tokens.at[length:length + 4].set(1), length + 4  # 4 whole transitions: C + 1 - T = 28
     decoder = gpt_decoder(MODEL)
+    weights = decoder.prepared(params)
     n = tokens.shape[-1] - LAYOUT.transition_dim
-    want_logits, want = jax.jit(decoder.encode)(params, tokens, length)
-    got_logits, got = jax.jit(lambda t, n_: decoder.encode_within(params, t, n_, n))(tokens, length)
+    want_logits, want = jax.jit(decoder.encode)(weights, tokens, length)
+    got_logits, got = jax.jit(lambda t, n_: decoder.encode_within(weights, t, n_, n))(tokens, length)
     np.testing.assert_allclose(got_logits, want_logits, atol=2e-5)
     assert got.k.shape == want.k.shape
     # the valid slots agree; the rest (padding, never attended before it is overwritten) may differ
     np.testing.assert_allclose(got.k[:, :, :length], want.k[:, :, :length], atol=2e-5)
     np.testing.assert_allclose(got.v[:, :, :length], want.v[:, :, :length], atol=2e-5)
-    plain_logits, plain = decoder._replace(encode_prefix=None).encode_within(params, tokens, length, n)
+    plain_logits, plain = decoder._replace(encode_prefix=None).encode_within(weights, tokens, length, n)
     assert plain.k.shape == got.k.shape
     np.testing.assert_allclose(plain_logits, got_logits, atol=2e-5)
     np.testing.assert_allclose(plain.k[:, :, :length], got.k[:, :, :length], atol=2e-5)
@@ -579,19 +581,23 @@ def test_encode_within_equals_encode(params):
 
 @pytest.mark.parametrize("branch_slots", [0, 3])
 def test_xla_decoder_fuses_the_qkv_weights_once_per_plan(params, branch_slots):
-    """gpt_decoder's prepare hands the callbacks one QKV weight per block (so the token loop does not
-    concatenate three) and the folded LayerNorm weights, and the prepared parameters decode like the raw ones."""
+    """gpt_decoder's prepare hands the callbacks :class:`~wsts_jax.model.decode.DecodeWeights`: one QKV weight per
+    block (so the token loop does not concatenate three) and the folded LayerNorm weights; they decode like the
+    unfolded ones (``fold_weights=False``)."""
     decoder = gpt_decoder(MODEL, branch_slots=branch_slots)
     prepared = decoder.prepared(params)
-    for i in range(MODEL.n_layer):
-        assert prepared[f"block_{i}"]["qkv_kernel"].shape == (MODEL.n_embd, 3 * MODEL.n_embd)
-        assert prepared[f"block_{i}"]["ln1_qkv_kernel"].shape == (MODEL.n_embd, 3 * MODEL.n_embd)
-        assert prepared[f"block_{i}"]["ln2_fc_kernel"].shape == (MODEL.n_embd, 4 * MODEL.n_embd)
+    assert prepared.fold and len(prepared.blocks) == MODEL.n_layer
+    for block in prepared.blocks:
+        assert block.qkv.kernel.shape == (MODEL.n_embd, 3 * MODEL.n_embd)
+        assert block.ln1_qkv.kernel.shape == (MODEL.n_embd, 3 * MODEL.n_embd)
+        assert block.ln2_fc.kernel.shape == (MODEL.n_embd, 4 * MODEL.n_embd)
+    plain = gpt_decoder(MODEL, branch_slots=branch_slots, fold_weights=False).prepared(params)
+    assert not plain.fold
     tokens, length = _window(3, key=5)
-    want_logits, want = decoder.encode(params, tokens, length)
+    want_logits, want = decoder.encode(plain, tokens, length)
     got_logits, got = decoder.encode(prepared, tokens, length)
     np.testing.assert_allclose(got_logits, want_logits, atol=2e-5)
-    want_logits, _ = decoder.decode(params, tokens[length], length, want)
+    want_logits, _ = decoder.decode(plain, tokens[length], length, want)
     got_logits, _ = decoder.decode(prepared, tokens[length], length, got)
     np.testing.assert_allclose(got_logits, want_logits, atol=2e-5)
 
@@ -604,10 +610,11 @@ def test_bf16_cache_is_stored_in_bf16(params, attention):
     logits = {}
     for dtype in (None, "bfloat16"):
         decoder = gpt_decoder(MODEL, branch_slots=3, attention=attention, cache_dtype=dtype)
-        _, cache = decoder.encode(params, tokens, length)
-        out, cache = decoder.decode(params, jnp.int32(1), length, cache)
+        weights = decoder.prepared(params)
+        _, cache = decoder.encode(weights, tokens, length)
+        out, cache = decoder.decode(weights, jnp.int32(1), length, cache)
         branch = decoder.branch(cache, length + 1)
-        out_b, branch = decoder.decode_branch(params, jnp.int32(2), length + 1, cache, branch)
+        out_b, branch = decoder.decode_branch(weights, jnp.int32(2), length + 1, cache, branch)
         logits[dtype] = (out, out_b)
         want = jnp.float32 if dtype is None else jnp.bfloat16
         assert cache.k.dtype == cache.v.dtype == branch.k.dtype == branch.v.dtype == want

@@ -10,7 +10,7 @@ Each planning step ``k = 0 .. H-1`` follows TT's ``beam_plan``:
 5. unless ``k = H - 1``: crop the window (TT's rule), re-encode it and decode the next observation greedily.
 
 The window is re-encoded once per transition (one forward over the ``C + 1 - T`` slots the crop can leave filled;
-the last block only at the last token, see :meth:`~wsts_jax.model.gpt.GPT.encode`): that is what keeps
+the last block only at the last token, see :func:`~wsts_jax.model.decode.encode`): that is what keeps
 the KV cache exact under TT's crop, where positions restart at the window start. Everything has a fixed shape;
 ``lax.scan`` runs over horizon steps and over the tokens of a transition. Callers vmap over contexts.
 """

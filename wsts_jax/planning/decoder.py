@@ -38,7 +38,8 @@ import jax
 import jax.numpy as jnp
 
 from wsts_jax.configs import ModelConfig
-from wsts_jax.model.gpt import GPT, new_branch, prepare_decode
+from wsts_jax.model import decode as kv
+from wsts_jax.model.gpt import GPT
 from wsts_jax.types import TokenLayout
 
 
@@ -97,11 +98,13 @@ def resolve_share_prefix(share_prefix: bool | None, attention: str | None) -> bo
 
 def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branch_slots: int = 0,
                 attention: str | None = None, cache_dtype: str | None = None, fold_weights: bool = True) -> Decoder:
-    """KV-cached decoding with the GPT: ``encode`` is one forward of the window, ``decode`` one token.
+    """KV-cached decoding with the GPT (:mod:`wsts_jax.model.decode`): ``prepare`` makes the
+    :class:`~wsts_jax.model.decode.DecodeWeights` once per plan, ``encode`` is one forward of the window,
+    ``decode`` one token.
 
     Args:
       branch_slots: with ``> 0``, candidates branch off their beam's cache with a
-        :class:`~wsts_jax.model.gpt.BranchCache` of this many slots (the tokens a candidate adds before
+        :class:`~wsts_jax.model.decode.BranchCache` of this many slots (the tokens a candidate adds before
         selection) instead of a full copy of it.
       attention: ``"dot"`` or ``"reduce"`` decode attention. ``None`` picks :func:`default_attention`.
       cache_dtype: storage type of the KV cache (e.g. ``"bfloat16"``: half the bytes every decoded token reads);
@@ -109,44 +112,39 @@ def gpt_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0, branc
         and values; ``"dot"`` multiplies in the cache's dtype (the query and the attention weights rounded to
         it) and accumulates in float32.
         ``None``: the model's dtype.
-      fold_weights: decode with :func:`~wsts_jax.model.gpt.prepare_decode`'s weights (one QKV matmul per
-        block, and LayerNorms folded into the matmuls after them: fewer kernels per token, the same function
-        up to rounding), made once per plan. ``False``: the model's own weights, the reference to check them
-        against.
+      fold_weights: decode with the LayerNorms folded into the matmuls after them (fewer kernels per token, the
+        same function up to rounding; ``DecodeWeights.fold``). ``False``: the LayerNorms and matmuls themselves,
+        the reference to check them against.
     """
-    model = GPT(config)
     attention = default_attention() if attention is None else attention
     store = (lambda x: x) if cache_dtype is None else (lambda x: x.astype(jnp.dtype(cache_dtype)))  # noqa: E731
 
-    def encode_prefix(params, tokens, length, capacity):
-        logits, cache = model.apply({"params": params}, tokens, length, capacity, method=GPT.encode)
+    def prepare(params):  # fused QKV and folded LayerNorm weights, made once per plan, not once per token
+        return kv.prepare_decode(params, config, fold=fold_weights)
+
+    def encode_prefix(weights, tokens, length, capacity):
+        logits, cache = kv.encode(weights, tokens, length, capacity)
         return logits / temperature, jax.tree_util.tree_map(store, cache)
 
-    def encode(params, tokens, length):
-        return encode_prefix(params, tokens, length, tokens.shape[-1])
+    def encode(weights, tokens, length):
+        return encode_prefix(weights, tokens, length, tokens.shape[-1])
 
-    def decode(params, token, position, cache):
-        logits, cache = model.apply({"params": params}, token, position, cache, attention, method=GPT.decode)
+    def decode(weights, token, position, cache):
+        logits, cache = kv.decode(weights, token, position, cache, attention)
         return logits / temperature, cache
 
-    def fuse(params):  # fused QKV and folded LayerNorm weights, made once per plan, not once per token
-        return prepare_decode(params, config.n_layer)
-
-    prepare_weights = fuse if fold_weights else None
-
     if branch_slots <= 0:
-        return Decoder(encode=encode, decode=decode, encode_prefix=encode_prefix, prepare=prepare_weights)
+        return Decoder(encode=encode, decode=decode, encode_prefix=encode_prefix, prepare=prepare)
 
     def branch(cache, start):
-        return new_branch(cache, start, branch_slots)
+        return kv.new_branch(cache, start, branch_slots)
 
-    def decode_branch(params, token, position, cache, branch_cache):
-        logits, branch_cache = model.apply({"params": params}, token, position, cache, branch_cache, attention,
-                                           method=GPT.decode_branch)
+    def decode_branch(weights, token, position, cache, branch_cache):
+        logits, branch_cache = kv.decode_branch(weights, token, position, cache, branch_cache, attention)
         return logits / temperature, branch_cache
 
     return Decoder(encode=encode, decode=decode, branch=branch, decode_branch=decode_branch,
-                   encode_prefix=encode_prefix, prepare=prepare_weights)
+                   encode_prefix=encode_prefix, prepare=prepare)
 
 
 def naive_decoder(config: ModelConfig, temperature: float | jax.Array = 1.0) -> Decoder:

@@ -74,7 +74,7 @@ def make_gpt_planner(config: PlannerConfig, model_config: ModelConfig, centers: 
 
     Args:
       share_prefix: the ``E`` candidates of a beam read its KV cache and keep only their own ``act_dim + 1``
-        new keys/values (:class:`~wsts_jax.model.gpt.BranchCache`) instead of a full copy each; same plans.
+        new keys/values (:class:`~wsts_jax.model.decode.BranchCache`) instead of a full copy each; same plans.
         ``None``: the backend's default (:func:`~wsts_jax.planning.decoder.default_share_prefix`).
       attention: decode attention kernel, ``"dot"`` / ``"reduce"``, overriding ``config.attention``. Both
         ``None``: the backend's default. The naive planner rejects it.
