@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from wsts_jax.configs import PlannerConfig
-from wsts_jax.data.discretizer import bin_moments, bin_semivariance
+from wsts_jax.data.discretizer import bin_mean, bin_moments, bin_semivariance
 from wsts_jax.planning import portfolio
 from wsts_jax.planning.decoder import Decoder, crop_window
 from wsts_jax.planning.filters import sample_token
@@ -152,10 +152,9 @@ class BeamSearch:
         unfiltered softmax; the stop class is dropped without renormalising (TT's ``value_expectation``).
         logits ``[K]`` -> ``([], [])``."""
         probs = jax.nn.softmax(logits)[: self.layout.n_bins]
-        mean, var = bin_moments(probs, self.centers[column])
         if self.config.risk == "semivariance":
-            var = bin_semivariance(probs, self.centers[column])
-        return mean, var
+            return bin_mean(probs, self.centers[column]), bin_semivariance(probs, self.centers[column])
+        return bin_moments(probs, self.centers[column])
 
     def _append(self, params, cache, token, position):
         """Decode one token for one beam: (cache, token [], position []) -> (logits [K], cache)."""
