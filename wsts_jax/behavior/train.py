@@ -121,6 +121,16 @@ class TrainResult:
                                "eval_return_std": s.eval_return_std} for s in self.snapshots]}
 
 
+def snapshots_of(trees: dict[int, dict], records: dict[int, dict]) -> list[Snapshot]:
+    """One :class:`Snapshot` per step of ``trees`` (step -> parameter tree), in step order, with what ``records``
+    (step -> a progress record: ``wall_s`` and Brax's ``eval/episode_reward``, ``eval/episode_reward_std``) holds
+    for that step (``nan`` where it holds nothing)."""
+    return [Snapshot(step=s, wall_s=_metric(records.get(s, {}), "wall_s"),
+                     eval_return=_metric(records.get(s, {}), "eval/episode_reward"),
+                     eval_return_std=_metric(records.get(s, {}), "eval/episode_reward_std"), tree=trees[s])
+            for s in sorted(trees)]
+
+
 class _BudgetReached(Exception):
     """Raised from Brax's progress callback to end a time-boxed run."""
 
@@ -237,12 +247,8 @@ def train_behavior_policy(env_name: str, physics: str | None = "gym", algo: str 
     if run_dir is not None:  # every call's snapshots, from the checkpoints and the progress log
         result = dataclasses.replace(load_run(run_dir), stopped_by_budget=stopped)
     else:
-        snapshots = [
-            Snapshot(step=s, wall_s=float(wall_at.get(s, float("nan"))),
-                     eval_return=_metric(metrics_at.get(s, {}), "eval/episode_reward"),
-                     eval_return_std=_metric(metrics_at.get(s, {}), "eval/episode_reward_std"), tree=params_at[s])
-            for s in sorted(params_at)
-        ]
+        records = {s: {**metrics_at.get(s, {}), "wall_s": wall_at.get(s, float("nan"))} for s in params_at}
+        snapshots = snapshots_of(params_at, records)
         result = TrainResult(env_name=env_name, physics=env.physics, algo=algo, config=config, snapshots=snapshots,
                              train_kwargs=_plain(kwargs), wall_s=wall, stopped_by_budget=stopped)
     if out_dir is not None:
@@ -328,10 +334,7 @@ def load_run(run_dir: str) -> TrainResult:
         raise FileNotFoundError(f"{run_dir}: no checkpoint under {CHECKPOINTS}/ (the run ended before its first "
                                 "evaluation after step 0)")
     config = pol.PolicyConfig(**meta["config"])
-    snapshots = [Snapshot(step=s, wall_s=float(progress.get(s, {}).get("wall_s", float("nan"))),
-                          eval_return=_metric(progress.get(s, {}), "eval/episode_reward"),
-                          eval_return_std=_metric(progress.get(s, {}), "eval/episode_reward_std"), tree=trees[s])
-                 for s in sorted(trees)]
+    snapshots = snapshots_of(trees, progress)
     wall = max((r.get("wall_s", 0.0) for r in progress.values()), default=float("nan"))
     return TrainResult(env_name=meta["env"], physics=meta["physics"], algo=meta["algo"], config=config,
                        snapshots=snapshots, train_kwargs=meta["train_kwargs"], wall_s=wall, stopped_by_budget=True)
