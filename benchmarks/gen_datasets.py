@@ -41,9 +41,11 @@ import traceback
 
 from benchmarks.common import device_info, write_json_atomic
 from wsts_jax.behavior import (
+    behaviour_policies,
     brax_policy,
     choose_levels,
     dataset_path,
+    default_policy_root,
     evaluate_policy,
     generate_dataset,
     random_policy,
@@ -52,7 +54,6 @@ from wsts_jax.behavior import (
 )
 from wsts_jax.behavior.sac import STATE_DIR, saved_step
 from wsts_jax.behavior.train import load_run, save_snapshot
-from wsts_jax.cli import behaviour_policies, default_policy_root
 from wsts_jax.envs import make_env
 from wsts_jax.io import atomic_path
 

@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from wsts_jax import cli
+from wsts_jax import cli, configs
 from wsts_jax.configs import PlannerConfig, TrainConfig
 from wsts_jax.data import save_d4rl_hdf5
 
@@ -47,14 +47,13 @@ def test_every_option_has_help_text():
         assert flag in evaluate
 
 
-def test_model_env_comes_from_its_training_data():
-    def env(name):
-        return cli.model_env({"env_name": name})
+def test_env_of_dataset_names_the_env_of_a_model_s_training_data():
+    env = configs.env_of_dataset
 
     assert env("walker2d-medium-replay") == "walker2d" and env("hopper_medium_replay-v2") == "hopper"
     assert env("toy-random") == "toy" and env("hopper") == "hopper"
     assert env("mujoco/halfcheetah/medium-v0") == "halfcheetah"  # a Minari dataset id
-    assert env(None) is None and env("my-data") is None and cli.model_env({}) is None
+    assert env(None) is None and env("my-data") is None and env("") is None
 
 
 def _fake_model(directory, text):

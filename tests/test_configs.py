@@ -57,3 +57,17 @@ def test_defaults_and_optional_fields_are_accepted():
     PlannerConfig(cdf_act=None, k_act=None, delta=0.0)
     TrainConfig(max_steps=None)
     EvalConfig(env="toy", physics=None)
+
+
+def test_one_table_of_d4rl_sizes():
+    """D4RL's sizes come from one table: TT's epoch rule (train presets) and generate's default size read it."""
+    from wsts_jax.configs import d4rl_size, train_preset
+    from wsts_jax.errors import InputError
+
+    assert d4rl_size("hopper", "medium-replay") == 402_000 and d4rl_size("halfcheetah", "medium-replay") == 202_000
+    assert d4rl_size("walker2d", "medium-expert") == 2_000_000 and d4rl_size("toy", "random") == 1_000_000
+    hopper_replay = d4rl_size("hopper", "medium-replay")
+    assert train_preset("hopper-medium-replay").n_epochs == pytest.approx(80 * 1e6 / hopper_replay)
+    assert train_preset("halfcheetah-medium").n_epochs == pytest.approx(50 * 1e6 / d4rl_size("halfcheetah", "medium"))
+    with pytest.raises(InputError, match="no toy-medium-replay dataset"):
+        d4rl_size("toy", "medium-replay")

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from wsts_jax import cli
-from wsts_jax.behavior import load_policy
+from wsts_jax.behavior import default_policy_root, load_policy
 from wsts_jax.data import load_dataset
 from wsts_jax.envs import make_env
 
-ROOT = cli.default_policy_root()
+ROOT = default_policy_root()
 #: The envs whose policies the package ships (benchmarks/RESULTS.md, "Behaviour policies").
 SHIPPED = ("hopper", "halfcheetah", "walker2d")
 

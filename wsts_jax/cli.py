@@ -22,6 +22,7 @@ import typing
 from wsts_jax import configs
 from wsts_jax.configs import DataConfig, EvalConfig, ModelConfig, PlannerConfig, TrainConfig
 from wsts_jax.errors import ConfigError, InputError
+from wsts_jax.io import check_writable
 
 _FIELD = re.compile(r"^\s+(\w+):[^#]*(?:#\s*(.+))?$")
 _COMMENT = re.compile(r"^\s*#\s?(.*)$")
@@ -152,16 +153,6 @@ def parse_floats(flag: str, text: str, count: int | None = None, minimum: float 
     return values
 
 
-def model_env(metadata) -> str | None:
-    """The environment a model's training data came from, from its metadata's ``env_name`` (``hopper-medium``,
-    D4RL's file stem ``hopper_medium_replay-v2``, a Minari id ``mujoco/hopper/medium-v0``, the demo's
-    ``toy-mixed``); None where unknown."""
-    name = str(metadata.get("env_name") or "").replace("_", "-")
-    parts = [name, *name.split("/")]
-    return next((e for e in (*configs.D4RL_ENVS, "toy") for part in parts if part == e or part.startswith(e + "-")),
-                None)
-
-
 def cmd_evaluate(args) -> int:
     import json
 
@@ -170,7 +161,7 @@ def cmd_evaluate(args) -> int:
     from wsts_jax.sharding import initialize_distributed
 
     metadata = read_model_json(args.model).get("metadata", {})  # before any flag is checked: the env may come from it
-    trained_on = model_env(metadata)
+    trained_on = configs.env_of_dataset(metadata.get("env_name"))
     if args.preset:
         env, _ = configs.split_dataset_name(args.preset)
         if args.env and args.env != env:
@@ -241,62 +232,11 @@ def cmd_report(args) -> int:
     return 0
 
 
-#: D4RL's dataset sizes, the default of ``generate --n``.
-D4RL_SIZES = {"random": 1_000_000, "medium": 1_000_000, "expert": 1_000_000, "medium-expert": 2_000_000,
-              "medium-replay": 300_000}
-
-
-def default_policy_root() -> str:
-    import os
-
-    return os.path.join(os.path.dirname(__file__), "assets", "policies")
-
-
-def behaviour_policies(root: str, env: str, kind: str):
-    """The policy argument of ``generate_dataset`` from a policy tree ``<root>/<env>/{medium,expert,replay/step_*}``
-    (the layout ``benchmarks/gen_datasets.py`` writes), and the reference returns stored beside it."""
-    import glob
-    import json
-    import os
-
-    base = os.path.join(root, env)
-    if kind != "random" and not os.path.isdir(base):
-        raise InputError(f"no behaviour policies for {env!r} under {root} (expected {base}/medium, "
-                         f"{base}/expert, {base}/replay/step_*); train them with benchmarks/gen_datasets.py"
-                         + ("; the toy's offline data comes from `wsts-jax demo` (PD controllers: "
-                            "<out>/toy-mixed.hdf5), and --dataset random works here" if env == "toy" else ""))
-    refs_path = os.path.join(base, "reference_returns.json")
-    record = {}
-    if os.path.exists(refs_path):
-        try:
-            with open(refs_path, encoding="utf-8") as f:
-                record = json.load(f)
-        except json.JSONDecodeError as err:
-            raise InputError(f"{refs_path}: not valid JSON ({err})") from None
-        if not isinstance(record, dict):
-            raise InputError(f"{refs_path}: expected a JSON object, got {type(record).__name__}")
-        if isinstance(record.get("env"), str) and record["env"] != env:
-            raise InputError(f"{refs_path}: reference returns measured in {record['env']!r}, not {env!r}")
-    refs, physics = record.get("reference_returns"), record.get("physics")
-    if refs is not None and not (isinstance(refs, dict) and all(
-            isinstance(refs.get(k), int | float) and not isinstance(refs.get(k), bool) for k in ("random", "expert"))):
-        raise InputError(f"{refs_path}: key 'reference_returns': expected numbers 'random' and 'expert', got {refs!r}")
-    if kind == "random":
-        return None, refs, physics
-    if kind in ("medium", "expert"):
-        return os.path.join(base, kind), refs, physics
-    if kind == "medium-expert":
-        return (os.path.join(base, "medium"), os.path.join(base, "expert")), refs, physics
-    steps = sorted(glob.glob(os.path.join(base, "replay", "step_*")), key=lambda p: int(p.rsplit("_", 1)[1]))
-    if not steps:
-        raise InputError(f"no training snapshots under {base}/replay for medium-replay")
-    return steps, refs, physics
-
-
 def cmd_generate(args) -> int:
     import os
 
-    from wsts_jax.behavior import KINDS, generate_dataset, write_dataset
+    from wsts_jax.behavior import KINDS, behaviour_policies, default_policy_root, generate_dataset, write_dataset
+    from wsts_jax.io import file_digest
 
     if args.dataset not in KINDS:
         raise InputError(f"--dataset must be one of {KINDS}, got {args.dataset!r}")
@@ -320,34 +260,16 @@ def cmd_generate(args) -> int:
     if recorded_physics and physics != recorded_physics:
         print(f"generate: note: the reference returns were measured in physics {recorded_physics!r}, "
               f"the data is made in {physics!r}")
-    n = args.n if args.n is not None else D4RL_SIZES[args.dataset]
+    n = args.n if args.n is not None else configs.d4rl_size(args.env, args.dataset)
     where = "" if args.env == "toy" else f" ({physics} physics)"
     print(f"generate: {n} transitions of {args.env}-{args.dataset}{where} in one compiled rollout; "
           "no progress until it ends (minutes on a CPU for D4RL's sizes)", flush=True)
     start = time.perf_counter()
     dataset = generate_dataset(args.env, args.dataset, policy, n, args.seed, physics, reference_returns=refs)
     write_dataset(args.out, dataset, {"ref_physics": recorded_physics} if refs and recorded_physics else None)
-    from wsts_jax.io import file_digest
-
     print(f"generate: wrote {args.out} in {time.perf_counter() - start:.0f} s, sha256 {file_digest(args.out)}")
     print(dataset.summary())
     return 0
-
-
-def check_writable(path: str) -> None:
-    """Fail now, not after minutes of work, if ``path``'s directory cannot be created or written."""
-    import os
-    import tempfile
-
-    if os.path.isdir(path):
-        raise InputError(f"{path} is a directory; give the file to write")
-    directory = os.path.dirname(os.path.abspath(path))
-    try:
-        os.makedirs(directory, exist_ok=True)
-        with tempfile.TemporaryFile(dir=directory):
-            pass
-    except OSError as e:
-        raise InputError(f"cannot write {path}: {e.strerror or e} (directory {directory})") from None
 
 
 def cmd_import_tt(args) -> int:

@@ -247,11 +247,14 @@ WSTS_DELTA: dict[str, float] = {
     "walker2d-medium-expert": 0.1,
 }
 
-#: D4RL dataset sizes used by TT's epoch rule (50 * 1e6 / size).
-_D4RL_SIZES = {
+#: D4RL's dataset sizes (transitions in its -v2 files), per env where they differ: TT's epoch rule
+#: (:func:`train_preset`) and the default size of a generated dataset (``wsts-jax generate --n``).
+D4RL_SIZES: dict[str, int | dict[str, int]] = {
+    "random": 1_000_000,
     "medium": 1_000_000,
     "medium-replay": {"hopper": 402_000, "walker2d": 302_000, "halfcheetah": 202_000},
     "medium-expert": 2_000_000,
+    "expert": 1_000_000,
 }
 
 _OBS_ACT = {"hopper": (11, 3), "walker2d": (17, 6), "halfcheetah": (17, 6)}
@@ -271,6 +274,27 @@ def split_dataset_name(name: str) -> tuple[str, str]:
     )
 
 
+def d4rl_size(env: str, kind: str) -> int:
+    """Transitions in D4RL's ``<env>-<kind>-v2`` dataset (:data:`D4RL_SIZES`); an InputError where D4RL has no such
+    dataset (an env of its own, such as the toy, has a size for the kinds whose size is the same for every env)."""
+    size = D4RL_SIZES.get(kind)
+    if isinstance(size, dict):
+        size = size.get(env)
+    if size is None:
+        raise InputError(f"D4RL has no {env}-{kind} dataset, so no default size for it: give the number of "
+                         "transitions (generate --n)")
+    return size
+
+
+def env_of_dataset(name: str | None) -> str | None:
+    """The env a dataset name belongs to (``hopper-medium``, D4RL's file stem ``hopper_medium_replay-v2``, a Minari
+    id ``mujoco/hopper/medium-v0``, the demo's ``toy-mixed``): one of :data:`D4RL_ENVS` or ``"toy"``, None where
+    the name says none."""
+    name = str(name or "").replace("_", "-")
+    parts = [name, *name.split("/")]
+    return next((e for e in (*D4RL_ENVS, "toy") for part in parts if part == e or part.startswith(e + "-")), None)
+
+
 def planner_preset(name: str, method: Literal["embs", "wsts"] = "wsts") -> PlannerConfig:
     """TT's planning config for a D4RL dataset, with the paper's delta for WSTS."""
     env, _ = split_dataset_name(name)
@@ -287,8 +311,7 @@ def model_preset(name: str) -> ModelConfig:
 def train_preset(name: str) -> TrainConfig:
     """TT's epoch rule: 50 * 1e6 / dataset size epochs (80 for hopper/walker2d medium-replay)."""
     env, kind = split_dataset_name(name)
-    size = _D4RL_SIZES[kind]
-    size = size[env] if isinstance(size, dict) else size
+    size = d4rl_size(env, kind)
     scale = 80.0 if (kind == "medium-replay" and env in ("hopper", "walker2d")) else 50.0
     return TrainConfig(n_epochs=scale * 1e6 / size)
 

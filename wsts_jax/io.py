@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from wsts_jax.errors import InputError
+
 
 def content_digest(arrays: Iterable[Any]) -> str:
     """A short sha256 of arrays' dtypes, shapes and bytes, in order (16 hex digits)."""
@@ -83,3 +85,17 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> str:
 
 def write_json_atomic(path: str | os.PathLike, data: Any) -> str:
     return write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True))
+
+
+def check_writable(path: str) -> None:
+    """Fail now, not after minutes of work, if ``path``'s directory cannot be created or written (an InputError
+    naming the path)."""
+    if os.path.isdir(path):
+        raise InputError(f"{path} is a directory; give the file to write")
+    directory = os.path.dirname(os.path.abspath(path))
+    try:
+        os.makedirs(directory, exist_ok=True)
+        with tempfile.TemporaryFile(dir=directory):
+            pass
+    except OSError as e:
+        raise InputError(f"cannot write {path}: {e.strerror or e} (directory {directory})") from None

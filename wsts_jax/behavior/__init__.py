@@ -4,7 +4,8 @@
   saved at every evaluation, so that a run resumes across processes), time-boxed, a snapshot at every evaluation;
   :func:`choose_levels` picks the expert / medium / medium-replay snapshots as D4RL did.
 - :func:`generate_dataset` -> ``OfflineDataset`` (one compiled rollout), :func:`write_dataset` (D4RL hdf5 with
-  ``infos/*``), :func:`dataset_path` / :func:`cached_dataset` (make a dataset once).
+  ``infos/*``), :func:`dataset_path` / :func:`cached_dataset` (make a dataset once); :func:`behaviour_policies`
+  reads a policy tree (:func:`default_policy_root`: the one shipped in the package) for a dataset kind.
 - :func:`evaluate_policy`: mean return over whole episodes, vmapped.
 - ``brax_compat.brax_jax_compat``: the ``jax.device_put_replicated`` shim Brax 0.14.2's PPO needs on jax >= 0.10.
 """
@@ -14,9 +15,11 @@ from wsts_jax.behavior.brax_compat import brax_jax_compat, device_put_replicated
 from wsts_jax.behavior.datasets import (
     KINDS,
     Policy,
+    behaviour_policies,
     brax_policy,
     cached_dataset,
     dataset_path,
+    default_policy_root,
     generate_dataset,
     policy_from_dir,
     random_policy,
@@ -33,11 +36,13 @@ __all__ = [
     "PolicyConfig",
     "Snapshot",
     "TrainResult",
+    "behaviour_policies",
     "brax_jax_compat",
     "brax_policy",
     "cached_dataset",
     "choose_levels",
     "dataset_path",
+    "default_policy_root",
     "device_put_replicated",
     "evaluate_policy",
     "generate_dataset",

@@ -17,6 +17,7 @@ The returned :class:`~wsts_jax.data.dataset.OfflineDataset` has ``source="genera
 from __future__ import annotations
 
 import dataclasses
+import glob
 import json
 import math
 import os
@@ -91,6 +92,55 @@ def policy_from_dir(directory: str, deterministic: bool = False, env: Functional
             raise InputError(f"{directory}: policy.json says it was trained in {trained_in!r}, not {env_name!r}")
     return brax_policy(config, tree, name=meta.get("name", os.path.basename(os.path.normpath(directory))),
                        metadata=meta, deterministic=deterministic)
+
+
+def default_policy_root() -> str:
+    """The behaviour-policy tree shipped in the package (``wsts_jax/assets/policies``)."""
+    return os.path.join(os.path.dirname(os.path.dirname(__file__)), "assets", "policies")
+
+
+def behaviour_policies(root: str, env: str, kind: str):
+    """The policy argument of :func:`generate_dataset` for a dataset ``kind`` from a policy tree
+    ``<root>/<env>/{medium,expert,replay/step_*}`` (the layout ``benchmarks/gen_datasets.py`` writes), and the
+    reference returns stored beside it.
+
+    Returns ``(policy, reference_returns, physics)``: ``policy`` None (random), a policy folder (medium, expert),
+    two (medium-expert) or the replay snapshots in step order (medium-replay); ``reference_returns``
+    ``{"random", "expert"}`` and the ``physics`` they were measured in from ``<root>/<env>/reference_returns.json``
+    (None each where it is absent). An InputError names what is missing or malformed.
+    """
+    base = os.path.join(root, env)
+    if kind != "random" and not os.path.isdir(base):
+        raise InputError(f"no behaviour policies for {env!r} under {root} (expected {base}/medium, "
+                         f"{base}/expert, {base}/replay/step_*); train them with benchmarks/gen_datasets.py"
+                         + ("; the toy's offline data comes from `wsts-jax demo` (PD controllers: "
+                            "<out>/toy-mixed.hdf5), and --dataset random works here" if env == "toy" else ""))
+    refs_path = os.path.join(base, "reference_returns.json")
+    record = {}
+    if os.path.exists(refs_path):
+        try:
+            with open(refs_path, encoding="utf-8") as f:
+                record = json.load(f)
+        except json.JSONDecodeError as err:
+            raise InputError(f"{refs_path}: not valid JSON ({err})") from None
+        if not isinstance(record, dict):
+            raise InputError(f"{refs_path}: expected a JSON object, got {type(record).__name__}")
+        if isinstance(record.get("env"), str) and record["env"] != env:
+            raise InputError(f"{refs_path}: reference returns measured in {record['env']!r}, not {env!r}")
+    refs, physics = record.get("reference_returns"), record.get("physics")
+    if refs is not None and not (isinstance(refs, dict) and all(
+            isinstance(refs.get(k), int | float) and not isinstance(refs.get(k), bool) for k in ("random", "expert"))):
+        raise InputError(f"{refs_path}: key 'reference_returns': expected numbers 'random' and 'expert', got {refs!r}")
+    if kind == "random":
+        return None, refs, physics
+    if kind in ("medium", "expert"):
+        return os.path.join(base, kind), refs, physics
+    if kind == "medium-expert":
+        return (os.path.join(base, "medium"), os.path.join(base, "expert")), refs, physics
+    steps = sorted(glob.glob(os.path.join(base, "replay", "step_*")), key=lambda p: int(p.rsplit("_", 1)[1]))
+    if not steps:
+        raise InputError(f"no training snapshots under {base}/replay for medium-replay")
+    return steps, refs, physics
 
 
 def _stack(trees: Sequence[Any]):
