@@ -178,7 +178,7 @@ def cmd_evaluate(args) -> int:
         raise InputError(f"--model {args.model} was trained on {metadata.get('env_name')!r} ({trained_on}), "
                          f"not on env {env!r}")
     planner_cfg = config_from_args(PlannerConfig, args, planner_base, prefix="plan-", method=args.planner)
-    physics = args.physics or ("none" if env == "toy" else "gym")
+    physics = args.physics or ("none" if env == "toy" else EvalConfig().physics)
     if physics.lower() in ("none", "jax"):  # the toy's only physics; any other env names its own
         if env != "toy":
             raise InputError(f"--physics {physics}: env {env!r} runs in MJX: gym, gym-fast or brax")
