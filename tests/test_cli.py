@@ -114,7 +114,6 @@ def test_report_reads_every_result_in_a_folder(tmp_path, capsys):
     for i, r in enumerate(SYNTHETIC):
         report.save_result(r, tmp_path / "results" / ("deep" if i % 2 else "") / f"r{i}.json")
     (tmp_path / "results" / "notes.json").write_text('{"datasets": []}')  # e.g. a report's aggregate_ci.json
-    (tmp_path / "results" / "half.state.json").write_text("{}")  # an old run's resume metadata
     assert cli.main(["report", str(tmp_path / "results")]) == 0
     captured = capsys.readouterr()
     assert "| medium-replay | walker2d | 82.0 ± 1.2 | 86.0 ± 0.6 | 2.0 |" in captured.out  # all 5 files read

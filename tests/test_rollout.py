@@ -14,6 +14,7 @@ from wsts_jax.configs import EvalConfig, ModelConfig, PlannerConfig
 from wsts_jax.data import fit
 from wsts_jax.envs import make_env
 from wsts_jax.envs.functional import FunctionalEnv
+from wsts_jax.evaluation import resume
 from wsts_jax.evaluation.evaluate import evaluate
 from wsts_jax.evaluation.rollout import (
     context_init,
@@ -137,11 +138,11 @@ def test_evaluate_resumes_after_interruption(tmp_path):
     partial = evaluate(model, TINY_PLAN, cfg, out, ref_returns=ref, progress=False, log=lambda *_: None,
                        stop_after_chunks=1)[0]
     assert not partial["complete"] and partial["steps_done"] == 4
-    assert os.path.exists(out + ".state.npz") and not os.path.exists(out + ".state.json")  # one file, atomic
+    assert resume.has_state(out + ".state") and resume.load_meta(out + ".state")["steps_done"] == 4
     on_disk = json.load(open(out))
     assert on_disk["complete"] is False and len(on_disk["seeds"]) == 3
     resumed = evaluate(model, TINY_PLAN, cfg, out, ref_returns=ref, progress=False, log=lambda *_: None)[0]
-    assert resumed["complete"] and not os.path.exists(out + ".state.npz")
+    assert resumed["complete"] and not os.path.exists(out + ".state")
     assert [s["seed"] for s in resumed["seeds"]] == [s["seed"] for s in full["seeds"]] == [0, 1, 2]
     np.testing.assert_allclose([s["return"] for s in resumed["seeds"]], [s["return"] for s in full["seeds"]],
                                rtol=1e-5)
@@ -171,28 +172,51 @@ def test_evaluate_refuses_a_planner_discount_other_than_the_value_columns(tmp_pa
                     log=lambda *_: None)[0]["complete"]
 
 
-def test_a_state_saved_with_its_metadata_beside_it_still_resumes(tmp_path):
-    from wsts_jax.evaluation.evaluate import load_carry, load_carry_meta, save_carry
+KILLED_RUN = """
+import os, signal, sys
+from orbax.checkpoint._src.path import async_path
+from tests.test_rollout import KILL_CFG, TINY_PLAN, toy_model
+from wsts_jax.evaluation import resume
+from wsts_jax.evaluation.evaluate import evaluate
 
-    model = toy_model()
-    cfg = EvalConfig(env="toy", physics=None, n_seeds=2, max_steps=8, chunk_steps=4)
-    kw = dict(ref_returns=(0.0, 8.0), progress=False, log=lambda *_: None)
-    full = evaluate(model, TINY_PLAN, cfg, str(tmp_path / "full.json"), **kw)[0]
-    out = str(tmp_path / "old.json")
-    evaluate(model, TINY_PLAN, cfg, out, stop_after_chunks=1, **kw)
-    carry, meta = load_carry(out + ".state.npz", _saved_tree(out)), load_carry_meta(out + ".state.npz")
-    assert meta["steps_done"] == 4
+real_rename = async_path.rename
+
+
+async def rename(src, dst):  # the kill: the second state is written, not yet renamed into place
+    if os.path.basename(str(dst)) == "8":
+        os.kill(os.getpid(), signal.SIGKILL)
+    return await real_rename(src, dst)
+
+
+async_path.rename = rename
+evaluate(toy_model(), TINY_PLAN, KILL_CFG, sys.argv[1], ref_returns=(0.0, 12.0), progress=False)
+"""
+KILL_CFG = EvalConfig(env="toy", physics=None, n_seeds=3, max_steps=12, chunk_steps=4)
+
+
+def test_a_run_killed_mid_save_resumes_to_the_uninterrupted_result(tmp_path):
+    """A process killed (SIGKILL) while it saves its second state leaves the first one in force, beside the
+    half-made second; a rerun resumes from the first and ends where an uninterrupted run does, seed for seed."""
+    import subprocess
+    import sys
+
+    kw = dict(ref_returns=(0.0, 12.0), progress=False, log=lambda *_: None)
+    full = evaluate(toy_model(), TINY_PLAN, KILL_CFG, str(tmp_path / "full.json"), **kw)[0]
+    out = str(tmp_path / "killed.json")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run([sys.executable, "-c", KILLED_RUN, out], cwd=root, env=env, capture_output=True, text=True)
+    assert proc.returncode == -9, proc.stderr[-2000:]
+    state = out + ".state"
+    assert resume.load_meta(state)["steps_done"] == 4 and json.load(open(out))["steps_done"] == 4
+    assert len(os.listdir(state)) == 2  # the state of step 4 and the half-made one of step 8
     with pytest.raises(ValueError, match="other settings"):  # named as such before the arrays' shapes are checked
-        evaluate(model, TINY_PLAN, dataclasses.replace(cfg, n_seeds=3), out, **kw)
-    save_carry(out + ".state.npz", carry)  # the layout of older versions: arrays only, metadata in a JSON beside
-    with pytest.raises(ValueError, match="without its metadata"):
-        evaluate(model, TINY_PLAN, cfg, out, **kw)
-    with open(out + ".state.json", "w") as f:
-        json.dump(meta, f)
-    resumed = evaluate(model, TINY_PLAN, cfg, out, **kw)[0]
-    assert resumed["complete"] and not os.path.exists(out + ".state.json")
-    np.testing.assert_allclose([s["return"] for s in resumed["seeds"]], [s["return"] for s in full["seeds"]],
-                               rtol=1e-5)
+        evaluate(toy_model(), TINY_PLAN, dataclasses.replace(KILL_CFG, n_seeds=2), out, **kw)
+    logs = []
+    resumed = evaluate(toy_model(), TINY_PLAN, KILL_CFG, out, **{**kw, "log": logs.append})[0]
+    assert "resumed at step 4" in logs[0] and resumed["complete"] and not os.path.exists(state)
+    assert [s["seed"] for s in resumed["seeds"]] == [0, 1, 2]
+    assert [s["return"] for s in resumed["seeds"]] == [s["return"] for s in full["seeds"]]
 
 
 def test_resume_checks_the_model_and_counts_a_resumed_compile_as_compile(tmp_path):
@@ -236,12 +260,6 @@ def test_delta_sweep_files_never_share_a_name():
         result_paths("r.json", [1.0, 1.0])
 
 
-def _saved_tree(out):
-    """The arrays of ``<out>.state.npz`` as a flat list (a template of their own shapes for load_carry)."""
-    with np.load(out + ".state.npz") as data:
-        return [data[name] for name in sorted(data.files) if name.startswith("leaf_")]
-
-
 def test_a_finished_evaluation_is_not_recomputed(tmp_path, monkeypatch):
     import wsts_jax.evaluation.evaluate as ev
 
@@ -255,7 +273,7 @@ def test_a_finished_evaluation_is_not_recomputed(tmp_path, monkeypatch):
     def no_rollout(*args, **kwargs):
         raise AssertionError("recomputed a finished evaluation")
 
-    monkeypatch.setattr(ev, "make_rollout", no_rollout)
+    monkeypatch.setattr(ev, "_compiled", no_rollout)
     logs = []
     again = evaluate(model, TINY_PLAN, cfg, out, **{**kw, "log": logs.append})[0]
     assert again == first and "already complete" in logs[0]

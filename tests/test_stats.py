@@ -250,10 +250,9 @@ def test_results_of_one_cell_merge_only_when_disjoint_and_alike(tmp_path):
         report.select_results([old, half])
 
 
-def test_load_results_skips_resume_state_and_names_binary_files(tmp_path):
+def test_load_results_reads_a_result_and_names_binary_files(tmp_path):
     good = tmp_path / "run.json"
     report.save_result(SYNTHETIC[0], good)
-    (tmp_path / "run.json.state.json").write_text(json.dumps({"fingerprint": "x", "steps_done": 5}))
     loaded = report.load_results(sorted(tmp_path.glob("*.json")))
     assert len(loaded) == 1 and loaded[0]["source"] == str(good)
     (tmp_path / "data.hdf5").write_bytes(b"\x89HDF\r\n\x1a\n\xff\xfe")

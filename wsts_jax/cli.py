@@ -326,7 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="random and expert returns for normalized scores (default: the model's, else D4RL's; "
                         "needed for the toy; write --ref-returns=-20.3,3234.3 when RANDOM is negative)")
     p.add_argument("--dataset-name", help="dataset name recorded in the results")
-    p.add_argument("--out", required=True, help="result JSON (resumes from <out>.state.npz)")
+    p.add_argument("--out", required=True, help="result JSON (resumes from the state in <out>.state/)")
     p.add_argument("--devices", type=int, help="spread seeds x deltas over this many devices (default: all)")
     p.add_argument("--force", action="store_true",
                    help="recompute even if --out already holds a complete result of these settings and model, "

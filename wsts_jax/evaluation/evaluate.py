@@ -5,15 +5,23 @@ Files for ``--out results/hopper-medium.wsts.json``:
 
 * the result JSON (``wsts_jax.evaluation.report`` format), rewritten after every chunk, ``"complete": false``
   until the episodes end; a delta sweep writes one file per delta (``<stem>.delta-<d>.json``);
-* ``<out>.state.npz``: the whole batched rollout carry (environment, context, keys, returns) after the
-  last finished chunk, as plain arrays (no pickle). A rerun with the same settings restores it and goes on
-  from there, so no seed is repeated or lost; it is removed when the evaluation completes.
+* ``<out>.state/``: the whole batched rollout carry (environment, context, keys, returns) after the last
+  finished chunk, an orbax checkpoint written atomically (:mod:`wsts_jax.evaluation.resume`). A rerun with the
+  same settings restores it and goes on from there, so no seed is repeated or lost; it is removed when the
+  evaluation completes.
 
 A complete result is never replaced by a run of other settings unless asked (``force``).
+
+The parts: what a run is (:func:`run_settings`, :func:`fingerprint`, :class:`Run`), the result schema
+(:func:`result_identity`, :func:`seed_record`, :func:`result_records`), the compiled batch (:func:`batch_of`),
+the resume state (:mod:`~wsts_jax.evaluation.resume`, :func:`check_resumable`), and :func:`evaluate`, which runs
+them chunk by chunk.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -25,67 +33,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wsts_jax.configs import PLANNER_COMPUTE_FIELDS, EvalConfig, PlannerConfig, json_changes, to_dict
+from wsts_jax.configs import PLANNER_COMPUTE_FIELDS, EvalConfig, ModelConfig, PlannerConfig, json_changes, to_dict
+from wsts_jax.data.discretizer import Discretizer
 from wsts_jax.envs import make_env
 from wsts_jax.envs.registry import check_dataset_matches_env
 from wsts_jax.errors import InputError
+from wsts_jax.evaluation import resume
 from wsts_jax.evaluation.rollout import init_carry, make_rollout
 from wsts_jax.evaluation.stats import normalized_score
-from wsts_jax.io import content_digest, write_bytes_atomic, write_json_atomic
+from wsts_jax.io import content_digest, write_json_atomic
 from wsts_jax.model.checkpoint import TrainedModel
 from wsts_jax.planning.planners import make_gpt_planner
 from wsts_jax.sharding import batch_mesh, map_over_batch, padded_size, replicate, shard_batch
+from wsts_jax.types import TokenLayout
 
-
-def _device_name() -> str:
-    return jax.devices()[0].device_kind
-
-
-_META = "meta_json"  # the npz entry holding save_carry's ``meta`` (JSON as uint8 bytes)
-
-
-def save_carry(path: str, carry: Any, meta: Mapping | None = None) -> None:
-    """Write every array leaf of a pytree, and ``meta`` (JSON-able) beside them, to one ``.npz`` (no pickle),
-    atomically: the state and what describes it (the step it is at) cannot come from different chunks."""
-    import io
-
-    leaves = jax.tree_util.tree_leaves(jax.device_get(carry))
-    arrays = {f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves)}
-    if meta is not None:
-        arrays[_META] = np.frombuffer(json.dumps(dict(meta), sort_keys=True).encode(), np.uint8)
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    write_bytes_atomic(path, buffer.getvalue())
-
-
-def load_carry_meta(path: str) -> dict | None:
-    """The ``meta`` that :func:`save_carry` wrote into ``path`` (None if none was), without reading the arrays."""
-    with np.load(path, allow_pickle=False) as data:
-        return json.loads(data[_META].tobytes().decode()) if _META in data.files else None
-
-
-def load_carry(path: str, template: Any, trim_rows: bool = False) -> Any:
-    """Inverse of :func:`save_carry` (the carry; its meta: :func:`load_carry_meta`), checked leaf by leaf against
-    ``template``'s shapes and dtypes.
-
-    ``trim_rows``: saved arrays with more rows (leading axis) than the template's leaf are cut to its rows
-    (states that older versions saved with the padding episodes of their device count)."""
-    leaves, treedef = jax.tree_util.tree_flatten(template)
-    with np.load(path, allow_pickle=False) as data:
-        names = [name for name in data.files if name != _META]
-        if len(names) != len(leaves):
-            raise InputError(f"{path}: {len(names)} arrays saved, the rollout state has {len(leaves)}")
-        restored = []
-        for i, want in enumerate(leaves):
-            got = data[f"leaf_{i:05d}"]
-            rows = np.shape(want)[:1]
-            if trim_rows and rows and got.ndim and got.shape[1:] == np.shape(want)[1:] and got.shape[0] > rows[0]:
-                got = got[: rows[0]]
-            if got.shape != np.shape(want) or got.dtype != np.asarray(want).dtype:
-                raise InputError(f"{path}: array {i} is {got.dtype}{list(got.shape)}, expected "
-                                 f"{np.asarray(want).dtype}{list(np.shape(want))}")
-            restored.append(jnp.asarray(got))
-    return jax.tree_util.tree_unflatten(treedef, restored)
+# ---- result files on disk ---------------------------------------------------------------------------------
 
 
 def result_paths(out: str, deltas: list[float] | None) -> list[str]:
@@ -121,7 +83,8 @@ def _finished_results(paths: list[str], expected: dict[str, Any]) -> list[dict] 
 def _changed_settings(result: Mapping, now: Mapping) -> list[str]:
     """How a stored result's recorded settings differ from ``now`` (the keys this run would record), as
     ``"eval_config.n_seeds: 4 -> 3"`` lines (the planner's kernel choices, which change no result, left out);
-    the fingerprint itself where nothing recorded differs (a file of an older version)."""
+    the fingerprint itself where nothing recorded differs (it also covers what the files do not record, such as
+    the model's config)."""
     changes = []
     recorded = {key: value for key, value in now.items() if key != "settings_fingerprint"}
     for key, value in recorded.items():
@@ -164,6 +127,194 @@ def check_planner_discount(model: TrainedModel, planner_cfg: PlannerConfig) -> N
                          f"pass --plan-discount {trained:g}")
 
 
+# ---- what a run is: its settings, their fingerprint, the identity of its result files ----------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """What identifies one evaluation (one compiled batch of seeds x deltas) and its files.
+
+    Attributes:
+      settings: what the results depend on (:func:`run_settings`, JSON-able).
+      fingerprint: 16 hex digits of the sha256 of ``settings``.
+      model_digest: which model: its weights and its discretizer's edges (:func:`model_digest`).
+      paths: the result files, one per delta (:func:`result_paths`).
+      identities: per delta, the keys its result file starts with (:func:`result_identity`); a finished file's
+        are compared with them.
+    """
+
+    settings: dict
+    fingerprint: str
+    model_digest: str
+    paths: list[str]
+    identities: list[dict]
+
+
+def planner_settings(planner_cfg: PlannerConfig, model_dtype: str) -> tuple[dict, dict]:
+    """(what a plan depends on, what a result file records) of a planner config.
+
+    The first leaves out the planner's kernel choices (:data:`~wsts_jax.configs.PLANNER_COMPUTE_FIELDS`), so that a
+    run resumes, and a finished one is found, whichever kernels plan it; and a dtype that only names the default
+    (the model's compute dtype ``model_dtype``; the cache in the compute dtype). The second records those dtypes
+    as None, so that ``wsts-jax report`` merges a run that named float32 with one that did not.
+    """
+    compute = planner_cfg.compute_dtype or model_dtype
+    implied = {"compute_dtype": (None, model_dtype), "cache_dtype": (None, compute)}
+    fields = to_dict(planner_cfg)
+    defaults = {k for k, v in fields.items() if v in implied.get(k, ())}
+    planned = {k: v for k, v in fields.items() if k not in PLANNER_COMPUTE_FIELDS and k not in defaults}
+    return planned, {**fields, **dict.fromkeys(defaults)}
+
+
+def run_settings(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConfig, deltas: list[float]) -> dict:
+    """What an evaluation's results depend on: the planner (:func:`planner_settings`), the evaluation, the deltas,
+    the model's config and temperature. ``episode_keys`` names how an episode's keys are derived (from its seed
+    alone, ``jax.random.PRNGKey(seed)``, so a seed names the same episode whichever run it is in)."""
+    planned, _ = planner_settings(planner_cfg, model.config.dtype)
+    return {"planner": planned, "eval": to_dict(eval_cfg), "deltas": deltas, "model": to_dict(model.config),
+            "temperature": model.temperature, "episode_keys": "PRNGKey(seed)"}
+
+
+def fingerprint(settings: Mapping) -> str:
+    """16 hex digits of the sha256 of ``settings`` as sorted JSON."""
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def model_digest(model: TrainedModel) -> str:
+    """Which model (report, resume): a digest of its weights and its discretizer's edges."""
+    return content_digest([*jax.tree_util.tree_leaves(model.params), np.asarray(model.discretizer.edges)])
+
+
+def result_identity(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConfig, dataset: str,
+                    delta: float, ref_returns: tuple[float, float], digest: str, fingerprint_: str) -> dict:
+    """The keys that identify one result file's evaluation, written first into it (result schema:
+    ``wsts_jax.evaluation.report``)."""
+    _, recorded = planner_settings(planner_cfg, model.config.dtype)
+    return {"dataset": dataset, "env": eval_cfg.env, "physics": eval_cfg.physics, "planner": planner_cfg.method,
+            "delta": delta if planner_cfg.method == "wsts" else None, "reference_returns": list(ref_returns),
+            "planner_config": recorded, "eval_config": to_dict(eval_cfg), "temperature": model.temperature,
+            "model_digest": digest, "settings_fingerprint": fingerprint_}
+
+
+def describe_run(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConfig, out: str, dataset: str,
+                 deltas: list[float], ref_returns: tuple[float, float]) -> Run:
+    """The :class:`Run` of these settings, writing to ``out``."""
+    settings = run_settings(model, planner_cfg, eval_cfg, deltas)
+    fp, digest = fingerprint(settings), model_digest(model)
+    identities = [result_identity(model, planner_cfg, eval_cfg, dataset, delta, ref_returns, digest, fp)
+                  for delta in deltas]
+    return Run(settings=settings, fingerprint=fp, model_digest=digest,
+               paths=result_paths(out, deltas if len(deltas) > 1 else None), identities=identities)
+
+
+# ---- the result schema -------------------------------------------------------------------------------------
+
+
+def seed_record(host: Any, i: int, seed: int, score: float) -> dict:
+    """Episode ``i`` of a host copy of the batched carry (seed ``seed``, normalized score ``score``) as a result
+    file's ``seeds`` entry: return, score, length, done flags and the planner's per-step means."""
+    steps = max(int(host.length[i]), 1)
+    return {"seed": int(seed), "return": float(host.episode_return[i]), "score": float(score),
+            "length": int(host.length[i]), "terminated": bool(host.env.terminated[i]), "done": bool(host.env.done[i]),
+            "plan/mean_predicted_return": float(host.plan_return[i]) / steps,
+            "plan/mean_distinct_beams": float(np.mean(host.plan_distinct[i])) / steps,
+            "plan/mean_distinct_beams_by_step": [round(float(x) / steps, 4) for x in host.plan_distinct[i]]}
+
+
+def result_records(run: Run, carry: Any, seeds: np.ndarray, n_seeds: int, ref_returns: tuple[float, float],
+                   progress: Mapping) -> list[dict]:
+    """The result files' contents, one per delta: the run's identity, every seed's record (the batch holds
+    ``n_seeds`` episodes per delta, deltas one after another) and ``progress`` (``complete``, ``steps_done``,
+    ``timing``, ``n_devices``), plus the device."""
+    host = jax.device_get(carry)
+    scores = normalized_score(np.asarray(host.episode_return, np.float64), *ref_returns)
+    records = []
+    for j, identity in enumerate(run.identities):
+        rows = [seed_record(host, i, seeds[i], scores[i]) for i in range(j * n_seeds, (j + 1) * n_seeds)]
+        records.append({**identity, "seeds": rows, "device": jax.devices()[0].device_kind,
+                        "complete": progress["complete"], "steps_done": progress["steps_done"],
+                        "timing": dict(progress["timing"]), "n_devices": progress["n_devices"]})
+    return records
+
+
+def check_inputs(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConfig, deltas: list[float] | None,
+                 ref_returns: tuple[float, float] | None) -> tuple[list[float], tuple[float, float]]:
+    """The checks made before anything is compiled (the model fits the env, the planner's discount is the value
+    column's, the planner's own checks), and the deltas (EM-BS: one) and reference returns (default: D4RL's for the
+    env) the run uses."""
+    from wsts_jax.envs.registry import D4RL_REF
+
+    env = make_env(eval_cfg.env, eval_cfg.physics, max_steps=eval_cfg.max_steps)
+    edges = np.asarray(model.discretizer.edges)[model.layout.act_slice]  # [act_dim, N + 1]
+    check_dataset_matches_env(model.config.obs_dim, model.config.act_dim, (edges[:, 0], edges[:, -1]), env)
+    check_planner_discount(model, planner_cfg)
+    if ref_returns is None:
+        if eval_cfg.env not in D4RL_REF:
+            raise InputError(f"no reference returns for env {eval_cfg.env!r}: pass ref_returns=(random, expert) "
+                             f"(the CLI's --ref-returns=RANDOM,EXPERT)")
+        ref_returns = D4RL_REF[eval_cfg.env]
+    deltas = [float(planner_cfg.delta)] if not deltas else [float(d) for d in deltas]
+    deltas = deltas[:1] if planner_cfg.method == "embs" else deltas
+    make_gpt_planner(planner_cfg, model.config, jnp.asarray(model.discretizer.centers), model.temperature,
+                     delta=deltas[0])  # the planner's own checks (window vs block size, ...)
+    return deltas, tuple(ref_returns)
+
+
+# ---- the compiled batch ------------------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=4)
+def _compiled(env_key: tuple, layout: TokenLayout, discretizer_key: tuple, planner_cfg: PlannerConfig,
+              model_config: ModelConfig, temperature: float, chunk_steps: int, mesh):
+    """(``init(keys [N], deltas [N]) -> carry [N]``, ``run_chunk(params, carry) -> carry``), jitted, for an env
+    ``(name, physics, max_steps)``, a discretizer (:func:`_discretizer_key`) and the planner's settings: made once
+    per process, so that evaluations of the same settings (a resumed or a repeated one) trace and compile once
+    (the model's weights are an argument; the discretizer and the temperature are constants of the program)."""
+    env = make_env(env_key[0], env_key[1], max_steps=env_key[2])
+    data, shape, kind = discretizer_key
+    discretizer = Discretizer(np.frombuffer(data, np.float32).reshape(shape).copy(), kind)
+    centers = jnp.asarray(discretizer.centers)
+
+    def make_plan(delta):
+        return make_gpt_planner(planner_cfg, model_config, centers, temperature, delta=delta)
+
+    # jitted: run eagerly, MJX's reset dispatches op by op (on a 2-core CPU ~80 s of start-up, a compile per op)
+    init = jax.jit(jax.vmap(lambda k, d: init_carry(env, layout, planner_cfg.context_transitions, k, d,
+                                                    horizon=planner_cfg.horizon)))
+    # each device runs the rollout on its own episodes, as compiled for one device (no collective, no gather)
+    run_chunk = jax.jit(map_over_batch(make_rollout(env, layout, discretizer, make_plan,
+                                                    planner_cfg.context_transitions, chunk_steps), mesh))
+    return init, run_chunk
+
+
+def batch_of(eval_cfg: EvalConfig, deltas: list[float], pad: int) -> tuple[np.ndarray, np.ndarray]:
+    """(seeds ``[N]``, deltas ``[N]`` float32) of the batch: ``n_seeds`` seeds per delta, deltas one after
+    another, then ``pad`` padding episodes (computed and dropped) of seeds past the last."""
+    n_seeds = eval_cfg.n_seeds
+    seeds = np.tile(np.arange(eval_cfg.seed, eval_cfg.seed + n_seeds), len(deltas))
+    seeds = np.concatenate([seeds, eval_cfg.seed + n_seeds + np.arange(pad)])
+    batch_deltas = np.concatenate([np.repeat(np.asarray(deltas, np.float32), n_seeds),
+                                   np.full(pad, deltas[0], np.float32)])
+    return seeds, batch_deltas
+
+
+# ---- resume ------------------------------------------------------------------------------------------------
+
+
+def check_resumable(meta: Mapping, run: Run, directory: str) -> None:
+    """An InputError unless the state in ``directory`` (its ``meta``) was saved by an evaluation of ``run``'s
+    settings and model."""
+    if meta.get("fingerprint") != run.fingerprint:
+        raise InputError(f"{directory}: saved by an evaluation with other settings; delete it or use the same "
+                         f"settings (saved {meta.get('settings')}, now {run.settings})")
+    if meta.get("model_digest") != run.model_digest:
+        raise InputError(f"{directory}: saved by an evaluation of another model (digest {meta.get('model_digest')}, "
+                         f"this one {run.model_digest}); delete it or evaluate that model")
+
+
+# ---- the evaluation ----------------------------------------------------------------------------------------
+
+
 def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConfig, out: str,
              dataset: str | None = None, deltas: list[float] | None = None,
              ref_returns: tuple[float, float] | None = None, progress: bool = True, log=print,
@@ -193,134 +344,48 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     """
     from tqdm.auto import tqdm
 
-    from wsts_jax.envs.registry import D4RL_REF
-
-    env = make_env(eval_cfg.env, eval_cfg.physics, max_steps=eval_cfg.max_steps)
-    edges = np.asarray(model.discretizer.edges)[model.layout.act_slice]  # [act_dim, N + 1]
-    action_bounds = (edges[:, 0], edges[:, -1])  # the training data's action range
-    check_dataset_matches_env(model.config.obs_dim, model.config.act_dim, action_bounds, env)
-    check_planner_discount(model, planner_cfg)
-    if ref_returns is None:
-        if eval_cfg.env not in D4RL_REF:
-            raise InputError(f"no reference returns for env {eval_cfg.env!r}: pass ref_returns=(random, expert) "
-                             f"(the CLI's --ref-returns=RANDOM,EXPERT)")
-        ref_returns = D4RL_REF[eval_cfg.env]
-    deltas = [float(planner_cfg.delta)] if not deltas else [float(d) for d in deltas]
-    if planner_cfg.method == "embs":
-        deltas = deltas[:1]
-    n_seeds, n_deltas = eval_cfg.n_seeds, len(deltas)
-    dataset = dataset or model.metadata.get("env_name") or eval_cfg.env
-    layout = model.layout
-    centers = jnp.asarray(model.discretizer.centers)
-
-    def make_plan(delta):
-        return make_gpt_planner(planner_cfg, model.config, centers, model.temperature, delta=delta)
-
-    make_plan(deltas[0])  # the planner's own checks (window vs block size, ...) before anything is compiled
-
-    # What the results depend on: not the planner's kernel choices (PLANNER_COMPUTE_FIELDS), so that a run resumes,
-    # and a finished one is found, whichever kernels plan it (and results from before those fields existed match);
-    # nor a dtype that only names the default (the model's compute dtype; the cache in the compute dtype).
-    compute = planner_cfg.compute_dtype or model.config.dtype
-    implied = {"compute_dtype": (None, model.config.dtype), "cache_dtype": (None, compute)}
-    planner_dict = to_dict(planner_cfg)
-    defaults = {k for k, v in planner_dict.items() if v in implied.get(k, ())}
-    planned = {k: v for k, v in planner_dict.items() if k not in PLANNER_COMPUTE_FIELDS and k not in defaults}
-    # The result files record those dtypes as None, so that `wsts-jax report` merges a run that named float32
-    # with one that did not.
-    recorded = {**planner_dict, **dict.fromkeys(defaults)}
-    # An episode's keys come from its seed alone (jax.random.PRNGKey(seed)), so a seed names the same episode
-    # whichever run it is in; "episode_keys" keeps states and results of the older derivation (fold_in of the
-    # run's first seed) from being mixed with these.
-    settings = {"planner": planned, "eval": to_dict(eval_cfg), "deltas": deltas,
-                "model": to_dict(model.config), "temperature": model.temperature, "episode_keys": "PRNGKey(seed)"}
-    fingerprint = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
-    # which model (report, resume): its weights and its discretizer's edges
-    model_digest = content_digest([*jax.tree_util.tree_leaves(model.params), np.asarray(model.discretizer.edges)])
-    state_path = out + ".state.npz"
-    meta_path = out + ".state.json"  # where states saved before their metadata moved into the npz kept it
-    paths = result_paths(out, deltas if n_deltas > 1 else None)
-    # what identifies a result file's evaluation (written into it; compared with a finished file's)
-    identities = [{"dataset": dataset, "env": eval_cfg.env, "physics": eval_cfg.physics, "planner": planner_cfg.method,
-                   "delta": delta if planner_cfg.method == "wsts" else None, "reference_returns": list(ref_returns),
-                   "planner_config": recorded, "eval_config": to_dict(eval_cfg), "temperature": model.temperature,
-                   "model_digest": model_digest, "settings_fingerprint": fingerprint} for delta in deltas]
-    if not force and not os.path.exists(state_path):
-        finished = _finished_results(paths, {"settings_fingerprint": fingerprint, "model_digest": model_digest,
-                                             "dataset": dataset, "reference_returns": list(ref_returns)})
+    deltas, ref_returns = check_inputs(model, planner_cfg, eval_cfg, deltas, ref_returns)
+    run = describe_run(model, planner_cfg, eval_cfg, out, dataset or model.metadata.get("env_name") or eval_cfg.env,
+                       deltas, ref_returns)
+    state = resume.state_dir(out)
+    if not force and not resume.has_state(state):
+        finished = _finished_results(run.paths, {"settings_fingerprint": run.fingerprint,
+                                                 "model_digest": run.model_digest,
+                                                 "dataset": run.identities[0]["dataset"],
+                                                 "reference_returns": list(ref_returns)})
         if finished is not None:
-            log(f"[evaluate] {', '.join(paths)}: already complete for these settings and this model; "
+            log(f"[evaluate] {', '.join(run.paths)}: already complete for these settings and this model; "
                 f"nothing to do (force=True, the CLI's --force, recomputes)")
             return finished
-        check_not_replacing(paths, json.loads(json.dumps(identities)))  # the JSON view, as the files hold it
+        check_not_replacing(run.paths, json.loads(json.dumps(run.identities)))  # the JSON view, as files hold it
+
     mesh = batch_mesh(n_devices)
-    # each device runs the rollout on its own episodes, as compiled for one device (no collective, no gather)
-    run_chunk = jax.jit(map_over_batch(make_rollout(env, layout, model.discretizer, make_plan,
-                                                    planner_cfg.context_transitions, eval_cfg.chunk_steps), mesh))
-    total = n_seeds * n_deltas
-    pad = padded_size(total, mesh) - total
-    seeds = np.tile(np.arange(eval_cfg.seed, eval_cfg.seed + n_seeds), n_deltas)
-    seeds = np.concatenate([seeds, eval_cfg.seed + n_seeds + np.arange(pad)])  # padding episodes, dropped later
-    batch_deltas = np.concatenate([np.repeat(np.asarray(deltas, np.float32), n_seeds),
-                                   np.full(pad, deltas[0], np.float32)])
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
-    # jitted: run eagerly, MJX's reset dispatches op by op (on a 2-core CPU ~80 s of start-up, a compile per op)
-    carry = jax.jit(jax.vmap(lambda k, d: init_carry(env, layout, planner_cfg.context_transitions, k, d,
-                                                     horizon=planner_cfg.horizon)))(keys, jnp.asarray(batch_deltas))
+    total = eval_cfg.n_seeds * len(deltas)
+    seeds, batch_deltas = batch_of(eval_cfg, deltas, padded_size(total, mesh) - total)
+    init, run_chunk = _compiled((eval_cfg.env, eval_cfg.physics, eval_cfg.max_steps), model.layout,
+                                _discretizer_key(model.discretizer), planner_cfg, model.config, model.temperature,
+                                eval_cfg.chunk_steps, mesh)
+    fresh = init(jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds)), jnp.asarray(batch_deltas))
     # A state holds the real episodes only ([total] rows), so a run resumes on another number of devices: the
     # padding episodes (whose results are dropped) start afresh.
     episodes = lambda tree: jax.tree_util.tree_map(lambda x: x[:total], tree)  # noqa: E731
-    fresh = carry
-    carry = shard_batch(carry, mesh)
+    carry = shard_batch(fresh, mesh)
     params = replicate(model.params, mesh)
-
     steps_done, timing = 0, {"compile_s": 0.0, "run_s": 0.0, "run_steps": 0}
-    if os.path.exists(state_path):
-        meta = load_carry_meta(state_path)
-        if meta is None:  # a state saved before its metadata moved into the npz: beside it, as <out>.state.json
-            if not os.path.exists(meta_path):
-                raise InputError(f"{state_path}: a saved state without its metadata (the step it is at; "
-                                 f"expected inside it or in {meta_path}); delete it to start again")
-            with open(meta_path) as f:
-                meta = json.load(f)
-        if meta.get("fingerprint") != fingerprint:
-            raise InputError(f"{state_path}: saved by an evaluation with other settings; delete it or use the "
-                             f"same settings (saved {meta.get('settings')}, now {settings})")
-        if meta.get("model_digest", model_digest) != model_digest:  # (states of older versions record none)
-            raise InputError(f"{state_path}: saved by an evaluation of another model (digest "
-                             f"{meta['model_digest']}, this one {model_digest}); delete it or evaluate that model")
-        restored = load_carry(state_path, episodes(fresh), trim_rows=True)
+    meta = resume.load_meta(state)
+    if meta is not None:
+        check_resumable(meta, run, state)
+        restored = resume.load_carry(state, episodes(fresh))
         carry = shard_batch(jax.tree_util.tree_map(lambda r, f: jnp.concatenate([r, f[total:]]), restored, fresh),
                             mesh)
         steps_done, timing = meta["steps_done"], meta["timing"]
-        # a state saved before run_steps was recorded: every chunk after the first was a run chunk
-        timing.setdefault("run_steps", max(steps_done - eval_cfg.chunk_steps, 0))
         log(f"[evaluate] resumed at step {steps_done}")
-
     os.makedirs(os.path.dirname(os.path.abspath(out)) or ".", exist_ok=True)
 
-    def results(complete: bool) -> list[dict]:
-        host = jax.device_get(carry)
-        returns = np.asarray(host.episode_return, np.float64)
-        lengths = np.asarray(host.length)
-        scores = normalized_score(returns, *ref_returns)
-        out_list = []
-        for j in range(n_deltas):
-            rows = []
-            for i in range(j * n_seeds, (j + 1) * n_seeds):
-                steps = max(int(lengths[i]), 1)
-                rows.append({"seed": int(seeds[i]), "return": float(returns[i]), "score": float(scores[i]),
-                             "length": int(lengths[i]), "terminated": bool(host.env.terminated[i]),
-                             "done": bool(host.env.done[i]),
-                             "plan/mean_predicted_return": float(host.plan_return[i]) / steps,
-                             "plan/mean_distinct_beams": float(np.mean(host.plan_distinct[i])) / steps,
-                             "plan/mean_distinct_beams_by_step": [
-                                 round(float(x) / steps, 4) for x in host.plan_distinct[i]]})
-            out_list.append({
-                **identities[j], "seeds": rows, "device": _device_name(), "complete": complete,
-                "steps_done": steps_done, "timing": dict(timing), "n_devices": int(mesh.devices.size),
-            })
-        return out_list
+    def records(complete: bool) -> list[dict]:
+        return result_records(run, carry, seeds, eval_cfg.n_seeds, ref_returns,
+                              {"complete": complete, "steps_done": steps_done, "timing": timing,
+                               "n_devices": int(mesh.devices.size)})
 
     bar = tqdm(total=eval_cfg.max_steps, initial=steps_done, disable=not progress, desc="evaluate", unit="step")
     chunks = 0
@@ -337,10 +402,10 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
         steps_done = min(steps_done + eval_cfg.chunk_steps, eval_cfg.max_steps)  # the env stops at max_steps
         chunks += 1
         timing["env_steps_per_s"] = timing["run_steps"] * total / max(timing["run_s"], 1e-9)
-        save_carry(state_path, episodes(carry), {"fingerprint": fingerprint, "settings": settings,
-                                                 "model_digest": model_digest, "steps_done": steps_done,
-                                                 "timing": timing})
-        for path, result in zip(paths, results(False), strict=True):
+        resume.save_state(state, episodes(carry), {"fingerprint": run.fingerprint, "settings": run.settings,
+                                                   "model_digest": run.model_digest, "steps_done": steps_done,
+                                                   "timing": timing}, step=steps_done)
+        for path, result in zip(run.paths, records(False), strict=True):
             write_json_atomic(path, result)
         mean_return = float(jnp.mean(carry.episode_return[:total]))
         bar.set_postfix(mean_return=f"{mean_return:.1f}", alive=int(jnp.sum(~carry.env.done[:total])))
@@ -348,13 +413,16 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
         if stop_after_chunks is not None and chunks >= stop_after_chunks:
             bar.close()
             log(f"[evaluate] stopped after {chunks} chunks at step {steps_done}; rerun to resume")
-            return results(False)
+            return records(False)
     bar.close()
-    final = results(True)
-    for path, result in zip(paths, final, strict=True):
+    final = records(True)
+    for path, result in zip(run.paths, final, strict=True):
         write_json_atomic(path, result)
-    for path in (state_path, meta_path):
-        if os.path.exists(path):
-            os.remove(path)
+    resume.clear_state(state)
     return final
 
+
+def _discretizer_key(discretizer: Discretizer) -> tuple:
+    """A hashable key of a discretizer's values (its edges' bytes, shape and kind), for :func:`_compiled`."""
+    edges = np.ascontiguousarray(discretizer.edges, np.float32)
+    return edges.tobytes(), edges.shape, discretizer.kind

@@ -71,9 +71,9 @@ def _looks_like_result(data) -> bool:
 
 
 def _json_files(directory: str) -> list[str]:
-    """Every ``*.json`` under ``directory`` (recursively), sorted; resume metadata (``*.state.json``) left out."""
+    """Every ``*.json`` under ``directory`` (recursively), sorted."""
     found = [os.path.join(root, name) for root, _, names in os.walk(directory) for name in names
-             if name.endswith(".json") and not name.endswith(".state.json")]
+             if name.endswith(".json")]
     return sorted(found)
 
 
@@ -84,9 +84,7 @@ def load_results(paths: Iterable[str | os.PathLike], note=None) -> list[dict]:
     there that are not results (no ``planner`` and ``seeds`` keys, or not JSON at all: a report's
     ``aggregate_ci.json``, a model's ``model.json``) are skipped, and ``note`` (default ``warnings.warn``) is
     told which, in one line; a folder with no result file in it is an InputError. A file named directly must be a
-    result file. An evaluation's resume metadata as older versions wrote it (``<out>.state.json``, beside an
-    unfinished run's state; it now lives inside ``<out>.state.npz``) is skipped, so a glob such as
-    ``results/*.json`` works. Each result gets a ``"source"`` key (its path) unless it has one.
+    result file. Each result gets a ``"source"`` key (its path) unless it has one.
     """
     note = note or (lambda message: warnings.warn(message, stacklevel=3))
     out = []
@@ -110,7 +108,7 @@ def load_results(paths: Iterable[str | os.PathLike], note=None) -> list[dict]:
                 shown = ", ".join(skipped[:3]) + (", ..." if len(skipped) > 3 else "")
                 note(f"{path}: skipped {len(skipped)} JSON file(s) that are not results ({shown})")
             out += found
-        elif not path.endswith(".state.json"):
+        else:
             out.append(_as_result(_read_json(path), path))
     return out
 
