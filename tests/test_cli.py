@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from wsts_jax import cli
+from wsts_jax import cli, configs
 from wsts_jax.configs import PlannerConfig, TrainConfig
 from wsts_jax.data import save_d4rl_hdf5
 
@@ -47,14 +47,13 @@ def test_every_option_has_help_text():
         assert flag in evaluate
 
 
-def test_model_env_comes_from_its_training_data():
-    def env(name):
-        return cli.model_env({"env_name": name})
+def test_env_of_dataset_names_the_env_of_a_model_s_training_data():
+    env = configs.env_of_dataset
 
     assert env("walker2d-medium-replay") == "walker2d" and env("hopper_medium_replay-v2") == "hopper"
     assert env("toy-random") == "toy" and env("hopper") == "hopper"
     assert env("mujoco/halfcheetah/medium-v0") == "halfcheetah"  # a Minari dataset id
-    assert env(None) is None and env("my-data") is None and cli.model_env({}) is None
+    assert env(None) is None and env("my-data") is None and env("") is None
 
 
 def _fake_model(directory, text):
@@ -115,7 +114,6 @@ def test_report_reads_every_result_in_a_folder(tmp_path, capsys):
     for i, r in enumerate(SYNTHETIC):
         report.save_result(r, tmp_path / "results" / ("deep" if i % 2 else "") / f"r{i}.json")
     (tmp_path / "results" / "notes.json").write_text('{"datasets": []}')  # e.g. a report's aggregate_ci.json
-    (tmp_path / "results" / "half.state.json").write_text("{}")  # an old run's resume metadata
     assert cli.main(["report", str(tmp_path / "results")]) == 0
     captured = capsys.readouterr()
     assert "| medium-replay | walker2d | 82.0 ± 1.2 | 86.0 ± 0.6 | 2.0 |" in captured.out  # all 5 files read

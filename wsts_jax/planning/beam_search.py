@@ -10,7 +10,7 @@ Each planning step ``k = 0 .. H-1`` follows TT's ``beam_plan``:
 5. unless ``k = H - 1``: crop the window (TT's rule), re-encode it and decode the next observation greedily.
 
 The window is re-encoded once per transition (one forward over the ``C + 1 - T`` slots the crop can leave filled;
-the last block only at the last token, see :meth:`~wsts_jax.model.gpt.GPT.encode`): that is what keeps
+the last block only at the last token, see :func:`~wsts_jax.model.decode.encode`): that is what keeps
 the KV cache exact under TT's crop, where positions restart at the window start. Everything has a fixed shape;
 ``lax.scan`` runs over horizon steps and over the tokens of a transition. Callers vmap over contexts.
 """
@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from wsts_jax.configs import PlannerConfig
-from wsts_jax.data.discretizer import bin_moments, bin_semivariance
+from wsts_jax.data.discretizer import bin_mean, bin_moments, bin_semivariance
 from wsts_jax.planning import portfolio
 from wsts_jax.planning.decoder import Decoder, crop_window
 from wsts_jax.planning.filters import sample_token
@@ -152,10 +152,9 @@ class BeamSearch:
         unfiltered softmax; the stop class is dropped without renormalising (TT's ``value_expectation``).
         logits ``[K]`` -> ``([], [])``."""
         probs = jax.nn.softmax(logits)[: self.layout.n_bins]
-        mean, var = bin_moments(probs, self.centers[column])
         if self.config.risk == "semivariance":
-            var = bin_semivariance(probs, self.centers[column])
-        return mean, var
+            return bin_mean(probs, self.centers[column]), bin_semivariance(probs, self.centers[column])
+        return bin_moments(probs, self.centers[column])
 
     def _append(self, params, cache, token, position):
         """Decode one token for one beam: (cache, token [], position []) -> (logits [K], cache)."""
