@@ -359,12 +359,15 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
             return finished
         check_not_replacing(run.paths, json.loads(json.dumps(run.identities)))  # the JSON view, as files hold it
 
+    meta = resume.load_meta(state)
+    if meta is not None:
+        check_resumable(meta, run, state)  # before anything is compiled
     mesh = batch_mesh(n_devices)
     total = eval_cfg.n_seeds * len(deltas)
     seeds, batch_deltas = batch_of(eval_cfg, deltas, padded_size(total, mesh) - total)
     init, run_chunk = _compiled((eval_cfg.env, eval_cfg.physics, eval_cfg.max_steps), model.layout,
-                                _discretizer_key(model.discretizer), planner_cfg, model.config, model.temperature,
-                                eval_cfg.chunk_steps, mesh)
+                                _discretizer_key(model.discretizer), _same_program(planner_cfg, model.config.dtype),
+                                model.config, model.temperature, eval_cfg.chunk_steps, mesh)
     fresh = init(jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds)), jnp.asarray(batch_deltas))
     # A state holds the real episodes only ([total] rows), so a run resumes on another number of devices: the
     # padding episodes (whose results are dropped) start afresh.
@@ -372,9 +375,7 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     carry = shard_batch(fresh, mesh)
     params = replicate(model.params, mesh)
     steps_done, timing = 0, {"compile_s": 0.0, "run_s": 0.0, "run_steps": 0}
-    meta = resume.load_meta(state)
     if meta is not None:
-        check_resumable(meta, run, state)
         restored = resume.load_carry(state, episodes(fresh))
         carry = shard_batch(jax.tree_util.tree_map(lambda r, f: jnp.concatenate([r, f[total:]]), restored, fresh),
                             mesh)
@@ -420,6 +421,14 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
         write_json_atomic(path, result)
     resume.clear_state(state)
     return final
+
+
+def _same_program(planner_cfg: PlannerConfig, model_dtype: str) -> PlannerConfig:
+    """``planner_cfg`` with a dtype that only names its default (:func:`planner_settings`) set to None: it plans
+    with the same program, so :func:`_compiled` finds it."""
+    planned, _ = planner_settings(planner_cfg, model_dtype)
+    implied = {k: None for k in ("compute_dtype", "cache_dtype") if k not in planned}
+    return dataclasses.replace(planner_cfg, **implied)
 
 
 def _discretizer_key(discretizer: Discretizer) -> tuple:
