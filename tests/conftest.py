@@ -2,14 +2,44 @@
 
 The suite runs on pytest-xdist workers (``addopts`` in pyproject.toml). On a machine with a GPU, each worker's JAX
 would otherwise preallocate most of the card's memory for itself; the workers allocate on demand instead.
+
+Compiles are most of the suite's time, and many tests build the same program again (a planner of the same
+settings, an evaluation's rollout): every process of a session (the workers, and the subprocesses tests start)
+shares one JAX persistent compilation cache, in a folder made empty for the session and removed after it, so a
+program is compiled once per session and loaded from there afterwards (the same executable). Nothing is kept
+between sessions: a session starts cold, as on CI.
 """
 
 import os
+import shutil
+import tempfile
 
 import pytest
 
+#: Where the session's compilation cache is (set by the first process, inherited by the workers it starts).
+CACHE_ENV = "WSTS_JAX_TEST_COMPILE_CACHE"
+
 if os.environ.get("PYTEST_XDIST_WORKER"):
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+
+def pytest_configure(config):
+    if not os.environ.get(CACHE_ENV):  # the session's first process (the xdist controller, or a lone pytest)
+        os.environ[CACHE_ENV] = tempfile.mkdtemp(prefix="wsts-jax-test-compile-cache-")
+        config._wsts_jax_compile_cache = os.environ[CACHE_ENV]
+    # JAX reads this at import; `wsts-jax` commands run by tests (cli.main) turn the cache on in the same folder.
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[CACHE_ENV]
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", os.environ[CACHE_ENV])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def pytest_unconfigure(config):
+    folder = getattr(config, "_wsts_jax_compile_cache", None)
+    if folder:
+        shutil.rmtree(folder, ignore_errors=True)
+        os.environ.pop(CACHE_ENV, None)
 
 
 @pytest.fixture

@@ -1,6 +1,7 @@
 """Planners: filters, TT's window rule, cached vs naive decode, a Python-loop TT reference, fake models."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -130,6 +131,29 @@ def _window(n_past, key=1):
     return make_window(LAYOUT, 5, past, jnp.int32(n_past), jnp.array([1, 2, 3]))
 
 
+@functools.cache
+def _planner_at_temperature(config, naive):
+    """The jitted GPT planner of ``config`` with the calibration temperature an argument, ``(params, tokens, length,
+    key, temperature)``: one compile serves every temperature (made once per process)."""
+    return jax.jit(lambda p, tokens, length, key, temperature: make_gpt_planner(
+        config, MODEL, CENTERS, temperature, naive=naive)(p, tokens, length, key))
+
+
+#: The WSTS settings several tests plan with; :func:`_plan_wsts` takes the risk aversion as an argument.
+WSTS_H3 = PlannerConfig(method="wsts", horizon=3, beam_width=4, n_expand=2)
+
+
+@functools.cache
+def _wsts_planner():
+    return jax.jit(lambda p, tokens, length, key, delta: make_gpt_planner(WSTS_H3, MODEL, CENTERS, delta=delta)(
+        p, tokens, length, key))
+
+
+def _plan_wsts(params, tokens, length, key, delta):
+    """:data:`WSTS_H3`'s GPT planner at risk aversion ``delta``, compiled once per process for every delta."""
+    return _wsts_planner()(params, tokens, length, key, jnp.float32(delta))
+
+
 @pytest.mark.parametrize(("method", "n_past", "context", "temperature"),
                          [("embs", 5, 5, 1.0), ("wsts", 0, 5, 1.0), ("wsts", 5, 5, 1.0), ("embs", 1, 2, 1.0),
                           ("wsts", 3, 3, 1.0), ("wsts", 5, 5, 2.5)])
@@ -140,10 +164,9 @@ def test_cached_planner_equals_naive_planner(params, method, n_past, context, te
                            context_transitions=context)
     past = jax.random.randint(jax.random.PRNGKey(1), (5, LAYOUT.transition_dim), 0, 10)
     tokens, length = make_window(LAYOUT, context, past, jnp.int32(n_past), jnp.array([1, 2, 3]))
-    fast = jax.jit(make_gpt_planner(config, MODEL, CENTERS, temperature))
-    slow = jax.jit(make_gpt_planner(config, MODEL, CENTERS, temperature, naive=True))
-    a_fast, info_fast = fast(params, tokens, length, jax.random.PRNGKey(7))
-    a_slow, info_slow = slow(params, tokens, length, jax.random.PRNGKey(7))
+    args = (params, tokens, length, jax.random.PRNGKey(7), jnp.float32(temperature))
+    a_fast, info_fast = _planner_at_temperature(config, naive=False)(*args)
+    a_slow, info_slow = _planner_at_temperature(config, naive=True)(*args)
     np.testing.assert_array_equal(info_fast.plan, info_slow.plan)
     np.testing.assert_allclose(info_fast.mu, info_slow.mu, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(a_fast, a_slow)
@@ -230,15 +253,17 @@ def test_planner_matches_python_tt_reference(params, n_past):
 
 
 def test_vmap_over_contexts_equals_loop(params):
-    config = PlannerConfig(method="wsts", horizon=3, beam_width=4, n_expand=2, delta=1.0)
-    plan = make_gpt_planner(config, MODEL, CENTERS)
+    def plan(p, tokens, length, key, delta):
+        return make_gpt_planner(WSTS_H3, MODEL, CENTERS, delta=delta)(p, tokens, length, key)
+
     windows = [_window(n, key=n) for n in (0, 3, 5)]
     tokens = jnp.stack([w[0] for w in windows])
     lengths = jnp.stack([w[1] for w in windows])
     keys = jax.random.split(jax.random.PRNGKey(0), 3)
-    actions, infos = jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0)))(params, tokens, lengths, keys)
+    batched = jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0, None)))
+    actions, infos = batched(params, tokens, lengths, keys, jnp.float32(1.0))
     for i in range(3):
-        a, info = jax.jit(plan)(params, tokens[i], lengths[i], keys[i])
+        a, info = _plan_wsts(params, tokens[i], lengths[i], keys[i], 1.0)
         np.testing.assert_allclose(actions[i], a, atol=1e-6)
         np.testing.assert_array_equal(infos.plan[i], info.plan)
 
@@ -462,8 +487,9 @@ def test_every_decoder_callback_applies_the_temperature(params, attention):
     """The calibration temperature divides the logits of every callback (encode, the prefix re-encode, decode,
     branch decode): a plan can hide a missing one (the obs tokens are argmaxed), so each is checked alone."""
     tokens, length = _window(3)
-    out = {}
-    for temperature in (1.0, 2.5):
+
+    @jax.jit
+    def callbacks(temperature):
         dec = gpt_decoder(MODEL, temperature, branch_slots=3, attention=attention)
         weights = dec.prepared(params)
         enc, cache = dec.encode(weights, tokens, length)
@@ -471,7 +497,9 @@ def test_every_decoder_callback_applies_the_temperature(params, attention):
         step, cache = dec.decode(weights, jnp.int32(1), length, cache)
         branch = dec.make_branch(cache, length + 1)
         br, _ = dec.step_branch(weights, jnp.int32(2), length + 1, cache, branch)
-        out[temperature] = (enc, pre, step, br)
+        return enc, pre, step, br
+
+    out = {temperature: callbacks(jnp.float32(temperature)) for temperature in (1.0, 2.5)}
     for one, hot in zip(out[1.0], out[2.5], strict=True):
         np.testing.assert_allclose(hot, one / 2.5, rtol=1e-5, atol=1e-6)
 
@@ -494,17 +522,17 @@ def test_one_step_plan_is_brute_force_argmax(params):
     p = init_params(model_cfg, jax.random.PRNGKey(4))
     centers = jnp.tile(jnp.array([-1.0, 0.0, 2.0]), (lay.transition_dim, 1))
     config = PlannerConfig(method="embs", horizon=1, beam_width=8, n_expand=8, cdf_act=None)
-    model = GPT(model_cfg)
+    forward = jax.jit(lambda seq: GPT(model_cfg).apply({"params": p}, seq[None])[0, -1])  # last logits
     obs = jnp.array([0, 1, 2])
     tokens, length = make_window(lay, 5, jnp.zeros((5, lay.transition_dim), jnp.int32), jnp.int32(0), obs)
     _, info = jax.jit(make_gpt_planner(config, model_cfg, centers))(p, tokens, length, jax.random.PRNGKey(1))
 
     def score(action):
         seq = jnp.concatenate([obs, jnp.array([action])])
-        logits = model.apply({"params": p}, seq[None])[0, -1]
+        logits = forward(seq)
         r_probs = jax.nn.softmax(logits)
         r_tok = int(jnp.argmax(logits))
-        v_logits = model.apply({"params": p}, jnp.concatenate([seq, jnp.array([r_tok])])[None])[0, -1]
+        v_logits = forward(jnp.concatenate([seq, jnp.array([r_tok])]))
         v_probs = jax.nn.softmax(v_logits)
         return float(jnp.sum(r_probs[:3] * centers[0]) + 0.99 * jnp.sum(v_probs[:3] * centers[0]))
 
@@ -515,21 +543,19 @@ def test_one_step_plan_is_brute_force_argmax(params):
 
 def test_wsts_delta_zero_is_greedy_selection(params):
     """delta = 0: all weight on the best candidate, so every step keeps one distinct beam."""
-    config = PlannerConfig(method="wsts", horizon=3, beam_width=4, n_expand=2, delta=0.0)
     tokens, length = _window(3)
-    _, info = jax.jit(make_gpt_planner(config, MODEL, CENTERS))(params, tokens, length, jax.random.PRNGKey(2))
+    _, info = _plan_wsts(params, tokens, length, jax.random.PRNGKey(2), 0.0)
     np.testing.assert_array_equal(info.n_distinct, 1)
     np.testing.assert_allclose(float(info.predicted_return), float(jnp.max(info.mu)))
     np.testing.assert_allclose(float(jnp.sum(info.weights)), 1.0, rtol=1e-6)
 
 
 def test_wsts_weights_are_a_distribution_and_beams_shrink(params):
-    config = PlannerConfig(method="wsts", horizon=3, beam_width=8, n_expand=2, delta=1e-3)
     tokens, length = _window(5)
-    _, info = jax.jit(make_gpt_planner(config, MODEL, CENTERS))(params, tokens, length, jax.random.PRNGKey(3))
+    _, info = _plan_wsts(params, tokens, length, jax.random.PRNGKey(3), 1e-3)
     w = np.asarray(info.weights)
     assert (w >= 0).all() and abs(w.sum() - 1) < 1e-5
-    assert (np.asarray(info.n_distinct) <= 8).all() and (np.asarray(info.n_distinct) >= 1).all()
+    assert (np.asarray(info.n_distinct) <= WSTS_H3.beam_width).all() and (np.asarray(info.n_distinct) >= 1).all()
     # the executed trajectory is the final candidate of highest mean (execute="mean", the default)
     best = int(np.argmax(np.asarray(info.mu)))
     np.testing.assert_allclose(float(info.predicted_return), float(info.mu[best]), rtol=1e-6)
@@ -610,11 +636,17 @@ def test_bf16_cache_is_stored_in_bf16(params, attention):
     logits = {}
     for dtype in (None, "bfloat16"):
         decoder = gpt_decoder(MODEL, branch_slots=3, attention=attention, cache_dtype=dtype)
-        weights = decoder.prepared(params)
-        _, cache = decoder.encode(weights, tokens, length)
-        out, cache = decoder.decode(weights, jnp.int32(1), length, cache)
-        branch = decoder.branch(cache, length + 1)
-        out_b, branch = decoder.decode_branch(weights, jnp.int32(2), length + 1, cache, branch)
+
+        @jax.jit
+        def calls(params, decoder=decoder):
+            weights = decoder.prepared(params)
+            _, cache = decoder.encode(weights, tokens, length)
+            out, cache = decoder.decode(weights, jnp.int32(1), length, cache)
+            branch = decoder.branch(cache, length + 1)
+            out_b, branch = decoder.decode_branch(weights, jnp.int32(2), length + 1, cache, branch)
+            return out, out_b, cache, branch
+
+        out, out_b, cache, branch = calls(params)
         logits[dtype] = (out, out_b)
         want = jnp.float32 if dtype is None else jnp.bfloat16
         assert cache.k.dtype == cache.v.dtype == branch.k.dtype == branch.v.dtype == want

@@ -16,6 +16,11 @@ from wsts_jax.planning.portfolio import (
     sample_beams,
 )
 
+# The solvers as the planner runs them, jitted (once per input shape; delta is an argument). Called eagerly, every
+# call dispatched each op on its own, and jaxopt's loop was compiled anew per call.
+weights = jax.jit(mean_variance_weights)
+weights_cov = jax.jit(mean_variance_weights_cov)
+
 
 def brute_force_weights(mu, var, delta):
     """Exact reference in rational arithmetic: enumerate every support S, solve the equality-constrained
@@ -61,7 +66,7 @@ def test_matches_float64_brute_force(delta):
     for m in [1, 2, 3, 5, 8]:
         for _ in range(10):
             mu, var = random_problem(rng, m)
-            w = np.asarray(mean_variance_weights(mu, var, delta))
+            w = np.asarray(weights(mu, var, delta))
             ref = brute_force_weights(mu, var, delta)
             max_err = max(max_err, np.abs(w - ref).max())
             check_simplex(w)
@@ -83,7 +88,7 @@ def test_low_variance_candidate_behind_high_variance_ones():
         if rng.random() < 0.3:
             var[rng.integers(m)] = 0.0
         delta = float(10.0 ** rng.uniform(-1, 0.5))
-        w = np.asarray(mean_variance_weights(mu, var, delta))
+        w = np.asarray(weights(mu, var, delta))
         check_simplex(w)
         max_err = max(max_err, np.abs(w - brute_force_weights(mu, np.maximum(var, VAR_FLOOR), delta)).max())
     assert max_err < 1e-6, max_err
@@ -105,7 +110,7 @@ def test_kkt_conditions(delta):
     rng = np.random.default_rng(1)
     for _ in range(20):
         mu, var = random_problem(rng, 12)
-        w = np.asarray(mean_variance_weights(mu, var, delta), np.float64)
+        w = np.asarray(weights(mu, var, delta), np.float64)
         check_simplex(w)
         g = mu - delta * var * w  # gradient of the utility
         support = w > 1e-7
@@ -186,7 +191,7 @@ def test_cov_weights_match_a_float64_kkt_enumeration(delta, rank):
     for _ in range(4):
         mu = rng.normal(size=7).astype(np.float32)
         cov = random_psd(rng, 7, rank)
-        w = mean_variance_weights_cov(mu, cov, delta)
+        w = weights_cov(mu, cov, delta)
         check_simplex(w)
         gap = kkt_optimum_float64(mu, cov, delta) - objective64(w, mu, cov, delta)
         assert -1e-6 < gap < 1e-4, gap
@@ -201,7 +206,7 @@ def test_cov_weights_of_a_search_tree_covariance():
     cov = (shared[groups][:, None] * (groups[:, None] == groups[None, :]) + np.diag(own)).astype(np.float32)
     mu = rng.normal(size=8).astype(np.float32)
     for delta in (0.5, 2.0, 20.0):
-        w = mean_variance_weights_cov(mu, cov, delta)
+        w = weights_cov(mu, cov, delta)
         gap = kkt_optimum_float64(mu, cov, delta) - objective64(w, mu, cov, delta)
         assert -1e-6 < gap < 1e-4, (delta, gap)
 
@@ -212,8 +217,8 @@ def test_cov_weights_equal_the_closed_form_on_a_diagonal(delta):
     max_err = 0.0
     for _ in range(5):
         mu, var = random_problem(rng, 16)
-        w_cf = mean_variance_weights(mu, var, delta)
-        w_cov = mean_variance_weights_cov(mu, jnp.diag(var), delta)
+        w_cf = weights(mu, var, delta)
+        w_cov = weights_cov(mu, jnp.diag(var), delta)
         max_err = max(max_err, float(jnp.abs(w_cf - w_cov).max()))
         check_simplex(w_cov)
     assert max_err < 1e-4, max_err
@@ -246,7 +251,7 @@ def test_cov_weights_at_planner_size_and_scale():
     cov = (shared[groups][:, None] * (groups[:, None] == groups[None, :]) + np.diag(rng.uniform(1, 50, m)))
     mu = (300 + 20 * rng.normal(size=m)).astype(np.float32)
     for delta in (0.1, 1.0, 5.0):
-        w = np.asarray(jax.jit(mean_variance_weights_cov)(mu, cov.astype(np.float32), delta), np.float64)
+        w = np.asarray(weights_cov(mu, cov.astype(np.float32), delta), np.float64)
         check_simplex(w, atol=1e-4)
         g = mu - delta * cov @ w
         support = w > 1e-4

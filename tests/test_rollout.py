@@ -1,6 +1,7 @@
 """MPC rollouts: context buffer, scan vs Python loop, early termination, resume, Brax halfcheetah end to end."""
 
 import dataclasses
+import functools
 import json
 import os
 import re
@@ -33,9 +34,14 @@ from wsts_jax.types import TokenLayout
 TOY = TokenLayout(obs_dim=2, act_dim=1, n_bins=10)
 TOY_MODEL = ModelConfig(obs_dim=2, act_dim=1, n_bins=10, seq_transitions=6, n_layer=1, n_head=2, n_embd=16)
 TINY_PLAN = PlannerConfig(method="wsts", horizon=2, beam_width=2, n_expand=2, delta=1.0)
+#: The evaluation settings most tests here share, so that each worker compiles their rollout once.
+SHARED_CFG = EvalConfig(env="toy", physics=None, n_seeds=3, max_steps=12, chunk_steps=4)
+SMALL_CFG = EvalConfig(env="toy", physics=None, n_seeds=2, max_steps=4, chunk_steps=4)
 
 
+@functools.cache
 def toy_model(seed=0) -> TrainedModel:
+    """A random model of the toy's layout (made once per process and seed: a TrainedModel is immutable)."""
     rows = np.random.default_rng(seed).normal(size=(500, TOY.transition_dim)).astype(np.float32)
     rows[:, TOY.act_slice] = np.clip(rows[:, TOY.act_slice], -1.0, 1.0)  # the toy env's action bounds
     return TrainedModel(config=TOY_MODEL, params=init_params(TOY_MODEL, jax.random.PRNGKey(seed)),
@@ -130,7 +136,7 @@ def test_early_termination_masks_return_and_length(pays_after_done):
 
 def test_evaluate_resumes_after_interruption(tmp_path):
     model = toy_model()
-    cfg = EvalConfig(env="toy", physics=None, n_seeds=3, max_steps=12, chunk_steps=4)
+    cfg = SHARED_CFG
     ref = (0.0, 12.0)
     full = evaluate(model, TINY_PLAN, cfg, str(tmp_path / "full.json"), ref_returns=ref, progress=False,
                     log=lambda *_: None)[0]
@@ -175,7 +181,7 @@ def test_evaluate_refuses_a_planner_discount_other_than_the_value_columns(tmp_pa
 KILLED_RUN = """
 import os, signal, sys
 from orbax.checkpoint._src.path import async_path
-from tests.test_rollout import KILL_CFG, TINY_PLAN, toy_model
+from tests.test_rollout import SHARED_CFG, TINY_PLAN, toy_model
 from wsts_jax.evaluation import resume
 from wsts_jax.evaluation.evaluate import evaluate
 
@@ -189,9 +195,8 @@ async def rename(src, dst):  # the kill: the second state is written, not yet re
 
 
 async_path.rename = rename
-evaluate(toy_model(), TINY_PLAN, KILL_CFG, sys.argv[1], ref_returns=(0.0, 12.0), progress=False)
+evaluate(toy_model(), TINY_PLAN, SHARED_CFG, sys.argv[1], ref_returns=(0.0, 12.0), progress=False)
 """
-KILL_CFG = EvalConfig(env="toy", physics=None, n_seeds=3, max_steps=12, chunk_steps=4)
 
 
 def test_a_run_killed_mid_save_resumes_to_the_uninterrupted_result(tmp_path):
@@ -201,7 +206,7 @@ def test_a_run_killed_mid_save_resumes_to_the_uninterrupted_result(tmp_path):
     import sys
 
     kw = dict(ref_returns=(0.0, 12.0), progress=False, log=lambda *_: None)
-    full = evaluate(toy_model(), TINY_PLAN, KILL_CFG, str(tmp_path / "full.json"), **kw)[0]
+    full = evaluate(toy_model(), TINY_PLAN, SHARED_CFG, str(tmp_path / "full.json"), **kw)[0]
     out = str(tmp_path / "killed.json")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
@@ -211,9 +216,9 @@ def test_a_run_killed_mid_save_resumes_to_the_uninterrupted_result(tmp_path):
     assert resume.load_meta(state)["steps_done"] == 4 and json.load(open(out))["steps_done"] == 4
     assert len(os.listdir(state)) == 2  # the state of step 4 and the half-made one of step 8
     with pytest.raises(ValueError, match="other settings"):  # named as such before the arrays' shapes are checked
-        evaluate(toy_model(), TINY_PLAN, dataclasses.replace(KILL_CFG, n_seeds=2), out, **kw)
+        evaluate(toy_model(), TINY_PLAN, dataclasses.replace(SHARED_CFG, n_seeds=2), out, **kw)
     logs = []
-    resumed = evaluate(toy_model(), TINY_PLAN, KILL_CFG, out, **{**kw, "log": logs.append})[0]
+    resumed = evaluate(toy_model(), TINY_PLAN, SHARED_CFG, out, **{**kw, "log": logs.append})[0]
     assert "resumed at step 4" in logs[0] and resumed["complete"] and not os.path.exists(state)
     assert [s["seed"] for s in resumed["seeds"]] == [0, 1, 2]
     assert [s["return"] for s in resumed["seeds"]] == [s["return"] for s in full["seeds"]]
@@ -221,8 +226,8 @@ def test_a_run_killed_mid_save_resumes_to_the_uninterrupted_result(tmp_path):
 
 def test_resume_checks_the_model_and_counts_a_resumed_compile_as_compile(tmp_path):
     model = toy_model()
-    cfg = EvalConfig(env="toy", physics=None, n_seeds=2, max_steps=8, chunk_steps=4)
-    kw = dict(ref_returns=(0.0, 8.0), progress=False, log=lambda *_: None)
+    cfg = SHARED_CFG
+    kw = dict(ref_returns=(0.0, 12.0), progress=False, log=lambda *_: None)
     out = str(tmp_path / "r.json")
     evaluate(model, TINY_PLAN, cfg, out, stop_after_chunks=1, **kw)
     with pytest.raises(ValueError, match="saved by an evaluation of another model"):
@@ -235,19 +240,18 @@ def test_resume_checks_the_model_and_counts_a_resumed_compile_as_compile(tmp_pat
     with pytest.raises(ValueError, match="another model"):
         evaluate(other_bins, TINY_PLAN, cfg, out, **kw)
     resumed = evaluate(model, TINY_PLAN, cfg, out, **kw)[0]
-    # each process's first chunk compiled: the resumed one ran no chunk it did not also compile
-    assert resumed["complete"] and resumed["timing"]["run_steps"] == 0 and resumed["timing"]["run_s"] == 0.0
+    # each call's first chunk counts as its compile: of the resumed call's two chunks (steps 4-12), one is run time
+    assert resumed["complete"] and resumed["timing"]["run_steps"] == 4 and resumed["timing"]["compile_s"] > 0
 
 
 def test_a_seed_names_the_same_episode_in_any_run(tmp_path):
     model = toy_model()
-    cfg = EvalConfig(env="toy", physics=None, n_seeds=3, max_steps=6, chunk_steps=6)
-    kw = dict(ref_returns=(0.0, 6.0), progress=False, log=lambda *_: None)
-    wide = evaluate(model, TINY_PLAN, cfg, str(tmp_path / "a.json"), **kw)[0]["seeds"]
-    late = evaluate(model, TINY_PLAN, dataclasses.replace(cfg, seed=1, n_seeds=2), str(tmp_path / "b.json"),
-                    **kw)[0]["seeds"]
-    assert [s["seed"] for s in late] == [1, 2]
-    np.testing.assert_allclose([s["return"] for s in late], [s["return"] for s in wide[1:]], rtol=1e-6)
+    cfg = SHARED_CFG
+    kw = dict(ref_returns=(0.0, 12.0), progress=False, log=lambda *_: None)
+    early = evaluate(model, TINY_PLAN, cfg, str(tmp_path / "a.json"), **kw)[0]["seeds"]
+    late = evaluate(model, TINY_PLAN, dataclasses.replace(cfg, seed=1), str(tmp_path / "b.json"), **kw)[0]["seeds"]
+    assert [s["seed"] for s in early] == [0, 1, 2] and [s["seed"] for s in late] == [1, 2, 3]
+    np.testing.assert_allclose([s["return"] for s in late[:2]], [s["return"] for s in early[1:]], rtol=1e-6)
 
 
 def test_delta_sweep_files_never_share_a_name():
@@ -264,7 +268,7 @@ def test_a_finished_evaluation_is_not_recomputed(tmp_path, monkeypatch):
     import wsts_jax.evaluation.evaluate as ev
 
     model = toy_model()
-    cfg = EvalConfig(env="toy", physics=None, n_seeds=2, max_steps=4, chunk_steps=4)
+    cfg = SMALL_CFG
     out = str(tmp_path / "r.json")
     kw = dict(ref_returns=(0.0, 4.0), progress=False, log=lambda *_: None)
     first = evaluate(model, TINY_PLAN, cfg, out, **kw)[0]
@@ -312,8 +316,8 @@ def test_result_files_record_an_implied_dtype_as_the_default_so_they_merge(tmp_p
     from wsts_jax.evaluation.report import select_results
 
     model = toy_model()
-    cfg = EvalConfig(env="toy", physics=None, n_seeds=2, max_steps=3, chunk_steps=3)
-    kw = dict(ref_returns=(0.0, 3.0), progress=False, log=lambda *_: None)
+    cfg = SMALL_CFG
+    kw = dict(ref_returns=(0.0, 4.0), progress=False, log=lambda *_: None)
     plain = evaluate(model, TINY_PLAN, cfg, str(tmp_path / "a.json"), **kw)[0]
     named = dataclasses.replace(TINY_PLAN, compute_dtype="float32", cache_dtype="float32")
     more = evaluate(model, named, dataclasses.replace(cfg, seed=2), str(tmp_path / "b.json"), **kw)[0]
@@ -337,7 +341,7 @@ def test_steps_done_stops_at_the_episode_limit(tmp_path):
 
 def test_delta_sweep_writes_one_file_per_delta(tmp_path):
     model = toy_model()
-    cfg = EvalConfig(env="toy", physics=None, n_seeds=2, max_steps=4, chunk_steps=4)
+    cfg = dataclasses.replace(SMALL_CFG, n_seeds=1)  # 2 deltas x 1 seed: SMALL_CFG's batch of 2, compiled once
     results = evaluate(model, TINY_PLAN, cfg, str(tmp_path / "sweep.json"), deltas=[0.1, 2.0],
                        ref_returns=(0.0, 4.0), progress=False, log=lambda *_: None)
     assert [r["delta"] for r in results] == [0.1, 2.0]
