@@ -33,6 +33,9 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "camp
 ENVS = ("hopper", "walker2d", "halfcheetah")
 #: The policies stage is done for an env when its expert reaches this fraction of D4RL's expert return.
 EXPERT_FRACTION = 0.8
+#: A policies call stops training at this fraction (``STOP_RETURN``): a margin over the target for the levels'
+#: evaluation in ``gym`` physics over 128 episodes, where training evaluates in ``gym-fast`` over 64.
+STOP_FRACTION = 0.84
 
 
 @dataclass
@@ -119,9 +122,10 @@ RUNS = "runs"
 #: Rates measured with Brax's SAC on an H200, alone (2026-12-21): halfcheetah 128 envs x 64 updates ~3,400 env
 #: steps/s; hopper and walker2d 256 x 128 ~1,850 once they stand (~450 in the first 100k steps).
 POLICY_CALLS = {
-    "halfcheetah": "STAGE=policies ENVS=halfcheetah MAX_T=3000000 NUM_EVALS=101 NUM_ENVS=128 UPDATES=64",
-    "hopper": "STAGE=policies ENVS=hopper MAX_T=3000000 NUM_EVALS=91 NUM_ENVS=256 UPDATES=128",
-    "walker2d": "STAGE=policies ENVS=walker2d MAX_T=3000000 NUM_EVALS=91 NUM_ENVS=256 UPDATES=128",
+    env: f"STAGE=policies ENVS={env} MAX_T=3000000 {settings} STOP_RETURN={STOP_FRACTION * D4RL_REF[env][1]:.0f}"
+    for env, settings in (("halfcheetah", "NUM_EVALS=101 NUM_ENVS=128 UPDATES=64"),
+                          ("hopper", "NUM_EVALS=91 NUM_ENVS=256 UPDATES=128"),
+                          ("walker2d", "NUM_EVALS=91 NUM_ENVS=256 UPDATES=128"))
 }
 
 #: ``pack_run`` keeps the checkpoints a level may use: every one whose evaluation return is at most this fraction

@@ -8,7 +8,8 @@
 #       (python -m benchmarks.campaign next prints the settings). The run goes on from /tmp/runs/<env> when this
 #       (warm) machine holds its state from an earlier call, else from the committed
 #       benchmarks/results/campaign/runs/<env>_run.tar.gz, else it starts. Training stops at the first
-#       evaluation after BUDGET_S (its state saved); TOTAL_S kills it in any case. Returns <env>_run.tar.gz
+#       evaluation after BUDGET_S, or at the first whose return is STOP_RETURN or more (its state saved);
+#       TOTAL_S kills it in any case. Returns <env>_run.tar.gz
 #       (python -m benchmarks.campaign pack: progress, the checkpoints a level may use, a reduced state), to be
 #       committed as benchmarks/results/campaign/runs/<env>_run.tar.gz.
 #
@@ -63,7 +64,7 @@ policies)
     fi
     timeout "$TOTAL_S" python3 -m benchmarks.gen_datasets --out "/tmp/pol_$env" --envs "$env" --algo sac \
         --train-physics gym-fast --max-timesteps "$MAX_T" --num-evals "$NUM_EVALS" --budget-s "$BUDGET_S" \
-        --train-kwargs "$SAC" --run-dir /tmp/runs --train-only > "/tmp/pol_$env.log" 2>&1
+        --train-kwargs "$SAC" --run-dir /tmp/runs --train-only ${STOP_RETURN:+--stop-return "$STOP_RETURN"} > "/tmp/pol_$env.log" 2>&1
     echo "exit $?"; grep -v "^\s*$" "/tmp/pol_$env.log" | grep -v -i warning | tail -25
     python3 -m benchmarks.campaign pack "/tmp/runs/$env" "$OUT/${env}_run.tar.gz"
   done

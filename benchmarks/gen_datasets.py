@@ -119,7 +119,8 @@ def run_env(env_name: str, args, results: dict, save) -> None:
             print(f"[{env_name}] {run_dir}/{STATE_DIR} holds a saved SAC state: training continues from env step "
                   f"{resume_step}", flush=True)
         result = train_behavior_policy(env_name, train_physics, args.algo, train_kwargs, budget_s=args.budget_s,
-                                       num_evals=args.num_evals, seed=args.seed, env=train_env, run_dir=run_dir)
+                                       num_evals=args.num_evals, seed=args.seed, env=train_env, run_dir=run_dir,
+                                       stop_return=args.stop_return)
         stages["train"] = time.perf_counter() - t0
         rec["resumed_from_step"] = resume_step
     rec["training"] = result.summary()
@@ -232,6 +233,8 @@ def main():
                         help="physics the behaviour policy trains in (gym-fast: gym with MJX's solver capped)")
     parser.add_argument("--algo", default="ppo", choices=("ppo", "sac"))
     parser.add_argument("--budget-s", type=float, default=100.0, help="training wall-time box per env (compile incl.)")
+    parser.add_argument("--stop-return", type=float, default=None,
+                        help="stop training at the first evaluation whose mean return is at least this")
     parser.add_argument("--max-timesteps", type=int, default=20_000_000, help="Brax num_timesteps (upper bound)")
     parser.add_argument("--num-evals", type=int, default=41, help="Brax evaluations = snapshots")
     parser.add_argument("--num-envs", type=int, default=0, help="override the trainer's num_envs (0: defaults)")

@@ -32,9 +32,9 @@ def toy():
     return make_env("toy", max_steps=20)
 
 
-def run(toy, run_dir, log=lambda *_: None, budget_s=None, **extra):
+def run(toy, run_dir, log=lambda *_: None, budget_s=None, stop_return=None, **extra):
     return train_behavior_policy("toy", None, "sac", {**KWARGS, **extra}, num_evals=NUM_EVALS, network=NETWORK,
-                                 env=toy, log=log, run_dir=str(run_dir), budget_s=budget_s)
+                                 env=toy, log=log, run_dir=str(run_dir), budget_s=budget_s, stop_return=stop_return)
 
 
 def progress(run_dir) -> list[dict]:
@@ -123,6 +123,19 @@ def test_a_run_cut_by_its_budget_and_killed_resumes_to_the_uninterrupted_result(
         train_behavior_policy("toy", None, "sac", KWARGS, num_evals=NUM_EVALS, env=toy, run_dir=str(run_dir),
                               network=dict(hidden_layer_sizes=[16, 16], activation="relu"))
     assert (run_dir / "run.json").read_text() == before
+
+
+def test_a_run_stops_at_its_target_return_with_its_state_saved_and_goes_on_later(toy, tmp_path):
+    run_dir = tmp_path / "run"
+    lines = []
+    first = run(toy, run_dir, log=lines.append, stop_return=float(np.finfo(np.float32).min))
+    assert first.stopped_by_budget and len(first.snapshots) == 1  # stopped after the first epoch's evaluation
+    step = first.snapshots[0].step
+    assert sac.saved_step(str(run_dir)) == step and any(f"at env step {step}: stopping" in x for x in lines)
+    # a target above every return stops nothing; the run goes on from the saved state to its end
+    final = run(toy, run_dir, log=lines.append, stop_return=1e9)
+    assert not final.stopped_by_budget and len(final.snapshots) == NUM_EVALS - 1
+    assert final.snapshots[0].step == step
 
 
 def test_state_options_may_change_between_calls_and_trade_exactness_for_size(toy, tmp_path):

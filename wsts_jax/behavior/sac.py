@@ -505,6 +505,7 @@ class SacOutcome:
       epochs_done: epochs done of ``schedule.epochs``.
       schedule: the run's :class:`Schedule`.
       stopped_by_budget: ``budget_s`` ended this call before the run's last epoch.
+      stopped_by_return: an evaluation reached ``stop_return``, ending this call before the run's last epoch.
       resumed_from: the env step this call resumed from (``None``: a fresh run).
       metrics: the last evaluation's metrics (empty if this call evaluated nothing).
     """
@@ -517,6 +518,7 @@ class SacOutcome:
     stopped_by_budget: bool
     resumed_from: int | None
     metrics: dict
+    stopped_by_return: bool = False
 
 
 class _Sac:
@@ -691,7 +693,7 @@ def _floats(metrics: dict) -> dict:
 def train(environment, *, network_factory: Callable | None = None, run_dir: str | None = None,
           progress_fn: Callable[[int, dict], None] | None = None,
           params_fn: Callable[[int, tuple], None] | None = None, budget_s: float | None = None,
-          log: Callable[[str], None] = print, **kwargs) -> SacOutcome:
+          stop_return: float | None = None, log: Callable[[str], None] = print, **kwargs) -> SacOutcome:
     """Train SAC on a Brax ``Env``, resumable through ``run_dir`` (see the module docstring).
 
     Args:
@@ -703,6 +705,8 @@ def train(environment, *, network_factory: Callable | None = None, run_dir: str 
         this run over all its calls), before the state of that step is saved.
       params_fn: ``(env step, (normalizer, policy params))`` at each evaluation after training.
       budget_s: this call stops after the first evaluation (and its state) after ``budget_s`` seconds of it.
+      stop_return: this call stops after the first evaluation (and its state) whose mean episode return is at
+        least this (a run that has reached its target spends no more device time; a later call may go on).
       log: one line on resuming and on stopping.
       **kwargs: :data:`HYPERPARAMETERS` (Brax's ``sac.train`` names) and :data:`STATE_OPTIONS`.
 
@@ -760,7 +764,7 @@ def train(environment, *, network_factory: Callable | None = None, run_dir: str 
         params = jax.device_get((ts.normalizer_params, ts.policy_params))
         return SacOutcome(params=params, train_state=jax.device_get(ts), env_steps=saved.step,
                           epochs_done=epochs_done, schedule=schedule, stopped_by_budget=False,
-                          resumed_from=resumed_from, metrics={})
+                          resumed_from=resumed_from, metrics={}, stopped_by_return=False)
 
     eval_policy = functools.partial(sac.make_policy, deterministic=hp["deterministic_eval"])
     evaluator = acting.Evaluator(sac.eval_env, eval_policy, num_eval_envs=hp["num_eval_envs"],
@@ -777,7 +781,7 @@ def train(environment, *, network_factory: Callable | None = None, run_dir: str 
         jax.block_until_ready(ts)
         train_s += time.perf_counter() - t0
 
-    stopped = False
+    stopped = reached = False
     for epoch in range(epochs_done, schedule.epochs):
         t0 = time.perf_counter()
         key_epoch, key_loop = jax.random.split(key_loop)
@@ -811,6 +815,12 @@ def train(environment, *, network_factory: Callable | None = None, run_dir: str 
                     "training_s": train_s, "hyperparameters": hp, "buffer": buffer_meta,
                     "env_state_saved": opts["save_env_state"], "jax": jax.__version__}
             write_state(state_dir, arrays, meta, opts["max_file_bytes"])
+        eval_return = metrics.get("eval/episode_reward", float("nan"))
+        if stop_return is not None and eval_return >= stop_return and epochs_done < schedule.epochs:
+            reached = True
+            log(f"SAC: eval return {eval_return:.1f} >= {stop_return:.1f} at env step {step}: stopping"
+                + ("; state saved" if state_dir is not None else ""))
+            break
         if budget_s is not None and time.perf_counter() - start > budget_s and epochs_done < schedule.epochs:
             stopped = True
             log(f"SAC: time budget of {budget_s:.0f} s reached at env step {step}"
@@ -819,7 +829,7 @@ def train(environment, *, network_factory: Callable | None = None, run_dir: str 
     return SacOutcome(params=jax.device_get((ts.normalizer_params, ts.policy_params)),
                       train_state=jax.device_get(ts), env_steps=schedule.env_steps_after(epochs_done),
                       epochs_done=epochs_done, schedule=schedule, stopped_by_budget=stopped,
-                      resumed_from=resumed_from, metrics=metrics)
+                      resumed_from=resumed_from, metrics=metrics, stopped_by_return=reached)
 
 
 def reduce_state(run_dir: str, out_state_dir: str, *, buffer_keep: int | None = None,

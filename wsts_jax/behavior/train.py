@@ -144,7 +144,7 @@ def train_behavior_policy(env_name: str, physics: str | None = "gym", algo: str 
                           train_kwargs: dict | None = None, out_dir: str | None = None,
                           budget_s: float | None = None, num_evals: int = 40, seed: int = 0,
                           network: dict | None = None, env=None, log=print,
-                          run_dir: str | None = None) -> TrainResult:
+                          run_dir: str | None = None, stop_return: float | None = None) -> TrainResult:
     """Train a behaviour policy with Brax's ``ppo.train`` or :func:`wsts_jax.behavior.sac.train` and keep every
     evaluation's snapshot.
 
@@ -158,6 +158,8 @@ def train_behavior_policy(env_name: str, physics: str | None = "gym", algo: str 
         ``save_env_state``, ``max_file_bytes`` (``sac.STATE_OPTIONS``); any other name is an ``InputError``.
       out_dir: if given, every snapshot is saved under ``<out_dir>/snapshots/step_<step>/`` (policy layout).
       budget_s: wall-time box of this call; ``None`` runs to ``num_timesteps``.
+      stop_return: this call stops at the first evaluation whose mean return is at least this (SAC: its state
+        saved, so that a later call may go on).
       num_evals: Brax's ``num_evals`` (snapshots = evaluations, the initial one included).
       seed: Brax's seed.
       network: the factory keyword arguments (``PPO_NETWORK`` / ``SAC_NETWORK`` by default).
@@ -217,7 +219,9 @@ def train_behavior_policy(env_name: str, physics: str | None = "gym", algo: str 
                 os.fsync(f.fileno())
         log(f"[{env_name}/{algo}] step {step:>10d}  eval return {_metric(metrics, 'eval/episode_reward'):9.1f}"
             f"  t {time.perf_counter() - start:6.1f}s")
-        if algo == "ppo" and budget_s is not None and step > 0 and time.perf_counter() - start > budget_s:
+        if algo == "ppo" and step > 0 and (
+                (budget_s is not None and time.perf_counter() - start > budget_s)
+                or (stop_return is not None and _metric(metrics, "eval/episode_reward") >= stop_return)):
             raise _BudgetReached
 
     def policy_params_fn(step, make_policy, params):
@@ -241,8 +245,9 @@ def train_behavior_policy(env_name: str, physics: str | None = "gym", algo: str 
 
         outcome = sac_loop.train(
             env.brax_env, network_factory=pol.network_factory(config), run_dir=run_dir, progress_fn=progress_fn,
-            params_fn=params_fn if run_dir is None else None, budget_s=budget_s, log=log, **kwargs)
-        stopped = outcome.stopped_by_budget
+            params_fn=params_fn if run_dir is None else None, budget_s=budget_s, stop_return=stop_return, log=log,
+            **kwargs)
+        stopped = outcome.stopped_by_budget or outcome.stopped_by_return
     wall = time.perf_counter() - start
     if run_dir is not None:  # every call's snapshots, from the checkpoints and the progress log
         result = dataclasses.replace(load_run(run_dir), stopped_by_budget=stopped)
