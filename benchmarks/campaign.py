@@ -34,8 +34,9 @@ ENVS = ("hopper", "walker2d", "halfcheetah")
 #: The policies stage is done for an env when its expert reaches this fraction of D4RL's expert return.
 EXPERT_FRACTION = 0.8
 #: A policies call stops training at this fraction (``STOP_RETURN``): a margin over the target for the levels'
-#: evaluation in ``gym`` physics over 128 episodes, where training evaluates in ``gym-fast`` over 64.
-STOP_FRACTION = 0.84
+#: evaluation in ``gym`` physics over 128 episodes, where training evaluates in ``gym-fast`` over 64 (the two
+#: agreed to 1 in 8,700 on halfcheetah's call 1).
+STOP_FRACTION = 0.81
 
 
 @dataclass
@@ -115,14 +116,16 @@ def policy_progress(root: str = ROOT) -> dict[str, PolicyProgress]:
 #: Folder (under the campaign's root) of the resumable SAC runs, one ``<env>_run.tar.gz`` each (:func:`pack_run`).
 RUNS = "runs"
 
-#: Per env, the settings of its policies calls: the same each call, as a resumed run must keep its
+#: Per env, the settings of its policies calls (the levels follow in the same call when the target return stops
+#: training with time left): the same each call, as a resumed run must keep its
 #: hyperparameters (``num_timesteps`` is an upper bound; the 80% target usually ends the run first). One env a
 #: call: without MPS the kernels of several processes do not overlap on a GPU. An evaluation (and a snapshot)
 #: every ~30k env steps, so that the snapshots up to ``medium`` (medium-replay's policies) are more than one.
 #: Rates measured with Brax's SAC on an H200, alone (2026-12-21): halfcheetah 128 envs x 64 updates ~3,400 env
 #: steps/s; hopper and walker2d 256 x 128 ~1,850 once they stand (~450 in the first 100k steps).
 POLICY_CALLS = {
-    env: f"STAGE=policies ENVS={env} MAX_T=3000000 {settings} STOP_RETURN={STOP_FRACTION * D4RL_REF[env][1]:.0f}"
+    env: f'STAGE="policies levels" ENVS={env} MAX_T=3000000 {settings} '
+         f"STOP_RETURN={STOP_FRACTION * D4RL_REF[env][1]:.0f}"
     for env, settings in (("halfcheetah", "NUM_EVALS=101 NUM_ENVS=128 UPDATES=64"),
                           ("hopper", "NUM_EVALS=91 NUM_ENVS=256 UPDATES=128"),
                           ("walker2d", "NUM_EVALS=91 NUM_ENVS=256 UPDATES=128"))

@@ -13,7 +13,7 @@
 #       (python -m benchmarks.campaign pack: progress, the checkpoints a level may use, a reduced state), to be
 #       committed as benchmarks/results/campaign/runs/<env>_run.tar.gz.
 #
-#   STAGE=levels ENVS=hopper bash benchmarks/campaign.sh
+#   STAGE=levels ENVS=hopper bash benchmarks/campaign.sh       (STAGE="policies levels": both, levels on this call's run)
 #       The D4RL levels of a committed run (runs/<env>_run.tar.gz, or RUN_ARCHIVE=...): random / medium / expert
 #       over 128 episodes in gym physics, the policy tree. Returns <env>_policies.tar.gz, <env>_returns.png and
 #       levels_results.json (ship the tree as wsts_jax/assets/policies/<env>/).
@@ -33,11 +33,22 @@
 #       and the dataset's digests.
 set -u
 source benchmarks/gpu_env.sh
-STAGE=${STAGE:?set STAGE (policies, levels, tt or plan)}
+STAGE=${STAGE:?set STAGE (policies, levels, tt or plan; several, space-separated, run in turn)}
 CAMPAIGN=benchmarks/results/campaign
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
+# Several stages in one call (STAGE="policies levels"): a later stage starts only with LATER_MIN_S of CALL_S left,
+# and its time box is what is left.
+CALL_S=${CALL_S:-570}; LATER_MIN_S=${LATER_MIN_S:-240}
+first_stage=1
 
-case "$STAGE" in
+for stage in $STAGE; do
+if [ "$first_stage" != 1 ]; then
+  left=$((CALL_S - SECONDS))
+  if [ "$left" -lt "$LATER_MIN_S" ]; then echo "== $stage: skipped, ${left} s left of CALL_S=$CALL_S"; break; fi
+  TOTAL_S=$left
+fi
+first_stage=0
+case "$stage" in
 policies)
   ENVS=${ENVS:?set ENVS (one env a call: python -m benchmarks.campaign next)}
   # The levels (random / medium / expert over 128 episodes, the policy tree) are made afterwards on any machine:
@@ -75,6 +86,7 @@ levels)
   mkdir -p /tmp/levels_runs
   for env in $ENVS; do
     archive=${RUN_ARCHIVE:-$CAMPAIGN/runs/${env}_run.tar.gz}
+    [ -z "${RUN_ARCHIVE:-}" ] && [ -f "$OUT/${env}_run.tar.gz" ] && archive=$OUT/${env}_run.tar.gz  # this call's
     python3 -m benchmarks.campaign unpack "$archive" /tmp/levels_runs || exit 1
     timeout "${TOTAL_S:-540}" python3 -m benchmarks.gen_datasets --out "$OUT" --envs "$env" --algo sac \
         --from-run /tmp/levels_runs --physics gym --eval-episodes 128 2>&1 | grep -v -i warning | tail -20
@@ -116,5 +128,6 @@ plan)
   done
   ls -la "$OUT"
   ;;
-*) echo "campaign.sh: unknown STAGE=$STAGE (known: policies, levels, tt, plan)" >&2; exit 2 ;;
+*) echo "campaign.sh: unknown stage $stage (known: policies, levels, tt, plan)" >&2; exit 2 ;;
 esac
+done
