@@ -213,8 +213,10 @@ def test_a_run_killed_mid_save_resumes_to_the_uninterrupted_result(tmp_path):
     proc = subprocess.run([sys.executable, "-c", KILLED_RUN, out], cwd=root, env=env, capture_output=True, text=True)
     assert proc.returncode == -9, proc.stderr[-2000:]
     state = out + ".state"
+    # the state of step 4 and the half-made one of step 8 (looked at first: opening the folder's orbax manager,
+    # as load_meta does, clears the half-made one away in a thread of its own)
+    assert len(os.listdir(state)) == 2
     assert resume.load_meta(state)["steps_done"] == 4 and json.load(open(out))["steps_done"] == 4
-    assert len(os.listdir(state)) == 2  # the state of step 4 and the half-made one of step 8
     with pytest.raises(ValueError, match="other settings"):  # named as such before the arrays' shapes are checked
         evaluate(toy_model(), TINY_PLAN, dataclasses.replace(SHARED_CFG, n_seeds=2), out, **kw)
     logs = []
