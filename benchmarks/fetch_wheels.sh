@@ -23,7 +23,7 @@ EOF
 )
 # Only what importing mujoco, mjx, brax's envs and training parts needs: pyopengl (rendering), websockets and
 # tensorboardx (brax's viewer and logging) stay behind, 3.4 MB less in the 64 MiB that travels to a call.
-extra="glfw trimesh ml-collections farama-notifications importlib-resources"
+extra="glfw trimesh ml-collections farama-notifications importlib-resources flatbuffers"
 platforms="--platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64
            --platform manylinux2014_x86_64 --platform manylinux1_x86_64"
 # shellcheck disable=SC2086

@@ -44,6 +44,7 @@ from wsts_jax.evaluation.stats import normalized_score
 from wsts_jax.io import content_digest, write_json_atomic
 from wsts_jax.model.checkpoint import TrainedModel
 from wsts_jax.planning.planners import make_gpt_planner
+from wsts_jax.program_cache import StoredProgram
 from wsts_jax.sharding import batch_mesh, map_over_batch, padded_size, replicate, shard_batch
 from wsts_jax.types import TokenLayout
 
@@ -284,6 +285,11 @@ def _compiled(env_key: tuple, layout: TokenLayout, discretizer_key: tuple, plann
     # each device runs the rollout on its own episodes, as compiled for one device (no collective, no gather)
     run_chunk = jax.jit(map_over_batch(make_rollout(env, layout, discretizer, make_plan,
                                                     planner_cfg.context_transitions, chunk_steps), mesh))
+    if mesh.devices.size == 1:  # stored traced programs: a warm start neither traces nor compiles them
+        key = repr((env_key, layout, hashlib.sha256(data).hexdigest(), shape, kind, planner_cfg, model_config,
+                    float(temperature), chunk_steps))
+        init = StoredProgram("rollout_init", init, key)
+        run_chunk = StoredProgram("rollout_chunk", run_chunk, key)
     return init, run_chunk
 
 
