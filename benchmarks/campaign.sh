@@ -22,7 +22,9 @@
 #       One TT: the dataset generated from the shipped policies (wsts-jax generate, D4RL's size; its sha256 must
 #       equal the one in results/campaign/datasets.json when that records it), then TT's config trained for
 #       TT_BUDGET_S more seconds, resumed from this machine's /tmp/tt/<NAME> or from the committed
-#       results/campaign/models/<NAME>/train_state.tgz.part-*. Returns <NAME>_model.tar.gz (the exported model
+#       results/campaign/models/<NAME>/train_state.tgz.part-*; the model is exported with its weights rounded to
+#       PARAMS_DTYPE (default bfloat16: nine committed models in ~24 MB, not 48; calibration.json records the
+#       float32 model's NLL beside the rounded one's). Returns <NAME>_model.tar.gz (the exported model
 #       at the step reached: model.json, discretizer, params, calibration, train.json, metrics) and the training
 #       state in parts of 15 MiB (<NAME>_state.tgz.part-aa, ...).
 #
@@ -110,7 +112,7 @@ tt)
   fi
   preset=(--preset "${PRESET-$NAME}"); [ -z "${PRESET-$NAME}" ] && preset=()
   timeout "${TOTAL_S:-560}" python3 -m wsts_jax.cli train --dataset "$data" --out "$model" "${preset[@]}" \
-      --time-budget-s "$TT_BUDGET_S" --no-progress ${TT_FLAGS:-} 2>&1 | grep -v -i warning | tail -12
+      --time-budget-s "$TT_BUDGET_S" --params-dtype "${PARAMS_DTYPE:-bfloat16}" --no-progress ${TT_FLAGS:-} 2>&1 | grep -v -i warning | tail -12
   (cd "$model" && tar -czf "$OUT/${NAME}_model.tar.gz" --exclude=train_state .)
   (cd "$model" && tar -cz train_state | split -b 15M - "$OUT/${NAME}_state.tgz.part-")
   ls -la "$OUT"

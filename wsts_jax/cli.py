@@ -133,7 +133,8 @@ def cmd_train(args) -> int:
     train_cfg = config_from_args(TrainConfig, args, train_base, prefix="train-")
     args.devices = args.devices or None
     train(args.dataset, args.out, data_cfg, model_cfg, train_cfg, progress=not args.no_progress,
-          stop_after=args.stop_after, time_budget_s=args.time_budget_s, n_devices=args.devices)
+          stop_after=args.stop_after, time_budget_s=args.time_budget_s, n_devices=args.devices,
+          params_dtype=args.params_dtype)
     return 0
 
 
@@ -301,6 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stop-after", type=int, help="checkpoint and stop after this many steps (resumable)")
     p.add_argument("--time-budget-s", type=float, help="end training early after this wall time, then export")
     p.add_argument("--devices", type=int, default=1, help="data parallelism over this many devices (0: all)")
+    p.add_argument("--params-dtype", choices=configs.PARAMS_DTYPES, default=None,
+                   help="export the weights rounded to this dtype (bfloat16: half the bytes; the calibration is "
+                        "the rounded model's, calibration.json also records the float32 NLL)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_args(p, DataConfig, prefix="data-")
     add_config_args(p, ModelConfig, prefix="model-", skip=("obs_dim", "act_dim", "n_bins", "seq_transitions"))

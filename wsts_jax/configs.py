@@ -274,6 +274,11 @@ D4RL_SIZES: dict[str, int | dict[str, int]] = {
 _OBS_ACT = {"hopper": (11, 3), "walker2d": (17, 6), "halfcheetah": (17, 6)}
 
 
+#: Dtypes a model's floating parameters may be stored in (``TrainedModel.save(params_dtype=...)``,
+#: ``wsts-jax train --params-dtype``).
+PARAMS_DTYPES = ("float32", "bfloat16", "float16")
+
+
 def split_dataset_name(name: str) -> tuple[str, str]:
     """``'hopper-medium-replay'`` -> ``('hopper', 'medium-replay')``; a clear error for anything else."""
     name = name.removesuffix("-v2")

@@ -2,12 +2,16 @@
 
 Layout of a model directory::
 
-    model.json          {"model": ModelConfig, "temperature": float, "metadata": {...}}
+    model.json          {"model": ModelConfig, "temperature": float, "metadata": {...}, "params_dtype": ...}
     discretizer.npz     bin edges [T, N + 1]      (+ discretizer.json)
     params/             orbax checkpoint of the parameter tree
 
 ``train`` writes this layout (plus its resumable ``train_state/``), ``import-tt`` writes the same, and every
 command that needs a model reads it with :func:`load_model`. Nothing is pickled.
+
+``params_dtype`` (optional, e.g. ``"bfloat16"``): the floating parameters are stored rounded to it, half the bytes
+of float32 for a model that must travel or be committed; :func:`load_model` reads them back as float32, so the
+loaded model is the rounded one, computing as any other.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wsts_jax.configs import ModelConfig, from_dict, to_dict
+from wsts_jax.configs import PARAMS_DTYPES, ModelConfig, from_dict, to_dict
 from wsts_jax.data.discretizer import Discretizer
 from wsts_jax.errors import InputError
 from wsts_jax.io import fsync_path, write_json_atomic
@@ -93,6 +97,22 @@ def check_params(config: ModelConfig, params, where: str) -> None:
                              f"expects {list(shape)} ({config})")
 
 
+def round_params(params, dtype: str | None):
+    """``params`` with every floating leaf rounded to ``dtype`` and back to float32 (numpy): the values a model
+    stored with ``params_dtype=dtype`` loads with. ``None``: unchanged."""
+    if dtype is None:
+        return params
+    if dtype not in PARAMS_DTYPES:
+        raise ValueError(f"params_dtype {dtype!r}: expected one of {list(PARAMS_DTYPES)}")
+    return jax.tree_util.tree_map(lambda x: _cast_float(x, dtype).astype(np.float32)
+                                  if jnp.issubdtype(np.asarray(x).dtype, jnp.floating) else x, params)
+
+
+def _cast_float(x, dtype: str) -> np.ndarray:
+    x = np.asarray(x)
+    return x.astype(jnp.dtype(dtype)) if jnp.issubdtype(x.dtype, jnp.floating) else x
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainedModel:
     """A GPT with its discretizer and calibrated temperature, ready for the planners.
@@ -131,12 +151,21 @@ class TrainedModel:
             raise InputError(f"token ids must lie in 0..{self.config.n_bins} (the last is the stop token)")
         return _forward(self.config, self.params, tokens)
 
-    def save(self, directory: str) -> str:
+    def save(self, directory: str, params_dtype: str | None = None) -> str:
+        """Write the model directory (module docstring); ``params_dtype`` stores the floating parameters rounded
+        to that dtype (e.g. ``"bfloat16"``)."""
         os.makedirs(directory, exist_ok=True)
         self.discretizer.save(directory)
-        save_params(os.path.join(directory, PARAMS_DIR), self.params)
-        write_json_atomic(os.path.join(directory, MODEL_JSON), {
-            "model": to_dict(self.config), "temperature": float(self.temperature), "metadata": self.metadata})
+        params = self.params
+        if params_dtype is not None:
+            if params_dtype not in PARAMS_DTYPES:
+                raise ValueError(f"params_dtype {params_dtype!r}: expected one of {list(PARAMS_DTYPES)}")
+            params = jax.tree_util.tree_map(lambda x: _cast_float(x, params_dtype), params)
+        save_params(os.path.join(directory, PARAMS_DIR), params)
+        meta = {"model": to_dict(self.config), "temperature": float(self.temperature), "metadata": self.metadata}
+        if params_dtype is not None:
+            meta["params_dtype"] = str(jnp.dtype(params_dtype))
+        write_json_atomic(os.path.join(directory, MODEL_JSON), meta)
         return directory
 
 
@@ -172,6 +201,9 @@ def read_model_json(directory: str) -> dict:
     for key, (kind, name) in expected.items():
         if key in meta and (not isinstance(meta[key], kind) or isinstance(meta[key], bool)):
             raise InputError(f"{path}: key {key!r}: expected {name}, got {meta[key]!r}")
+    if meta.get("params_dtype", "float32") not in PARAMS_DTYPES:
+        raise InputError(f"{path}: key 'params_dtype': expected one of {list(PARAMS_DTYPES)}, got "
+                         f"{meta['params_dtype']!r}")
     return meta
 
 
@@ -188,5 +220,7 @@ def load_model(directory: str) -> TrainedModel:
                          f"bins] but the model expects [{config.transition_dim}, {config.n_bins}]")
     params = load_params(os.path.join(directory, PARAMS_DIR))
     check_params(config, params, f"{directory} ({MODEL_JSON} + {PARAMS_DIR}/)")
+    if meta.get("params_dtype") is not None:  # stored rounded: computed with as float32, as trained
+        params = jax.tree_util.tree_map(lambda x: _cast_float(x, "float32"), params)
     return TrainedModel(config=config, params=params, discretizer=discretizer,
                         temperature=float(meta["temperature"]), metadata=meta.get("metadata", {}))

@@ -39,7 +39,7 @@ from wsts_jax.data import (
 from wsts_jax.data.dataset import D4RL_REQUIRED_KEYS
 from wsts_jax.errors import InputError
 from wsts_jax.io import content_digest, write_json_atomic, write_text_atomic
-from wsts_jax.model.checkpoint import TrainedModel
+from wsts_jax.model.checkpoint import TrainedModel, round_params
 from wsts_jax.model.gpt import GPT, init_params
 from wsts_jax.sharding import batch_mesh, replicate
 from wsts_jax.training import calibration
@@ -135,7 +135,8 @@ def holdout_windows(holdout_eps, discretizer: Discretizer, seq_transitions: int,
 def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = DataConfig(),
           model_cfg: ModelConfig | None = None, train_cfg: TrainConfig = TrainConfig(), progress: bool = True,
           calibration_windows: int = 512, log=print, stop_after: int | None = None,
-          time_budget_s: float | None = None, n_devices: int | None = 1) -> TrainedModel | None:
+          time_budget_s: float | None = None, n_devices: int | None = 1,
+          params_dtype: str | None = None) -> TrainedModel | None:
     """Train TT's GPT on an offline dataset, resumably. Returns the calibrated :class:`TrainedModel`.
 
     ``stop_after``: checkpoint and return ``None`` once this many steps are done (a time-boxed or interrupted
@@ -143,6 +144,9 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
     ``time_budget_s``: end training early once this much wall time has passed in this call, then calibrate and
     export the model as usual; ``metadata["stopped_early"]`` records the step reached of the planned total.
     ``n_devices``: data parallelism over this many devices (None: all visible); the batch must divide evenly.
+    ``params_dtype``: export the parameters rounded to this dtype (e.g. ``"bfloat16"``, half the bytes): the
+    calibration (temperature, held-out NLL) is of the rounded model, and ``calibration.json`` also records the
+    float32 model's NLL (``nll_after_float32``), the rounding's cost.
     """
     from tqdm.auto import tqdm
 
@@ -236,25 +240,34 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
         manager.wait_until_finished()
 
     report = {"temperature": 1.0}
+    params = round_params(jax.device_get(state.params), params_dtype)
     if holdout_eps.n_episodes > 0:
         inputs, targets, mask = holdout_windows(holdout_eps, discretizer, data_cfg.seq_transitions,
                                                 calibration_windows, data_cfg.max_path_length)
-        logits = jax.jit(lambda p, x: model.apply({"params": p}, x))(state.params, inputs)
+        forward = jax.jit(lambda p, x: model.apply({"params": p}, x))
         # calibrate on real tokens only: the stop padding after an episode's end is trivially predictable
-        flat_logits, flat_targets = logits.reshape(-1, logits.shape[-1]), targets.reshape(-1)
+        flat_targets = targets.reshape(-1)
         real = np.asarray((flat_targets != model_cfg.n_bins) & mask.reshape(-1))
-        report = calibration.calibration_report(flat_logits[real], flat_targets[real])
-        report["holdout/loss"] = float(eval_loss(state.params, model, inputs, targets, mask, weights))
+
+        def report_of(p):
+            logits = forward(p, inputs)
+            return calibration.calibration_report(logits.reshape(-1, logits.shape[-1])[real], flat_targets[real])
+
+        report = report_of(params)
+        report["holdout/loss"] = float(eval_loss(params, model, inputs, targets, mask, weights))
+        if params_dtype is not None:
+            report["params_dtype"] = params_dtype
+            report["nll_after_float32"] = report_of(state.params)["nll_after"]
         write_json_atomic(os.path.join(out_dir, "calibration.json"), report)
         log(f"[train] calibration: temperature {report['temperature']:.3f}, NLL {report['nll_before']:.4f} -> "
             f"{report['nll_after']:.4f}, ECE {report['ece_before']:.4f} -> {report['ece_after']:.4f}")
-    trained = TrainedModel(config=model_cfg, params=jax.device_get(state.params), discretizer=discretizer,
+    trained = TrainedModel(config=model_cfg, params=params, discretizer=discretizer,
                            temperature=report["temperature"],
                            metadata={"dataset": dataset_path, "env_name": dataset.env_name, "steps": int(state.step),
                                      "value_discount": data_cfg.discount,
                                      "calibration": report, "stopped_early": stopped_early,
                                      "reference_returns": _reference_returns(dataset)})
-    trained.save(out_dir)
+    trained.save(out_dir, params_dtype=params_dtype)
     return trained
 
 
