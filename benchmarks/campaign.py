@@ -27,6 +27,8 @@ import tarfile
 import tempfile
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from wsts_jax.envs.registry import D4RL_REF
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "campaign")
@@ -88,20 +90,55 @@ def _curve_from_run(path: str) -> tuple[str, list[tuple[int, float]]]:
     return env, curve
 
 
-def policy_progress(root: str = ROOT) -> dict[str, PolicyProgress]:
-    """Each env's best committed behaviour policy (see :class:`PolicyProgress`)."""
-    progress = {env: PolicyProgress(env) for env in ENVS}
+def policy_curves(root: str = ROOT, usable_only: bool = True) -> list[tuple[str, str, list[tuple[int, float]]]]:
+    """(env, file, [(env step, eval return)]) of every committed training call. ``usable_only``: a call killed
+    before it wrote its policies (a curve but no snapshot to use) gives an empty curve."""
     curves: list[tuple[str, str, list[tuple[int, float]]]] = []
     for path in sorted(glob.glob(os.path.join(root, "policies_*", "policies_results.json"))):
         for env, curve in _curve_from_results(path).items():
-            # a run killed before it wrote its policies left a curve but no snapshot to use
             kept = os.path.exists(os.path.join(os.path.dirname(path), f"{env}_policies.tar.gz"))
-            curves.append((env, path, curve if kept else []))
+            curves.append((env, path, curve if kept or not usable_only else []))
     runs = glob.glob(os.path.join(root, "policies_*", "*_run.tar.gz")) + glob.glob(os.path.join(root, RUNS, "*"))
     for path in sorted(p for p in runs if p.endswith("_run.tar.gz")):
         env, curve = _curve_from_run(path)
         curves.append((env, path, curve))
-    for env, path, curve in curves:
+    return curves
+
+
+def plot_curves(out: str, root: str = ROOT) -> str:
+    """One panel per env: every committed call's evaluation return against env steps, and the target."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(ENVS), figsize=(5 * len(ENVS), 3.8))
+    curves = policy_curves(root, usable_only=False)
+    for ax, env in zip(axes, ENVS, strict=True):
+        for name, path, curve in curves:
+            if name == env and curve:
+                steps, returns = zip(*curve, strict=True)
+                ax.plot(np.asarray(steps) / 1e6, returns, marker=".", label=os.path.relpath(path, root))
+        target = EXPERT_FRACTION * D4RL_REF[env][1]
+        ax.axhline(target, color="k", ls="--", lw=1, label=f"target: {EXPERT_FRACTION:.0%} of D4RL's expert")
+        ax.set_ylim(top=max(ax.get_ylim()[1], 1.1 * target))
+        ax.set(title=env, xlabel="env steps (millions)", ylabel="evaluation return")
+        ax.legend(fontsize=7, loc="upper left")
+        ax.grid(alpha=0.3)
+    fig.suptitle("Behaviour policies: SAC training curves of the committed calls (Brax evaluation, 64 episodes)")
+    fig.tight_layout()
+    from wsts_jax.io import atomic_path
+
+    with atomic_path(out, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return out
+
+
+def policy_progress(root: str = ROOT) -> dict[str, PolicyProgress]:
+    """Each env's best committed behaviour policy (see :class:`PolicyProgress`)."""
+    progress = {env: PolicyProgress(env) for env in ENVS}
+    for env, path, curve in policy_curves(root):
         if env not in progress or not curve:
             continue
         rec = progress[env]
@@ -112,6 +149,9 @@ def policy_progress(root: str = ROOT) -> dict[str, PolicyProgress]:
             rec.best_return, rec.best_source = ret, f"{os.path.relpath(path, root)} @ step {step}"
     return progress
 
+
+#: The training curves of every committed policies call (``python -m benchmarks.campaign curves``).
+CURVES_PNG = "policies_curves.png"
 
 #: Folder (under the campaign's root) of the resumable SAC runs, one ``<env>_run.tar.gz`` each (:func:`pack_run`).
 RUNS = "runs"
@@ -358,10 +398,11 @@ def status_lines(root: str = ROOT) -> list[str]:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("what", choices=("status", "next", "pack", "unpack", "digest", "annotate"))
+    parser.add_argument("what", choices=("status", "next", "pack", "unpack", "digest", "annotate", "curves"))
     parser.add_argument("paths", nargs="*",
                         help="pack: RUN_DIR OUT.tar.gz; unpack: ARCHIVE RUNS_DIR; digest: NAME DATASET.hdf5; "
-                             "annotate: RESULT.json MODEL_DIR")
+                             "annotate: RESULT.json MODEL_DIR; curves: OUT.png (default: the campaign's "
+                             "policies_curves.png)")
     parser.add_argument("--commit", default=os.environ.get("COMMIT", "unknown"), help="annotate: the commit run")
     parser.add_argument("--root", default=ROOT, help="the campaign's results folder")
     parser.add_argument("--no-state", action="store_true", help="pack: leave the saved state out (a finished run)")
@@ -370,6 +411,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"{args.what} takes two paths")
     if args.what == "status":
         print("\n".join(status_lines(args.root)))
+    elif args.what == "curves":
+        print(plot_curves(args.paths[0] if args.paths else os.path.join(args.root, CURVES_PNG), args.root))
     elif args.what == "next":
         print(next_command(policy_progress(args.root), args.root))
     elif args.what == "pack":

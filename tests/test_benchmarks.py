@@ -284,3 +284,13 @@ def test_bench_suite_names_its_cases_and_their_flags():
     bad = subprocess.run(["bash", "benchmarks/bench.sh"], cwd=root, env=dict(env, CASES="planning nope"),
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "unknown case 'nope'" in bad.stderr
+
+
+def test_campaign_curves_plot_every_committed_call(tmp_path):
+    from benchmarks import campaign
+
+    curves = campaign.policy_curves(usable_only=False)
+    assert {env for env, _, curve in curves if curve} == set(campaign.ENVS)  # calls 1-6 are committed
+    out = campaign.plot_curves(str(tmp_path / "curves.png"))
+    with open(out, "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
