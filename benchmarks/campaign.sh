@@ -21,7 +21,8 @@
 #   STAGE=tt NAME=hopper-medium-replay TT_BUDGET_S=420 bash benchmarks/campaign.sh
 #       One TT: the dataset generated from the shipped policies (wsts-jax generate, D4RL's size; its sha256 must
 #       equal the one in results/campaign/datasets.json when that records it), then TT's config trained for
-#       TT_BUDGET_S more seconds, resumed from this machine's /tmp/tt/<NAME> or from the committed
+#       TT_BUDGET_S more seconds (STAGE="tt plan": then plan with it in the same call), resumed from this
+#       machine's /tmp/tt/<NAME> or from the committed
 #       results/campaign/models/<NAME>/train_state.tgz.part-*; the model is exported with its weights rounded to
 #       PARAMS_DTYPE (default bfloat16: nine committed models in ~24 MB, not 48; calibration.json records the
 #       float32 model's NLL beside the rounded one's). Returns <NAME>_model.tar.gz (the exported model
@@ -116,6 +117,7 @@ tt)
   (cd "$model" && tar -czf "$OUT/${NAME}_model.tar.gz" --exclude=train_state .)
   (cd "$model" && tar -cz train_state | split -b 15M - "$OUT/${NAME}_state.tgz.part-")
   ls -la "$OUT"
+  [ -f "$model/model.json" ] && MODEL=${MODEL:-$model}  # STAGE="tt plan": plan with the model just trained
   ;;
 plan)
   NAME=${NAME:?set NAME}; PLANNER=${PLANNER:?set PLANNER (embs or wsts)}; TAG=${TAG:-default}
@@ -125,6 +127,7 @@ plan)
   timeout "${TOTAL_S:-560}" python3 -m wsts_jax.cli evaluate --model "${MODEL:-$CAMPAIGN/models/$NAME}" "${preset[@]}" \
       --planner "$PLANNER" "${deltas[@]}" --out "$out" --no-progress ${EVAL_FLAGS:-} 2>&1 | grep -v -i warning | tail -12
   for f in /tmp/plan/"${NAME}_${PLANNER}_${TAG}"*.json; do
+    [ -f "$f" ] || { echo "== plan: evaluate wrote no result (above)"; break; }
     python3 -m benchmarks.campaign annotate "$f" "${MODEL:-$CAMPAIGN/models/$NAME}" --commit "${COMMIT:-unknown}"
     cp "$f" "$OUT/"
   done
