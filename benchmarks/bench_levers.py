@@ -9,6 +9,7 @@ contexts, compile apart, median of 5) in its own process, so that an XLA flag ap
 ``bf16-cache``     float32 compute over a bfloat16 KV cache (``--cache-dtype bfloat16``)
 ``split-k-off``    XLA's split-K GEMMs off (``--xla_gpu_experimental_force_split_k=1``)
 ``share-0/1``      the beams' base cache shared across the E expansions, or copied to each
+``autotune-0``     XLA's GPU autotuning off (``--xla_gpu_autotune_level=0``): the compile-time lever
 =================  ===========================================================================
 
 Writes every variant's cases as they finish (``--out``), and a summary: ms per planning call and the ratio to the
@@ -37,6 +38,7 @@ VARIANTS: dict[str, tuple[list[str], str]] = {
     "split-k-off": ([], "--xla_gpu_experimental_force_split_k=1"),
     "share-1": (["--share-prefix", "1"], ""),
     "share-0": (["--share-prefix", "0"], ""),
+    "autotune-0": ([], "--xla_gpu_autotune_level=0"),
 }
 
 
