@@ -125,7 +125,8 @@ def plot_curves(out: str, root: str = ROOT) -> str:
         ax.set(title=env, xlabel="env steps (millions)", ylabel="evaluation return")
         ax.legend(fontsize=7, loc="upper left")
         ax.grid(alpha=0.3)
-    fig.suptitle("Behaviour policies: SAC training curves of the committed calls (Brax evaluation, 64 episodes)")
+    fig.suptitle("Behaviour policies: SAC training curves of the committed calls "
+                 "(the trainer's own evaluation: 64 episodes in the training physics)")
     fig.tight_layout()
     from wsts_jax.io import atomic_path
 
