@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from wsts_jax.cli import parse_export_at
 from wsts_jax.configs import DataConfig, ModelConfig, TrainConfig
 from wsts_jax.data import OfflineDataset
 from wsts_jax.errors import InputError
@@ -18,7 +19,7 @@ from wsts_jax.model.checkpoint import load_model, load_params, save_params
 from wsts_jax.model.gpt import init_params
 from wsts_jax.training import calibration
 from wsts_jax.training.core import column_weights, decay_mask, learning_rate_schedule, schedule_steps, token_loss
-from wsts_jax.training.loop import _trim_metrics, train
+from wsts_jax.training.loop import _export_step, _trim_metrics, train
 
 TINY_MODEL = ModelConfig(n_layer=1, n_head=2, n_embd=32, dropout=0.0)
 TINY_DATA = DataConfig(n_bins=10, seq_transitions=3, holdout_fraction=0.2)
@@ -138,7 +139,13 @@ def test_resume_continues_the_same_run(tmp_path, trained):
     quiet = dict(progress=False, log=lambda *_: None)
     assert train(learnable_dataset(), out, TINY_DATA, TINY_MODEL, cfg, stop_after=100, **quiet) is None
     assert not os.path.exists(os.path.join(out, "model.json"))  # nothing exported from an unfinished run
+    # a milestone of the same run (a training-length study): half the schedule, exported, then on to its end
+    half = train(learnable_dataset(), out, TINY_DATA, TINY_MODEL, cfg, export_fraction=0.5, **quiet)
+    assert half.metadata["steps"] == 150
+    assert half.metadata["stopped_early"] == {"step": 150, "planned_steps": 300, "export_at": 150}
+    assert load_model(out).metadata["steps"] == 150
     resumed = train(learnable_dataset(), out, TINY_DATA, TINY_MODEL, cfg, **quiet)
+    assert resumed.metadata["steps"] == 300 and resumed.metadata["stopped_early"] is None
     for a, b in zip(jax.tree_util.tree_leaves(resumed.params), jax.tree_util.tree_leaves(model_full.params),
                     strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
@@ -146,6 +153,23 @@ def test_resume_continues_the_same_run(tmp_path, trained):
     again = [json.loads(line) for line in open(os.path.join(out, "metrics.jsonl"))]
     assert [e["step"] for e in again] == [e["step"] for e in full]
     np.testing.assert_allclose([e["train/loss"] for e in again], [e["train/loss"] for e in full], rtol=1e-5)
+
+
+def test_export_step_is_rounded_to_whole_calls_and_bad_values_are_named():
+    assert _export_step(300, 50, None, None) == 300
+    assert _export_step(300, 50, 120, None) == 150 and _export_step(300, 50, 1000, None) == 300
+    assert _export_step(300, 50, None, 0.1) == 50 and _export_step(300, 50, None, 1.0) == 300
+    with pytest.raises(InputError, match="give one of them"):
+        _export_step(300, 50, 100, 0.5)
+    with pytest.raises(InputError, match=r"export_fraction=1.5: expected a fraction in \(0, 1\]"):
+        _export_step(300, 50, None, 1.5)
+    with pytest.raises(InputError, match="export_at=0: expected a step >= 1"):
+        _export_step(300, 50, 0, None)
+    assert parse_export_at("10%") == {"export_fraction": 0.1} and parse_export_at("18400") == {"export_at": 18400}
+    assert parse_export_at(None) == {}
+    for junk in ("0%", "150%", "ten", "-3", "0"):
+        with pytest.raises(InputError, match=f"--export-at '{junk}': expected a step >= 1 or a percentage"):
+            parse_export_at(junk)
 
 
 def test_resume_with_other_settings_is_an_error(tmp_path, trained):

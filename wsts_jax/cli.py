@@ -134,8 +134,24 @@ def cmd_train(args) -> int:
     args.devices = args.devices or None
     train(args.dataset, args.out, data_cfg, model_cfg, train_cfg, progress=not args.no_progress,
           stop_after=args.stop_after, time_budget_s=args.time_budget_s, n_devices=args.devices,
-          params_dtype=args.params_dtype)
+          params_dtype=args.params_dtype, **parse_export_at(args.export_at))
     return 0
+
+
+def parse_export_at(text: str | None) -> dict:
+    """``--export-at``: ``"18400"`` -> ``{"export_at": 18400}``, ``"10%"`` -> ``{"export_fraction": 0.1}``."""
+    if text is None:
+        return {}
+    try:
+        if text.endswith("%"):
+            fraction = float(text[:-1]) / 100
+            if 0 < fraction <= 1:
+                return {"export_fraction": fraction}
+        elif int(text) >= 1:
+            return {"export_at": int(text)}
+    except ValueError:
+        pass
+    raise InputError(f"--export-at {text!r}: expected a step >= 1 or a percentage of the schedule in (0, 100]%")
 
 
 def parse_floats(flag: str, text: str, count: int | None = None, minimum: float | None = None) -> list[float]:
@@ -301,6 +317,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", help="D4RL dataset preset, e.g. hopper-medium-replay (TT's epochs and sizes)")
     p.add_argument("--stop-after", type=int, help="checkpoint and stop after this many steps (resumable)")
     p.add_argument("--time-budget-s", type=float, help="end training early after this wall time, then export")
+    p.add_argument("--export-at", metavar="STEP|PCT%",
+                   help="end training at this step or percentage of the schedule (e.g. 10%%), then export; the "
+                        "schedule stays the full run's, so a later call without it goes on (a training-length study)")
     p.add_argument("--devices", type=int, default=1, help="data parallelism over this many devices (0: all)")
     p.add_argument("--params-dtype", choices=configs.PARAMS_DTYPES, default=None,
                    help="export the weights rounded to this dtype (bfloat16: half the bytes; the calibration is "

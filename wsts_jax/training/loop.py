@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
 import os
 import time
 import warnings
@@ -136,13 +137,18 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
           model_cfg: ModelConfig | None = None, train_cfg: TrainConfig = TrainConfig(), progress: bool = True,
           calibration_windows: int = 512, log=print, stop_after: int | None = None,
           time_budget_s: float | None = None, n_devices: int | None = 1,
-          params_dtype: str | None = None) -> TrainedModel | None:
+          params_dtype: str | None = None, export_at: int | None = None,
+          export_fraction: float | None = None) -> TrainedModel | None:
     """Train TT's GPT on an offline dataset, resumably. Returns the calibrated :class:`TrainedModel`.
 
     ``stop_after``: checkpoint and return ``None`` once this many steps are done (a time-boxed or interrupted
     run; calling ``train`` again with the same arguments resumes and continues the same schedule).
     ``time_budget_s``: end training early once this much wall time has passed in this call, then calibrate and
     export the model as usual; ``metadata["stopped_early"]`` records the step reached of the planned total.
+    ``export_at`` / ``export_fraction`` (one or neither): end training at this step, or at this fraction of the
+    schedule's steps (rounded up to whole compiled calls), then calibrate and export as a time budget does; the
+    schedule is the full run's, so calling again without them goes on to its end (a training-length study's
+    milestones, each one a model of the same run).
     ``n_devices``: data parallelism over this many devices (None: all visible); the batch must divide evenly.
     ``params_dtype``: export the parameters rounded to this dtype (e.g. ``"bfloat16"``, half the bytes): the
     calibration (temperature, held-out NLL) is of the rounded model, and ``calibration.json`` also records the
@@ -164,6 +170,7 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
     warmup, final, total = schedule_steps(train_cfg, store.n_windows)
     chunk = max(1, min(train_cfg.steps_per_call, total))
     total = -(-total // chunk) * chunk  # whole compiled chunks
+    export_step = _export_step(total, chunk, export_at, export_fraction)
     mesh = batch_mesh(n_devices)  # device count and batch split checked before anything is written
     if train_cfg.batch_size % mesh.devices.size:
         raise InputError(f"batch size {train_cfg.batch_size} does not split over {mesh.devices.size} devices")
@@ -207,6 +214,10 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
     started = time.perf_counter()
     stopped_early = None
     while int(state.step) < total:
+        if int(state.step) >= export_step:
+            stopped_early = {"step": int(state.step), "planned_steps": total, "export_at": export_step}
+            log(f"[train] export step {export_step} reached at step {int(state.step)} of {total}")
+            break
         if time_budget_s is not None and time.perf_counter() - started > time_budget_s:
             stopped_early = {"step": int(state.step), "planned_steps": total, "time_budget_s": time_budget_s}
             log(f"[train] time budget reached at step {int(state.step)} of {total}")
@@ -269,6 +280,24 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
                                      "reference_returns": _reference_returns(dataset)})
     trained.save(out_dir, params_dtype=params_dtype)
     return trained
+
+
+def _export_step(total: int, chunk: int, export_at: int | None, export_fraction: float | None) -> int:
+    """The step at which ``train`` stops and exports: ``export_at`` or ``export_fraction`` of ``total``, rounded up
+    to whole ``chunk``s and capped at ``total`` (``total`` itself when neither is given)."""
+    if export_at is not None and export_fraction is not None:
+        raise InputError(f"export_at={export_at} and export_fraction={export_fraction}: give one of them")
+    if export_at is not None:
+        if isinstance(export_at, bool) or not isinstance(export_at, int | np.integer) or export_at < 1:
+            raise InputError(f"export_at={export_at!r}: expected a step >= 1")
+        target = int(export_at)
+    elif export_fraction is not None:
+        if not 0 < export_fraction <= 1:
+            raise InputError(f"export_fraction={export_fraction!r}: expected a fraction in (0, 1]")
+        target = math.ceil(export_fraction * total)
+    else:
+        return total
+    return min(total, -(-target // chunk) * chunk)
 
 
 def _reference_returns(dataset: OfflineDataset) -> list[float] | None:
