@@ -22,6 +22,7 @@ import argparse
 import glob
 import json
 import os
+import re
 import shutil
 import tarfile
 import tempfile
@@ -33,6 +34,9 @@ from wsts_jax.envs.registry import D4RL_REF
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "campaign")
 ENVS = ("hopper", "walker2d", "halfcheetah")
+#: Where ``land`` ships a levels call's policy tree.
+POLICY_ASSETS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "wsts_jax", "assets",
+                             "policies")
 #: The policies stage is done for an env when its expert reaches this fraction of D4RL's expert return.
 EXPERT_FRACTION = 0.8
 #: A policies call stops training at this fraction (``STOP_RETURN``): a margin over the target for the levels'
@@ -275,10 +279,12 @@ def check_digest(name: str, path: str, root: str = ROOT) -> tuple[str, str | Non
     return digest, recorded
 
 
-def annotate_result(result_path: str, model_dir: str, commit: str, root: str = ROOT) -> dict:
+def annotate_result(result_path: str, model_dir: str, commit: str, root: str = ROOT,
+                    dataset_record: str | None = None) -> dict:
     """Add what the campaign's result JSONs must record beside what ``evaluate`` writes: the commit (the GPU
     machine's copy has no .git: the caller passes it), the model's training-data digest (``train.json``) and the
-    dataset file's sha256 (``datasets.json``). Rewrites ``result_path`` atomically; returns the added fields."""
+    dataset file's sha256 (``datasets.json``, else ``dataset_record``: the ``digest`` line of the call's own tt
+    stage, for a dataset made in this call). Rewrites ``result_path`` atomically; returns the added fields."""
     from wsts_jax.io import write_json_atomic
 
     with open(result_path, encoding="utf-8") as f:
@@ -290,8 +296,13 @@ def annotate_result(result_path: str, model_dir: str, commit: str, root: str = R
     datasets = json.load(open(record_path, encoding="utf-8")) if os.path.isfile(record_path) else {}
     model_json = os.path.join(model_dir, "model.json")
     model_meta = json.load(open(model_json, encoding="utf-8"))["metadata"] if os.path.isfile(model_json) else {}
+    sha256 = datasets.get(name, {}).get("sha256")
+    if sha256 is None and dataset_record and os.path.isfile(dataset_record):
+        with open(dataset_record, encoding="utf-8") as f:
+            record = json.load(f)
+        sha256 = record.get("sha256") if record.get("name") == name else None
     added = {"commit": commit, "dataset_digest": train.get("dataset_digest"),
-             "dataset_sha256": datasets.get(name, {}).get("sha256"), "model_steps": model_meta.get("steps"),
+             "dataset_sha256": sha256, "model_steps": model_meta.get("steps"),
              "model_planned_steps": train.get("schedule", {}).get("total_steps"),
              "model_holdout_nll": model_meta.get("calibration", {}).get("nll_after")}
     write_json_atomic(result_path, {**result, "campaign": added})
@@ -312,6 +323,105 @@ def unpack_run(archive: str, runs_dir: str) -> str:
     return target
 
 
+def _replace_tree(src_tar: tarfile.TarFile, prefix: str, dest: str, keep=lambda name: False) -> None:
+    """Extract ``src_tar``'s entries under ``prefix`` into ``dest`` (made afresh, but for the entries ``keep``
+    names), through a temporary folder beside it, so that ``dest`` is never half written."""
+    parent = os.path.dirname(os.path.abspath(dest))
+    os.makedirs(parent, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=parent) as tmp:
+        members = [m for m in src_tar.getmembers() if prefix == "" or m.name == prefix.rstrip("/")
+                   or m.name.startswith(prefix)]
+        src_tar.extractall(os.path.join(tmp, "new"), members=members, filter="data")
+        new = os.path.join(tmp, "new", prefix)
+        if os.path.isdir(dest):
+            for name in os.listdir(dest):
+                if keep(name):
+                    shutil.move(os.path.join(dest, name), os.path.join(new, name))
+        old = os.path.join(tmp, ".old")
+        if os.path.isdir(dest):
+            os.rename(dest, old)
+        os.rename(new, dest)
+
+
+def land(call_dir: str, root: str = ROOT, policies_root: str = POLICY_ASSETS) -> list[str]:
+    """Put every file a ``campaign.sh`` call returned (``call_dir``) in its committed place; one line per file.
+
+    ``<env>_run.tar.gz`` -> ``runs/``; ``<env>_levels_results.json``, ``<env>_returns.png`` -> ``levels/``;
+    ``<env>_policies.tar.gz`` -> its tree replaces ``wsts_jax/assets/policies/<env>/``; ``<name>_model.tar.gz``
+    -> ``models/<name>/`` (with ``<name>_state.tgz.part-*`` beside it as ``train_state.tgz.part-*``, dropped once
+    the model is its schedule's end); ``<name>_dataset.json`` -> ``datasets.json``; ``<name>_<planner>_*.json``
+    -> ``results/`` (the study's earlier milestones: :func:`study_dir`).
+
+    Raises:
+      ValueError: a dataset's sha256 differs from the one ``datasets.json`` records.
+    """
+    from wsts_jax.io import write_json_atomic
+
+    lines = []
+    names = sorted(os.listdir(call_dir))
+    parts: dict[str, list[str]] = {}
+    for name in names:
+        src = os.path.join(call_dir, name)
+        if ".tgz.part-" in name:
+            parts.setdefault(name.split("_state.tgz.part-")[0], []).append(src)
+            continue
+        if name.endswith("_run.tar.gz"):
+            dest = os.path.join(root, RUNS, name)
+        elif name.endswith(("_levels_results.json", "_returns.png")):
+            dest = os.path.join(root, LEVELS, name)
+        elif name.endswith("_policies.tar.gz"):
+            env = name.removesuffix("_policies.tar.gz")
+            with tarfile.open(src) as tar:
+                _replace_tree(tar, f"{env}/", os.path.join(policies_root, env))
+            lines.append(f"{name} -> {os.path.join(policies_root, env)}/ (the shipped policies)")
+            continue
+        elif name.endswith("_model.tar.gz"):
+            model = name.removesuffix("_model.tar.gz")
+            dest_dir = os.path.join(root, MODELS, model)
+            with tarfile.open(src) as tar:
+                _replace_tree(tar, "", dest_dir, keep=lambda n: ".tgz.part-" in n)
+            lines.append(f"{name} -> {dest_dir}/")
+            continue
+        elif name.endswith("_dataset.json"):
+            with open(src, encoding="utf-8") as f:
+                record = json.load(f)
+            path = os.path.join(root, DATASETS_JSON)
+            datasets = json.load(open(path, encoding="utf-8")) if os.path.isfile(path) else {}
+            known = datasets.get(record["name"], {}).get("sha256")
+            if known is not None and known != record["sha256"]:
+                raise ValueError(f"{src}: sha256 {record['sha256']}, but {path} records {known} for {record['name']}")
+            env, kind = record["name"].split("-", 1)
+            datasets[record["name"]] = {"sha256": record["sha256"],
+                                        "command": f"wsts-jax generate --env {env} --dataset {kind} "
+                                                   f"--out {record['name']}.hdf5"}
+            write_json_atomic(path, dict(sorted(datasets.items())))
+            lines.append(f"{name} -> {path} ({record['name']}: {record['sha256'][:12]}...)")
+            continue
+        elif name.endswith(".json") and any(f"_{p}_" in name for p in PLAN_CALLS):
+            dest = os.path.join(study_dir(root) if _is_study_milestone(name) else os.path.join(root, RESULTS), name)
+        else:
+            lines.append(f"{name}: not a campaign file, left where it is")
+            continue
+        os.makedirs(os.path.dirname(dest), exist_ok=True)
+        shutil.copyfile(src, dest + ".tmp")
+        os.replace(dest + ".tmp", dest)
+        lines.append(f"{name} -> {dest}")
+    for model, srcs in parts.items():
+        dest_dir = os.path.join(root, MODELS, model)
+        os.makedirs(dest_dir, exist_ok=True)
+        for old in glob.glob(os.path.join(dest_dir, "train_state.tgz.part-*")):
+            os.remove(old)
+        rec = model_record(model, root)
+        if rec is not None and rec.finished:
+            lines.append(f"{model}: the schedule's end, its training state is not kept")
+            continue
+        for src in sorted(srcs):
+            dest = os.path.join(dest_dir, "train_state.tgz.part-" + src.rsplit(".tgz.part-", 1)[1])
+            shutil.copyfile(src, dest)
+        lines.append(f"{model}: training state ({len(srcs)} parts) -> {dest_dir}/train_state.tgz.part-*")
+    return lines
+
+
 #: Where the later stages' committed files go (under the campaign's root).
 LEVELS = "levels"  # <env>_levels_results.json (STAGE=levels; the tree itself is shipped in wsts_jax/assets)
 MODELS = "models"  # <env>-<kind>/ (STAGE=tt: model.json, params/, discretizer, calibration, train.json, ...)
@@ -321,6 +431,16 @@ KINDS = ("medium-replay", "medium", "medium-expert")
 CURVE_DATASET = "halfcheetah-medium-replay"
 #: The planners' calls per model: EM-BS, and WSTS over the delta sweep (the paper's delta is one of them).
 PLAN_CALLS = {"embs": "PLANNER=embs TAG=paper", "wsts": "PLANNER=wsts DELTAS=0.1,0.5,1,2,5 TAG=sweep"}
+
+
+#: The training-length study (issue 33, item 3): EM-BS on CURVE_DATASET's model at these milestones of TT's
+#: schedule (``wsts-jax train --export-at``), each a result tagged ``train<pct>``; the 100% one is EM-BS's result.
+STUDY = (("train10", "10%"), ("train30", "30%"), ("train100", "100%"))
+#: bf16 training (ModelConfig.dtype) is allowed when its held-out NLL is within this fraction of float32's on the
+#: study's dataset, both at the study's first milestone (the bf16 twin: models/<CURVE_DATASET><BF16_VARIANT>/).
+BF16_NLL_TOLERANCE = 0.01
+BF16_VARIANT = "-bf16"
+BF16_FLAGS = 'TT_FLAGS="--model-dtype bfloat16"'
 
 
 def dataset_names() -> list[str]:
@@ -346,6 +466,125 @@ def result_files(name: str, planner: str, root: str = ROOT) -> list[str]:
     return sorted(glob.glob(os.path.join(root, RESULTS, f"{name}_{planner}_*.json")))
 
 
+@dataclass(frozen=True)
+class ModelRecord:
+    """A committed model's training state, from its ``model.json`` and ``train.json``."""
+
+    steps: int  # steps trained
+    planned: int  # steps of the full schedule
+    chunk: int  # steps per compiled call (milestones are rounded up to these)
+    stopped_early: dict | None  # None: the schedule's end; {"export_at": ...}: a milestone; else a time budget
+    holdout_nll: float | None
+
+    @property
+    def finished(self) -> bool:
+        return self.steps >= self.planned
+
+    def milestone(self, pct: str) -> int:
+        """The step ``wsts-jax train --export-at <pct>`` stops at."""
+        from wsts_jax.training.loop import _export_step
+
+        return _export_step(self.planned, self.chunk, None, float(pct.rstrip("%")) / 100)
+
+    def at(self, pct: str) -> bool:
+        """Whether the model is the run's export at milestone ``pct`` (a time budget may stop on its step too)."""
+        return self.steps == self.milestone(pct) and (self.finished or "export_at" in (self.stopped_early or {}))
+
+
+def model_record(name: str, root: str = ROOT) -> ModelRecord | None:
+    folder = os.path.join(root, MODELS, name)
+    try:
+        with open(os.path.join(folder, "model.json"), encoding="utf-8") as f:
+            meta = json.load(f)["metadata"]
+        with open(os.path.join(folder, "train.json"), encoding="utf-8") as f:
+            train = json.load(f)
+        return ModelRecord(int(meta["steps"]), int(train["schedule"]["total_steps"]),
+                           int(train["train"]["steps_per_call"]), meta.get("stopped_early"),
+                           meta.get("calibration", {}).get("nll_after"))
+    except (OSError, KeyError, ValueError, TypeError):
+        return None
+
+
+def reached(model_dir: str) -> tuple[bool, str]:
+    """Whether an exported model (a tt stage's) is its run's end or an ``--export-at`` milestone, not a model a
+    time budget cut short; and a line saying which."""
+    try:
+        with open(os.path.join(model_dir, "model.json"), encoding="utf-8") as f:
+            meta = json.load(f)["metadata"]
+    except (OSError, KeyError, ValueError) as err:
+        return False, f"{model_dir}: no exported model ({err})"
+    early, steps = meta.get("stopped_early"), meta.get("steps")
+    if early is None:
+        return True, f"{model_dir}: the schedule's end, step {steps}"
+    if "export_at" in early:
+        return True, f"{model_dir}: the milestone at step {steps} of {early.get('planned_steps')}"
+    return False, (f"{model_dir}: the time budget stopped it at step {steps} of {early.get('planned_steps')}, "
+                   "before its milestone; the next call goes on")
+
+
+def study_dir(root: str = ROOT) -> str:
+    """Where the study's earlier milestones' results go: beside the campaign's folder, not in it, so that
+    ``wsts-jax report benchmarks/results/campaign`` (Table 1) holds one model per dataset, the fully trained one
+    (the last milestone's result is the dataset's EM-BS result, in ``results/``)."""
+    return os.path.normpath(root) + "_study"
+
+
+def _tagged(file_name: str, name: str, planner: str, tag: str) -> bool:
+    """Whether ``file_name`` is a result of ``evaluate --out <name>_<planner>_<tag>.json`` (a delta sweep's
+    ``.delta-<d>.json`` files included; ``train10`` is not ``train100``)."""
+    return re.fullmatch(rf"{re.escape(f'{name}_{planner}_{tag}')}(\.delta-[^/]*)?\.json", file_name) is not None
+
+
+def _is_study_milestone(file_name: str) -> bool:
+    return any(_tagged(file_name, CURVE_DATASET, "embs", tag) for tag, _ in STUDY[:-1])
+
+
+def _result_tagged(name: str, planner: str, tag: str, root: str) -> str | None:
+    folder = study_dir(root) if _is_study_milestone(f"{name}_{planner}_{tag}.json") else os.path.join(root, RESULTS)
+    hits = [p for p in glob.glob(os.path.join(folder, f"{name}_{planner}_{tag}*.json"))
+            if _tagged(os.path.basename(p), name, planner, tag)]
+    return sorted(hits)[0] if hits else None
+
+
+def bf16_verdict(root: str = ROOT) -> tuple[float, float, bool] | None:
+    """(float32 NLL, bf16 NLL, allowed) at the study's first milestone, or None while either is missing. The
+    float32 NLL is the one the first milestone's result recorded (its model is trained on, and overwritten)."""
+    first = _result_tagged(CURVE_DATASET, "embs", STUDY[0][0], root)
+    twin = model_record(CURVE_DATASET + BF16_VARIANT, root)
+    if first is None or twin is None or not twin.at(STUDY[0][1]) or twin.holdout_nll is None:
+        return None
+    with open(first, encoding="utf-8") as f:
+        nll32 = json.load(f).get("campaign", {}).get("model_holdout_nll")
+    if nll32 is None:
+        return None
+    return nll32, twin.holdout_nll, twin.holdout_nll <= nll32 * (1 + BF16_NLL_TOLERANCE)
+
+
+def study_command(root: str = ROOT) -> str | None:
+    """The training-length study's next call, or None when it is done. A milestone's model is planned by the
+    next call, which then trains on to the next milestone (``STAGE="plan tt"``), so the committed model is
+    planned before a later export replaces it; the bf16 twin follows the first milestone."""
+    script = "bash benchmarks/campaign.sh"
+    rec = model_record(CURVE_DATASET, root)
+    for i, (tag, pct) in enumerate(STUDY):
+        if _result_tagged(CURVE_DATASET, "embs", tag, root):
+            twin = model_record(CURVE_DATASET + BF16_VARIANT, root)
+            if i == 0 and (twin is None or not twin.at(pct)):
+                return f"STAGE=tt NAME={CURVE_DATASET} VARIANT={BF16_VARIANT} {BF16_FLAGS} EXPORT_AT={pct} {script}"
+            continue
+        if rec is not None and rec.steps > rec.milestone(pct):
+            continue  # trained past this milestone before it was planned: the study goes without it
+        export = f" EXPORT_AT={pct}" if pct != "100%" else ""
+        if rec is not None and rec.at(pct):
+            plan = f"COMMIT=$(git rev-parse HEAD) NAME={CURVE_DATASET} PLANNER=embs TAG={tag}"
+            if i + 1 < len(STUDY):
+                later = STUDY[i + 1][1]
+                return f'{plan} STAGE="plan tt"{f" EXPORT_AT={later}" if later != "100%" else ""} {script}'
+            return f"{plan} STAGE=plan {script}"
+        return f"STAGE=tt NAME={CURVE_DATASET}{export} {script}"
+    return None
+
+
 def next_command(progress: dict[str, PolicyProgress], root: str = ROOT) -> str:
     """The next device command of the campaign (carry .whl), stage by stage:
 
@@ -355,18 +594,26 @@ def next_command(progress: dict[str, PolicyProgress], root: str = ROOT) -> str:
     3. tt: the first dataset (``dataset_names``' order) of an env with levels whose model is not committed;
     4. plan: the first committed model lacking a planner's results.
     """
+    leveled = {env for env in ENVS if os.path.isfile(os.path.join(root, LEVELS, f"{env}_levels_results.json"))}
+    if CURVE_DATASET.split("-")[0] in leveled:  # evidence first: the study needs only its own env's policies
+        study = study_command(root)
+        if study is not None:
+            return study
     resumable = {env for env in ENVS if os.path.isfile(os.path.join(root, RUNS, f"{env}_run.tar.gz"))}
     todo = sorted((env for env in ENVS if not progress[env].done),
                   key=lambda env: (env not in resumable, -progress[env].best_return / progress[env].target))
     if todo:
         return f"{POLICY_CALLS[todo[0]]} bash benchmarks/campaign.sh"
-    leveled = {env for env in ENVS if os.path.isfile(os.path.join(root, LEVELS, f"{env}_levels_results.json"))}
     if len(leveled) < len(ENVS):
         env = next(e for e in ENVS if e not in leveled)
         return f"STAGE=levels ENVS={env} bash benchmarks/campaign.sh"
+    verdict = bf16_verdict(root)
+    dtype = f" {BF16_FLAGS}" if verdict is not None and verdict[2] else ""
     for name in dataset_names():
-        if model_steps(name, root) is None:
-            return f"STAGE=tt NAME={name} TT_BUDGET_S=420 bash benchmarks/campaign.sh"
+        rec = model_record(name, root)
+        if rec is None or not rec.finished:  # trained to the end over calls, then planned in the call that ends it
+            return (f'COMMIT=$(git rev-parse HEAD) STAGE="tt plan" NAME={name}{dtype} PLANNER=embs TAG=paper '
+                    "bash benchmarks/campaign.sh")
     for name in dataset_names():
         for planner, settings in PLAN_CALLS.items():
             if not result_files(name, planner, root):
@@ -391,21 +638,37 @@ def status_lines(root: str = ROOT) -> list[str]:
         model = f"{steps[0]} of {steps[1]} steps" if steps else "no model"
         done = {p: len(result_files(name, p, root)) for p in PLAN_CALLS}
         lines.append(f"  {name:<26} {model:<24} results: " + ", ".join(f"{p} {n}" for p, n in done.items()))
-    lines.append(f"  (the training-length study: plan with {CURVE_DATASET}'s model after each tt call, at ~10%, 30% "
-                 "and 100% of its schedule, before the next call overwrites it)")
+    study = []
+    for tag, pct in STUDY:
+        hit = _result_tagged(CURVE_DATASET, "embs", tag, root)
+        score = "-"
+        if hit:
+            with open(hit, encoding="utf-8") as f:
+                res = json.load(f)
+            score = f"{np.mean([row['score'] for row in res['seeds']]):.1f} (step {res['campaign']['model_steps']})"
+        study.append(f"{pct} {score}")
+    lines.append(f"  the training-length study ({CURVE_DATASET}, EM-BS): " + ", ".join(study))
+    verdict = bf16_verdict(root)
+    lines.append("  bf16 training: " + ("not measured yet" if verdict is None else
+                                        f"held-out NLL {verdict[1]:.4f} vs float32's {verdict[0]:.4f}: "
+                                        f"{'allowed' if verdict[2] else 'not allowed'} "
+                                        f"(within {BF16_NLL_TOLERANCE:.0%})"))
     lines.append(f"next: {next_command(progress, root)}")
     return lines
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("what", choices=("status", "next", "pack", "unpack", "digest", "annotate", "curves"))
+    parser.add_argument("what", choices=("status", "next", "pack", "unpack", "digest", "annotate", "curves",
+                                         "reached", "land"))
     parser.add_argument("paths", nargs="*",
                         help="pack: RUN_DIR OUT.tar.gz; unpack: ARCHIVE RUNS_DIR; digest: NAME DATASET.hdf5; "
                              "annotate: RESULT.json MODEL_DIR; curves: OUT.png (default: the campaign's "
-                             "policies_curves.png)")
+                             "policies_curves.png); reached: MODEL_DIR (exit 1: a time budget cut it short); "
+                             "land: DIR (a device call's returned files, e.g. /work/.device/3)")
     parser.add_argument("--commit", default=os.environ.get("COMMIT", "unknown"), help="annotate: the commit run")
     parser.add_argument("--root", default=ROOT, help="the campaign's results folder")
+    parser.add_argument("--dataset-record", help="annotate: the call's own digest line of the dataset (tt stage)")
     parser.add_argument("--no-state", action="store_true", help="pack: leave the saved state out (a finished run)")
     args = parser.parse_args(argv)
     if args.what in ("pack", "unpack", "digest", "annotate") and len(args.paths) != 2:
@@ -425,8 +688,18 @@ def main(argv: list[str] | None = None) -> None:
             raise SystemExit(f"campaign digest: {err}") from None
         print(json.dumps({"name": args.paths[0], "sha256": digest,
                           "matches": "not recorded yet" if recorded is None else "yes"}))
+    elif args.what == "reached":
+        ok, line = reached(args.paths[0]) if len(args.paths) == 1 else parser.error("reached takes MODEL_DIR")
+        print(line)
+        raise SystemExit(0 if ok else 1)
+    elif args.what == "land":
+        if len(args.paths) != 1:
+            parser.error("land takes the folder of a call's returned files")
+        for line in land(args.paths[0], args.root):
+            print(line)
     elif args.what == "annotate":
-        print(json.dumps(annotate_result(*args.paths, commit=args.commit, root=args.root)))
+        print(json.dumps(annotate_result(*args.paths, commit=args.commit, root=args.root,
+                                         dataset_record=args.dataset_record)))
     else:
         print(unpack_run(*args.paths))
 

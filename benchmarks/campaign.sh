@@ -27,13 +27,20 @@
 #       PARAMS_DTYPE (default bfloat16: nine committed models in ~24 MB, not 48; calibration.json records the
 #       float32 model's NLL beside the rounded one's). Returns <NAME>_model.tar.gz (the exported model
 #       at the step reached: model.json, discretizer, params, calibration, train.json, metrics) and the training
-#       state in parts of 15 MiB (<NAME>_state.tgz.part-aa, ...).
+#       state in parts of 15 MiB (<NAME>_state.tgz.part-aa, ...), and <NAME>_dataset.json (the file's sha256).
+#       EXPORT_AT=10% (or a step): end at that milestone of the full schedule and export (the training-length
+#       study); a later stage of the call (STAGE="tt plan") runs only when the model reached it or the schedule's
+#       end, not when TT_BUDGET_S cut it short. VARIANT=-bf16 TT_FLAGS="--model-dtype bfloat16": a second model of
+#       the same dataset, in models/<NAME><VARIANT>/. STAGE="plan tt" plans the committed model, then trains on
+#       (for what is left of CALL_S).
 #
 #   STAGE=plan NAME=hopper-medium-replay PLANNER=wsts DELTAS=0.1,0.5,1,2,5 TAG=sweep bash benchmarks/campaign.sh
 #       15 seeds x 1000 MPC steps of a committed model (results/campaign/models/<NAME>/), the deltas vmapped;
 #       EVAL_FLAGS adds planner options (e.g. "--plan-covariance tree"). Returns <NAME>_<PLANNER>_<TAG>*.json,
 #       each with the commit (pass COMMIT=$(git rev-parse HEAD): the machine's copy has no .git), the model's
 #       and the dataset's digests.
+#
+#   python -m benchmarks.campaign land /work/.device/N   # (here) every returned file into its committed place
 set -u
 source benchmarks/gpu_env.sh
 STAGE=${STAGE:?set STAGE (policies, levels, tt or plan; several, space-separated, run in turn)}
@@ -44,11 +51,15 @@ export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
 CALL_S=${CALL_S:-570}; LATER_MIN_S=${LATER_MIN_S:-240}
 first_stage=1
 
+failed=0  # a stage that could not do its work (a plan with no result) skips the later ones
 for stage in $STAGE; do
+if [ "$failed" = 1 ]; then echo "== $stage: skipped, an earlier stage did not finish its work"; break; fi
 if [ "$first_stage" != 1 ]; then
   left=$((CALL_S - SECONDS))
   if [ "$left" -lt "$LATER_MIN_S" ]; then echo "== $stage: skipped, ${left} s left of CALL_S=$CALL_S"; break; fi
   TOTAL_S=$left
+  # a later tt stage trains for what is left, less the start, the calibration, the export and the packing
+  TT_BUDGET_S=$(( left - 150 < ${TT_BUDGET_S:-420} ? left - 150 : ${TT_BUDGET_S:-420} ))
 fi
 first_stage=0
 case "$stage" in
@@ -105,30 +116,40 @@ tt)
     python3 -m wsts_jax.cli --no-compile-cache generate --env "$env" --dataset "$kind" --out "$data" 2>&1 \
         | grep -v -i warning | tail -3
   fi
-  python3 -m benchmarks.campaign digest "$NAME" "$data" || exit 1
-  committed=$CAMPAIGN/models/$NAME
+  python3 -m benchmarks.campaign digest "$NAME" "$data" > "/tmp/${NAME}_dataset.json" || exit 1
+  cat "/tmp/${NAME}_dataset.json"; cp "/tmp/${NAME}_dataset.json" "$OUT/"
+  # VARIANT: a second model of the same dataset (e.g. VARIANT=-bf16 TT_FLAGS="--model-dtype bfloat16")
+  mname=$NAME${VARIANT:-}; model=/tmp/tt/$mname
+  committed=$CAMPAIGN/models/$mname
   if [ ! -d "$model/train_state" ] && ls "$committed"/train_state.tgz.part-* >/dev/null 2>&1; then
-    echo "== $NAME: going on from $committed"; mkdir -p "$model"; cat "$committed"/train_state.tgz.part-* | tar -xz -C "$model"
+    echo "== $mname: going on from $committed"; mkdir -p "$model"; cat "$committed"/train_state.tgz.part-* | tar -xz -C "$model"
     cp "$committed"/train.json "$committed"/metrics.jsonl "$model"/ 2>/dev/null
   fi
   preset=(--preset "${PRESET-$NAME}"); [ -z "${PRESET-$NAME}" ] && preset=()
   timeout "${TOTAL_S:-560}" python3 -m wsts_jax.cli train --dataset "$data" --out "$model" "${preset[@]}" \
-      --time-budget-s "$TT_BUDGET_S" --params-dtype "${PARAMS_DTYPE:-bfloat16}" --no-progress ${TT_FLAGS:-} 2>&1 | grep -v -i warning | tail -12
-  (cd "$model" && tar -czf "$OUT/${NAME}_model.tar.gz" --exclude=train_state .)
-  (cd "$model" && tar -cz train_state | split -b 15M - "$OUT/${NAME}_state.tgz.part-")
+      --time-budget-s "$TT_BUDGET_S" --params-dtype "${PARAMS_DTYPE:-bfloat16}" --no-progress \
+      ${EXPORT_AT:+--export-at "$EXPORT_AT"} ${TT_FLAGS:-} 2>&1 | grep -v -i warning | tail -12
+  (cd "$model" && tar -czf "$OUT/${mname}_model.tar.gz" --exclude=train_state .)
+  (cd "$model" && tar -cz train_state | split -b 15M - "$OUT/${mname}_state.tgz.part-")
   ls -la "$OUT"
-  [ -f "$model/model.json" ] && MODEL=${MODEL:-$model}  # STAGE="tt plan": plan with the model just trained
+  # STAGE="tt plan": plan with the model just trained, when it is the run's end or the EXPORT_AT milestone
+  # (not one a time budget cut short)
+  if python3 -m benchmarks.campaign reached "$model"; then MODEL=${MODEL:-$model}; else failed=1; fi
   ;;
 plan)
   NAME=${NAME:?set NAME}; PLANNER=${PLANNER:?set PLANNER (embs or wsts)}; TAG=${TAG:-default}
+  if [ ! -f "${MODEL:-$CAMPAIGN/models/$NAME}/model.json" ]; then
+    echo "== plan: no model to plan with (${MODEL:-$CAMPAIGN/models/$NAME})"; failed=1; continue
+  fi
   out=/tmp/plan/${NAME}_${PLANNER}_${TAG}.json; mkdir -p /tmp/plan
   deltas=(); [ -n "${DELTAS:-}" ] && deltas=(--deltas "$DELTAS")
   preset=(--preset "${PRESET-$NAME}"); [ -z "${PRESET-$NAME}" ] && preset=()
   timeout "${TOTAL_S:-560}" python3 -m wsts_jax.cli evaluate --model "${MODEL:-$CAMPAIGN/models/$NAME}" "${preset[@]}" \
       --planner "$PLANNER" "${deltas[@]}" --out "$out" --no-progress ${EVAL_FLAGS:-} 2>&1 | grep -v -i warning | tail -12
   for f in /tmp/plan/"${NAME}_${PLANNER}_${TAG}"*.json; do
-    [ -f "$f" ] || { echo "== plan: evaluate wrote no result (above)"; break; }
-    python3 -m benchmarks.campaign annotate "$f" "${MODEL:-$CAMPAIGN/models/$NAME}" --commit "${COMMIT:-unknown}"
+    [ -f "$f" ] || { echo "== plan: evaluate wrote no result (above)"; failed=1; break; }
+    python3 -m benchmarks.campaign annotate "$f" "${MODEL:-$CAMPAIGN/models/$NAME}" --commit "${COMMIT:-unknown}" \
+        --dataset-record "/tmp/${NAME}_dataset.json"
     cp "$f" "$OUT/"
   done
   ls -la "$OUT"

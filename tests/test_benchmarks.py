@@ -159,7 +159,7 @@ def test_campaign_status_reads_both_kinds_of_policy_calls(tmp_path):
     assert progress["halfcheetah"].done and progress["halfcheetah"].best_return == 9800.0
     assert progress["hopper"].best_return == 700.0 and not progress["hopper"].done
     assert progress["hopper"].env_steps == 50 and not progress["walker2d"].calls
-    nxt = campaign.next_command(progress)
+    nxt = campaign.next_command(progress, str(tmp_path))
     assert "ENVS=hopper" in nxt  # 700 / 2587 of the way, ahead of walker2d's nothing
     assert any("walker2d" in line and "no committed run" in line for line in campaign.status_lines(str(tmp_path)))
 
@@ -229,35 +229,179 @@ def test_campaign_checks_dataset_digests_and_annotates_results(tmp_path):
         "commit": "c0ffee", "dataset_digest": "d1",
         "dataset_sha256": json.loads((tmp_path / "datasets.json").read_text())["hopper-medium"]["sha256"],
         "model_steps": 30, "model_planned_steps": 100, "model_holdout_nll": 1.5}}
+    # a dataset made in this call (not in datasets.json yet): the sha256 from the tt stage's digest line
+    record = tmp_path / "hopper-medium-replay_dataset.json"
+    record.write_text(json.dumps({"name": "hopper-medium-replay", "sha256": "ab" * 32}))
+    result.write_text(json.dumps({"dataset": "hopper-medium-replay", "seeds": []}))
+    added = campaign.annotate_result(str(result), str(model), "c0ffee", root=str(tmp_path), dataset_record=str(record))
+    assert added["dataset_sha256"] == "ab" * 32
+    result.write_text(json.dumps({"dataset": "walker2d-medium", "seeds": []}))  # another dataset's line: no sha256
+    assert campaign.annotate_result(str(result), str(model), "c0ffee", root=str(tmp_path),
+                                    dataset_record=str(record))["dataset_sha256"] is None
 
 
-def test_campaign_next_walks_the_stages_in_order(tmp_path):
-    """With every policy at its target: levels per env, then a TT per dataset (the study's dataset first), then
-    EM-BS and WSTS per model, then nothing."""
+def _campaign_model(root, name, steps, planned=1000, chunk=100, early=None, nll=2.0):
+    """A committed model's model.json and train.json, as ``wsts-jax train`` writes the fields the campaign reads."""
+    import json
+
+    folder = root / "models" / name
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "model.json").write_text(json.dumps(
+        {"metadata": {"steps": steps, "stopped_early": early, "calibration": {"nll_after": nll}}}))
+    (folder / "train.json").write_text(json.dumps(
+        {"schedule": {"total_steps": planned}, "train": {"steps_per_call": chunk}}))
+    return folder
+
+
+def _campaign_result(root, name, planner, tag, steps=None, nll=None, scores=(40.0, 42.0)):
     import json
 
     from benchmarks import campaign
 
+    folder = root / "results"
+    if tag in ("train10", "train30"):  # the study's earlier milestones: beside the campaign's folder
+        folder = type(root)(campaign.study_dir(str(root)))
+    folder.mkdir(exist_ok=True)
+    (folder / f"{name}_{planner}_{tag}.json").write_text(json.dumps(
+        {"seeds": [{"score": x} for x in scores], "campaign": {"model_steps": steps, "model_holdout_nll": nll}}))
+
+
+def test_campaign_next_walks_the_stages_in_order(tmp_path):
+    """The study's dataset goes first once its env has levels: TT to 10%, EM-BS on it then on to 30% (the
+    committed model planned before a later export replaces it), the bf16 twin, 30%, 100%; a time budget's model
+    is trained on, a milestone trained past is skipped. Then the levels left, a TT per dataset (bf16 when the twin
+    allows it), the planners per model, and nothing."""
+    from benchmarks import campaign
+
     progress = {env: campaign.PolicyProgress(env, best_return=1e6, calls=["x"]) for env in campaign.ENVS}
-    root = tmp_path
-    assert campaign.next_command(progress, str(root)) == "STAGE=levels ENVS=hopper bash benchmarks/campaign.sh"
+    root, c, sh = tmp_path, campaign.CURVE_DATASET, "bash benchmarks/campaign.sh"
+    nxt = lambda: campaign.next_command(progress, str(root))  # noqa: E731
+    plan = f"COMMIT=$(git rev-parse HEAD) NAME={c} PLANNER=embs"
+    assert nxt() == f"STAGE=levels ENVS=hopper {sh}"
     (root / "levels").mkdir()
+    (root / "levels" / "halfcheetah_levels_results.json").write_text("{}")
+    assert nxt() == f"STAGE=tt NAME={c} EXPORT_AT=10% {sh}"  # before the other envs' levels: evidence first
+    budget = {"step": 80, "planned_steps": 1000, "time_budget_s": 420}
+    _campaign_model(root, c, 80, early=budget)
+    assert nxt() == f"STAGE=tt NAME={c} EXPORT_AT=10% {sh}"  # cut short by the time budget: on to 10%
+    _campaign_model(root, c, 100, early={"step": 100, "planned_steps": 1000, "export_at": 100})
+    assert nxt() == f'{plan} TAG=train10 STAGE="plan tt" EXPORT_AT=30% {sh}'
+    _campaign_result(root, c, "embs", "train10", steps=100, nll=2.0)
+    twin = f'STAGE=tt NAME={c} VARIANT=-bf16 TT_FLAGS="--model-dtype bfloat16" EXPORT_AT=10% {sh}'
+    assert nxt() == twin
+    assert any(line.endswith("bf16 training: not measured yet") for line in campaign.status_lines(str(root)))
+    _campaign_model(root, c + "-bf16", 100, early={"export_at": 100}, nll=2.03)
+    assert campaign.bf16_verdict(str(root)) == (2.0, 2.03, False)  # 1.5% worse
+    assert nxt() == f"STAGE=tt NAME={c} EXPORT_AT=30% {sh}"
+    _campaign_model(root, c, 300, early={"export_at": 300})
+    assert nxt() == f'{plan} TAG=train30 STAGE="plan tt" {sh}'
+    _campaign_result(root, c, "embs", "train30", steps=300)
+    _campaign_model(root, c, 700, early=budget)
+    assert nxt() == f"STAGE=tt NAME={c} {sh}"
+    _campaign_model(root, c, 1000)
+    assert nxt() == f"{plan} TAG=train100 STAGE=plan {sh}"
+    _campaign_result(root, c, "embs", "train100", steps=1000)
+    assert nxt() == f"STAGE=levels ENVS=hopper {sh}"  # the study done: the stages as before
     for env in campaign.ENVS:
         (root / "levels" / f"{env}_levels_results.json").write_text("{}")
-    assert "STAGE=tt NAME=halfcheetah-medium-replay " in campaign.next_command(progress, str(root))
+    tt = f'COMMIT=$(git rev-parse HEAD) STAGE="tt plan" NAME=hopper-medium-replay{{}} PLANNER=embs TAG=paper {sh}'
+    assert nxt() == tt.format("")
+    _campaign_model(root, c + "-bf16", 100, early={"export_at": 100}, nll=2.01)
+    assert nxt() == tt.format(' TT_FLAGS="--model-dtype bfloat16"')
     for name in campaign.dataset_names():
-        (root / "models" / name).mkdir(parents=True)
-        (root / "models" / name / "model.json").write_text(json.dumps({"metadata": {"steps": 10}}))
-        (root / "models" / name / "train.json").write_text(json.dumps({"schedule": {"total_steps": 100}}))
-    assert campaign.model_steps("hopper-medium", str(root)) == (10, 100)
-    nxt = campaign.next_command(progress, str(root))
-    assert "STAGE=plan NAME=halfcheetah-medium-replay PLANNER=embs" in nxt
-    (root / "results").mkdir()
+        _campaign_model(root, name, 1000)
+    assert campaign.model_steps("hopper-medium", str(root)) == (1000, 1000)
+    assert f"STAGE=plan NAME={c} PLANNER=wsts" in nxt()  # the study's train100 is its EM-BS result
     for name in campaign.dataset_names():
         for planner in ("embs", "wsts"):
-            (root / "results" / f"{name}_{planner}_x.json").write_text("{}")
-    assert "all done" in campaign.next_command(progress, str(root))
-    assert any("hopper-medium " in line and "10 of 100 steps" in line for line in campaign.status_lines(str(root)))
+            _campaign_result(root, name, planner, "x")
+    assert "all done" in nxt()
+    lines = campaign.status_lines(str(root))
+    assert f"  the training-length study ({c}, EM-BS): 10% 41.0 (step 100), 30% 41.0 (step 300), 100% 41.0 " \
+           "(step 1000)" in lines
+    assert "  bf16 training: held-out NLL 2.0100 vs float32's 2.0000: allowed (within 1%)" in lines
+
+    # a milestone trained past before it was planned is left out of the study
+    other = tmp_path / "other"
+    (other / "levels").mkdir(parents=True)
+    (other / "levels" / "halfcheetah_levels_results.json").write_text("{}")
+    _campaign_result(other, c, "embs", "train10", steps=100, nll=2.0)
+    _campaign_model(other, c + "-bf16", 100, early={"export_at": 100})
+    _campaign_model(other, c, 700, early=budget)
+    assert campaign.next_command(progress, str(other)) == f"STAGE=tt NAME={c} {sh}"
+
+
+def test_campaign_reached_tells_a_milestone_from_a_time_budget(tmp_path):
+    from benchmarks import campaign
+
+    end = _campaign_model(tmp_path, "a", 1000)
+    milestone = _campaign_model(tmp_path, "b", 100, early={"export_at": 100, "planned_steps": 1000})
+    cut = _campaign_model(tmp_path, "c", 80, early={"time_budget_s": 420, "planned_steps": 1000})
+    assert campaign.reached(str(end)) == (True, f"{end}: the schedule's end, step 1000")
+    assert campaign.reached(str(milestone)) == (True, f"{milestone}: the milestone at step 100 of 1000")
+    ok, line = campaign.reached(str(cut))
+    assert not ok and "the time budget stopped it at step 80 of 1000" in line
+    ok, line = campaign.reached(str(tmp_path / "none"))
+    assert not ok and "no exported model" in line
+    with pytest.raises(SystemExit) as exit_info:
+        campaign.main(["reached", str(cut)])
+    assert exit_info.value.code == 1
+
+
+def test_campaign_land_puts_each_returned_file_in_its_place(tmp_path):
+    """``campaign land DIR``: runs, levels, the shipped policy tree (replaced), a model with its training state
+    (dropped at the schedule's end), a dataset's digest (a different one is an error), results; other files
+    stay where they are."""
+    import io
+    import json
+    import tarfile
+
+    from benchmarks import campaign
+
+    def tar_of(path, files):
+        with tarfile.open(path, "w:gz") as tar:
+            for name, text in files.items():
+                info = tarfile.TarInfo(name)
+                info.size = len(text.encode())
+                tar.addfile(info, io.BytesIO(text.encode()))
+
+    call, root, assets = tmp_path / "call", tmp_path / "root", tmp_path / "assets"
+    call.mkdir()
+    (assets / "walker2d" / "old").mkdir(parents=True)
+    (call / "hopper_run.tar.gz").write_bytes(b"run")
+    (call / "walker2d_levels_results.json").write_text("{}")
+    tar_of(call / "walker2d_policies.tar.gz", {"walker2d/expert/policy.json": "{}", "snapshots/walker2d/x": "x"})
+    model = {"metadata": {"steps": 100, "stopped_early": {"export_at": 100}}}
+    train = {"schedule": {"total_steps": 1000}, "train": {"steps_per_call": 100}}
+    tar_of(call / "hopper-medium_model.tar.gz", {"./model.json": json.dumps(model), "./train.json": json.dumps(train)})
+    (call / "hopper-medium_state.tgz.part-aa").write_bytes(b"a")
+    (call / "hopper-medium_state.tgz.part-ab").write_bytes(b"b")
+    (call / "hopper-medium_dataset.json").write_text(json.dumps({"name": "hopper-medium", "sha256": "ab" * 32}))
+    (call / "hopper-medium_embs_paper.json").write_text("{}")
+    (call / f"{campaign.CURVE_DATASET}_embs_train10.json").write_text("{}")
+    (call / "notes.txt").write_text("")
+    lines = campaign.land(str(call), str(root), str(assets))
+    assert (root / "runs" / "hopper_run.tar.gz").read_bytes() == b"run"
+    assert (root / "levels" / "walker2d_levels_results.json").exists()
+    assert sorted(p.name for p in (assets / "walker2d").iterdir()) == ["expert"]  # replaced, snapshots left out
+    folder = root / "models" / "hopper-medium"
+    assert sorted(p.name for p in folder.iterdir()) == ["model.json", "train.json", "train_state.tgz.part-aa",
+                                                        "train_state.tgz.part-ab"]
+    datasets = json.loads((root / "datasets.json").read_text())
+    assert datasets == {"hopper-medium": {"sha256": "ab" * 32, "command": "wsts-jax generate --env hopper "
+                                                                          "--dataset medium --out hopper-medium.hdf5"}}
+    assert (root / "results" / "hopper-medium_embs_paper.json").exists()
+    assert (tmp_path / "root_study" / f"{campaign.CURVE_DATASET}_embs_train10.json").exists()
+    assert "notes.txt: not a campaign file, left where it is" in lines
+    # the next call ends the schedule: the model replaced, the old state parts dropped and none kept
+    model["metadata"] = {"steps": 1000, "stopped_early": None}
+    tar_of(call / "hopper-medium_model.tar.gz", {"./model.json": json.dumps(model), "./train.json": json.dumps(train)})
+    (call / "hopper-medium_state.tgz.part-ab").unlink()
+    campaign.land(str(call), str(root), str(assets))
+    assert sorted(p.name for p in folder.iterdir()) == ["model.json", "train.json"]
+    (call / "hopper-medium_dataset.json").write_text(json.dumps({"name": "hopper-medium", "sha256": "cd" * 32}))
+    with pytest.raises(ValueError, match="records abab"):
+        campaign.land(str(call), str(root), str(assets))
 
 
 def test_bench_suite_names_its_cases_and_their_flags():
