@@ -560,6 +560,68 @@ def bf16_verdict(root: str = ROOT) -> tuple[float, float, bool] | None:
     return nll32, twin.holdout_nll, twin.holdout_nll <= nll32 * (1 + BF16_NLL_TOLERANCE)
 
 
+#: The training-length study's figure (``python -m benchmarks.campaign study``), beside the policies' curves.
+STUDY_PNG = "training_length.png"
+
+
+def study_points(root: str = ROOT) -> list[dict]:
+    """The study's measured milestones, in order: tag, the model's steps of the planned total, EM-BS's normalized
+    score (mean, standard error, seeds) and the model's held-out NLL, from the committed result files."""
+    from wsts_jax.evaluation.stats import mean_and_stderr
+
+    points = []
+    for tag, pct in STUDY:
+        path = _result_tagged(CURVE_DATASET, "embs", tag, root)
+        if path is None:
+            continue
+        with open(path, encoding="utf-8") as f:
+            result = json.load(f)
+        mean, se = mean_and_stderr([row["score"] for row in result["seeds"]])
+        info = result.get("campaign", {})
+        points.append({"tag": tag, "milestone": pct, "steps": info.get("model_steps"),
+                       "planned": info.get("model_planned_steps"), "score": mean, "stderr": se,
+                       "seeds": len(result["seeds"]), "holdout_nll": info.get("model_holdout_nll"),
+                       "file": os.path.relpath(path, os.path.dirname(os.path.normpath(root)))})
+    return points
+
+
+def plot_study(out: str, root: str = ROOT) -> str | None:
+    """EM-BS's score (mean ± s.e. over the seeds) and the held-out NLL against the training steps of the study's
+    model; None while no milestone has a result."""
+    points = study_points(root)
+    if not points:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from wsts_jax.io import atomic_path
+
+    steps = np.asarray([p["steps"] for p in points], float) / 1e3
+    fig, (ax, ax_nll) = plt.subplots(1, 2, figsize=(9, 3.6))
+    ax.errorbar(steps, [p["score"] for p in points], yerr=[p["stderr"] for p in points], marker="o", capsize=3)
+    for x, p in zip(steps, points, strict=True):
+        ax.annotate(p["milestone"], (x, p["score"]), textcoords="offset points", xytext=(4, 6), fontsize=8)
+    ax.set(xlabel="TT training steps (thousands)", ylabel="EM-BS normalized score",
+           title=f"mean ± s.e. over {points[0]['seeds']} seeds")
+    nll = [(x, p["holdout_nll"]) for x, p in zip(steps, points, strict=True) if p["holdout_nll"] is not None]
+    if nll:
+        ax_nll.plot(*zip(*nll, strict=True), marker="o", color="C1")
+    ax_nll.set(xlabel="TT training steps (thousands)", ylabel="held-out NLL (nats / token)",
+               title="the model planned")
+    for a in (ax, ax_nll):
+        a.grid(alpha=0.3)
+        a.set_xlim(left=0)
+    planned = points[0]["planned"]
+    fig.suptitle(f"Training length: {CURVE_DATASET}" + (f" (TT's schedule: {planned:,} steps)" if planned else ""))
+    fig.tight_layout()
+    with atomic_path(out, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return out
+
+
 def study_command(root: str = ROOT) -> str | None:
     """The training-length study's next call, or None when it is done. A milestone's model is planned by the
     next call, which then trains on to the next milestone (``STAGE="plan tt"``), so the committed model is
@@ -660,12 +722,13 @@ def status_lines(root: str = ROOT) -> list[str]:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("what", choices=("status", "next", "pack", "unpack", "digest", "annotate", "curves",
-                                         "reached", "land"))
+                                         "reached", "land", "study"))
     parser.add_argument("paths", nargs="*",
                         help="pack: RUN_DIR OUT.tar.gz; unpack: ARCHIVE RUNS_DIR; digest: NAME DATASET.hdf5; "
                              "annotate: RESULT.json MODEL_DIR; curves: OUT.png (default: the campaign's "
                              "policies_curves.png); reached: MODEL_DIR (exit 1: a time budget cut it short); "
-                             "land: DIR (a device call's returned files, e.g. /work/.device/3)")
+                             "land: DIR (a device call's returned files, e.g. /work/.device/3); "
+                             "study: OUT.png (default: the campaign's training_length.png)")
     parser.add_argument("--commit", default=os.environ.get("COMMIT", "unknown"), help="annotate: the commit run")
     parser.add_argument("--root", default=ROOT, help="the campaign's results folder")
     parser.add_argument("--dataset-record", help="annotate: the call's own digest line of the dataset (tt stage)")
@@ -688,6 +751,11 @@ def main(argv: list[str] | None = None) -> None:
             raise SystemExit(f"campaign digest: {err}") from None
         print(json.dumps({"name": args.paths[0], "sha256": digest,
                           "matches": "not recorded yet" if recorded is None else "yes"}))
+    elif args.what == "study":
+        for p in study_points(args.root):
+            print(json.dumps(p))
+        png = plot_study(args.paths[0] if args.paths else os.path.join(args.root, STUDY_PNG), args.root)
+        print(png or "the training-length study has no result yet")
     elif args.what == "reached":
         ok, line = reached(args.paths[0]) if len(args.paths) == 1 else parser.error("reached takes MODEL_DIR")
         print(line)

@@ -320,6 +320,12 @@ def test_campaign_next_walks_the_stages_in_order(tmp_path):
     assert f"  the training-length study ({c}, EM-BS): 10% 41.0 (step 100), 30% 41.0 (step 300), 100% 41.0 " \
            "(step 1000)" in lines
     assert "  bf16 training: held-out NLL 2.0100 vs float32's 2.0000: allowed (within 1%)" in lines
+    points = campaign.study_points(str(root))
+    assert [(p["tag"], p["steps"], p["score"], p["seeds"]) for p in points] == [
+        ("train10", 100, 41.0, 2), ("train30", 300, 41.0, 2), ("train100", 1000, 41.0, 2)]
+    assert campaign.plot_study(str(tmp_path / "study.png"), str(root)) == str(tmp_path / "study.png")
+    assert (tmp_path / "study.png").stat().st_size > 0
+    assert campaign.plot_study(str(tmp_path / "none.png"), str(tmp_path / "empty")) is None
 
     # a milestone trained past before it was planned is left out of the study
     other = tmp_path / "other"
