@@ -8,6 +8,11 @@ settings, an evaluation's rollout): every process of a session (the workers, and
 shares one JAX persistent compilation cache, in a folder made empty for the session and removed after it, so a
 program is compiled once per session and loaded from there afterwards (the same executable). Nothing is kept
 between sessions: a session starts cold, as on CI.
+
+XLA compiles the suite's programs with its fast-compile settings for the CPU (:data:`FAST_COMPILE_FLAGS`,
+appended to any ``XLA_FLAGS`` already set, and inherited by the subprocesses tests start): about half the
+compile time of an MJX step, at a slower run time that the suite's tiny sizes never notice. Every check runs
+unchanged; the settings choose how XLA optimizes the code, not what it computes.
 """
 
 import os
@@ -15,6 +20,12 @@ import shutil
 import tempfile
 
 import pytest
+
+#: XLA's fast-compile settings for the CPU (measured on the 2-core CPU: hopper's MJX step compiles in 7.9 s instead
+#: of 15.0 s). Set before any test starts jax's backend, which reads ``XLA_FLAGS`` once.
+FAST_COMPILE_FLAGS = ("--xla_cpu_opt_preset=FAST_COMPILE", "--xla_backend_optimization_level=0")
+_flags = os.environ.get("XLA_FLAGS", "").split()
+os.environ["XLA_FLAGS"] = " ".join(_flags + [f for f in FAST_COMPILE_FLAGS if f not in _flags])
 
 #: Where the session's compilation cache is (set by the first process, inherited by the workers it starts).
 CACHE_ENV = "WSTS_JAX_TEST_COMPILE_CACHE"

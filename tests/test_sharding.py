@@ -11,7 +11,8 @@ import textwrap
 def run_on_cpu_devices(script: str, n_devices: int, *args: str, timeout: int = 600):
     """Run ``script`` in a fresh interpreter with ``n_devices`` forced CPU devices (the flag must be set before
     jax starts) from the repository root; its last stdout line, parsed as JSON."""
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n_devices}", JAX_PLATFORMS="cpu")
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={n_devices}".strip()
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     proc = subprocess.run([sys.executable, "-c", script, *args], env=env, cwd=root, capture_output=True, text=True,
                           timeout=timeout)
