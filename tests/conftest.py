@@ -10,8 +10,8 @@ program is compiled once per session and loaded from there afterwards (the same 
 between sessions: a session starts cold, as on CI.
 
 XLA compiles the suite's programs with its fast-compile settings for the CPU (:data:`FAST_COMPILE_FLAGS`,
-appended to any ``XLA_FLAGS`` already set, and inherited by the subprocesses tests start): about half the
-compile time of an MJX step, at a slower run time that the suite's tiny sizes never notice. Every check runs
+appended to any ``XLA_FLAGS`` already set, and inherited by the subprocesses tests start): about a third of
+the compile time of an MJX step, at a slower run time that the suite's tiny sizes never notice. Every check runs
 unchanged; the settings choose how XLA optimizes the code, not what it computes.
 """
 
@@ -21,9 +21,11 @@ import tempfile
 
 import pytest
 
-#: XLA's fast-compile settings for the CPU (measured on the 2-core CPU: hopper's MJX step compiles in 7.9 s instead
-#: of 15.0 s). Set before any test starts jax's backend, which reads ``XLA_FLAGS`` once.
-FAST_COMPILE_FLAGS = ("--xla_cpu_opt_preset=FAST_COMPILE", "--xla_backend_optimization_level=0")
+#: XLA's fast-compile settings for the CPU (measured on the 2-core CPU: hopper's MJX step compiles in 5.6 s instead
+#: of 15.0 s; the suite takes 6:08 instead of 12:08). Set before any test starts jax's backend, which reads
+#: ``XLA_FLAGS`` once.
+FAST_COMPILE_FLAGS = ("--xla_cpu_opt_preset=FAST_COMPILE", "--xla_backend_optimization_level=0",
+                      "--xla_cpu_use_fusion_emitters=false")
 _flags = os.environ.get("XLA_FLAGS", "").split()
 os.environ["XLA_FLAGS"] = " ".join(_flags + [f for f in FAST_COMPILE_FLAGS if f not in _flags])
 
