@@ -12,7 +12,8 @@ between sessions: a session starts cold, as on CI.
 XLA compiles the suite's programs with its fast-compile settings for the CPU (:data:`FAST_COMPILE_FLAGS`,
 appended to any ``XLA_FLAGS`` already set, and inherited by the subprocesses tests start): about a third of
 the compile time of an MJX step, at a slower run time that the suite's tiny sizes never notice. Every check runs
-unchanged; the settings choose how XLA optimizes the code, not what it computes.
+unchanged; the settings change how XLA optimizes the same operations (results may differ in the last float
+bits from a default build, never in what is computed).
 """
 
 import os
