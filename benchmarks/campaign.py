@@ -259,6 +259,15 @@ def pack_run(run_dir: str, out_path: str, *, state: bool = True, buffer_keep: in
 DATASETS_JSON = "datasets.json"
 
 
+def recorded_sha256(name: str, root: str = ROOT) -> str | None:
+    """The sha256 ``datasets.json`` records for dataset ``name``, or None (no record yet)."""
+    record_path = os.path.join(root, DATASETS_JSON)
+    if not os.path.isfile(record_path):
+        return None
+    with open(record_path, encoding="utf-8") as f:
+        return json.load(f).get(name, {}).get("sha256")
+
+
 def check_digest(name: str, path: str, root: str = ROOT) -> tuple[str, str | None]:
     """The sha256 of the dataset file at ``path`` and the one ``datasets.json`` records for ``name`` (or None).
 
@@ -268,14 +277,10 @@ def check_digest(name: str, path: str, root: str = ROOT) -> tuple[str, str | Non
     from wsts_jax.io import file_digest
 
     digest = file_digest(path)
-    recorded = None
-    record_path = os.path.join(root, DATASETS_JSON)
-    if os.path.isfile(record_path):
-        with open(record_path, encoding="utf-8") as f:
-            recorded = json.load(f).get(name, {}).get("sha256")
+    recorded = recorded_sha256(name, root)
     if recorded is not None and recorded != digest:
-        raise ValueError(f"{path}: sha256 {digest}, but {record_path} records {recorded} for {name}: the "
-                         "generator no longer makes the same file (policies, physics or code changed)")
+        raise ValueError(f"{path}: sha256 {digest}, but {os.path.join(root, DATASETS_JSON)} records {recorded} for "
+                         f"{name}: the generator no longer makes the same file (policies, physics or code changed)")
     return digest, recorded
 
 
@@ -292,11 +297,9 @@ def annotate_result(result_path: str, model_dir: str, commit: str, root: str = R
     train_json = os.path.join(model_dir, "train.json")
     train = json.load(open(train_json, encoding="utf-8")) if os.path.isfile(train_json) else {}
     name = result.get("dataset")
-    record_path = os.path.join(root, DATASETS_JSON)
-    datasets = json.load(open(record_path, encoding="utf-8")) if os.path.isfile(record_path) else {}
     model_json = os.path.join(model_dir, "model.json")
     model_meta = json.load(open(model_json, encoding="utf-8"))["metadata"] if os.path.isfile(model_json) else {}
-    sha256 = datasets.get(name, {}).get("sha256")
+    sha256 = recorded_sha256(name, root)
     if sha256 is None and dataset_record and os.path.isfile(dataset_record):
         with open(dataset_record, encoding="utf-8") as f:
             record = json.load(f)
@@ -451,15 +454,8 @@ def dataset_names() -> list[str]:
 
 def model_steps(name: str, root: str = ROOT) -> tuple[int, int] | None:
     """(steps trained, steps planned by TT's schedule) of the committed model ``name``, or None."""
-    folder = os.path.join(root, MODELS, name)
-    try:
-        with open(os.path.join(folder, "model.json"), encoding="utf-8") as f:
-            steps = int(json.load(f)["metadata"]["steps"])
-        with open(os.path.join(folder, "train.json"), encoding="utf-8") as f:
-            planned = int(json.load(f)["schedule"]["total_steps"])
-    except (OSError, KeyError, ValueError):
-        return None
-    return steps, planned
+    rec = model_record(name, root)
+    return None if rec is None else (rec.steps, rec.planned)
 
 
 def result_files(name: str, planner: str, root: str = ROOT) -> list[str]:
@@ -492,7 +488,13 @@ class ModelRecord:
 
 
 def model_record(name: str, root: str = ROOT) -> ModelRecord | None:
-    folder = os.path.join(root, MODELS, name)
+    """The committed model ``name``'s record (``models/<name>/``), or None."""
+    return read_model_record(os.path.join(root, MODELS, name))
+
+
+def read_model_record(folder: str) -> ModelRecord | None:
+    """The record of the exported model in ``folder`` (its ``model.json`` and ``train.json``), or None when either
+    is missing or lacks a field."""
     try:
         with open(os.path.join(folder, "model.json"), encoding="utf-8") as f:
             meta = json.load(f)["metadata"]
@@ -508,17 +510,14 @@ def model_record(name: str, root: str = ROOT) -> ModelRecord | None:
 def reached(model_dir: str) -> tuple[bool, str]:
     """Whether an exported model (a tt stage's) is its run's end or an ``--export-at`` milestone, not a model a
     time budget cut short; and a line saying which."""
-    try:
-        with open(os.path.join(model_dir, "model.json"), encoding="utf-8") as f:
-            meta = json.load(f)["metadata"]
-    except (OSError, KeyError, ValueError) as err:
-        return False, f"{model_dir}: no exported model ({err})"
-    early, steps = meta.get("stopped_early"), meta.get("steps")
-    if early is None:
-        return True, f"{model_dir}: the schedule's end, step {steps}"
-    if "export_at" in early:
-        return True, f"{model_dir}: the milestone at step {steps} of {early.get('planned_steps')}"
-    return False, (f"{model_dir}: the time budget stopped it at step {steps} of {early.get('planned_steps')}, "
+    rec = read_model_record(model_dir)
+    if rec is None:
+        return False, f"{model_dir}: no exported model (model.json and train.json with its steps)"
+    if rec.stopped_early is None:
+        return True, f"{model_dir}: the schedule's end, step {rec.steps}"
+    if "export_at" in rec.stopped_early:
+        return True, f"{model_dir}: the milestone at step {rec.steps} of {rec.planned}"
+    return False, (f"{model_dir}: the time budget stopped it at step {rec.steps} of {rec.planned}, "
                    "before its milestone; the next call goes on")
 
 
