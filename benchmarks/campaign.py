@@ -699,15 +699,9 @@ def status_lines(root: str = ROOT) -> list[str]:
         model = f"{steps[0]} of {steps[1]} steps" if steps else "no model"
         done = {p: len(result_files(name, p, root)) for p in PLAN_CALLS}
         lines.append(f"  {name:<26} {model:<24} results: " + ", ".join(f"{p} {n}" for p, n in done.items()))
-    study = []
-    for tag, pct in STUDY:
-        hit = _result_tagged(CURVE_DATASET, "embs", tag, root)
-        score = "-"
-        if hit:
-            with open(hit, encoding="utf-8") as f:
-                res = json.load(f)
-            score = f"{np.mean([row['score'] for row in res['seeds']]):.1f} (step {res['campaign']['model_steps']})"
-        study.append(f"{pct} {score}")
+    points = {p["tag"]: p for p in study_points(root)}
+    study = [f"{pct} " + (f"{points[tag]['score']:.1f} (step {points[tag]['steps']})" if tag in points else "-")
+             for tag, pct in STUDY]
     lines.append(f"  the training-length study ({CURVE_DATASET}, EM-BS): " + ", ".join(study))
     verdict = bf16_verdict(root)
     lines.append("  bf16 training: " + ("not measured yet" if verdict is None else
