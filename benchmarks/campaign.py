@@ -127,7 +127,7 @@ def plot_curves(out: str, root: str = ROOT) -> str:
         ax.axhline(target, color="k", ls="--", lw=1, label=f"target: {EXPERT_FRACTION:.0%} of D4RL's expert")
         ax.set_ylim(top=max(ax.get_ylim()[1], 1.1 * target))
         ax.set(title=env, xlabel="env steps (millions)", ylabel="evaluation return")
-        ax.legend(fontsize=7, loc="upper left")
+        ax.legend(fontsize=7, loc="best")
         ax.grid(alpha=0.3)
     fig.suptitle("Behaviour policies: SAC training curves of the committed calls "
                  "(the trainer's own evaluation: 64 episodes in the training physics)")
