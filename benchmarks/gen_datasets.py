@@ -73,7 +73,7 @@ def _plot(path: str, env_name: str, evals: dict, steps, curve) -> None:
     ax_hist.set_title(f"{env_name}: returns per level")
     ax_curve.plot(steps, curve, marker=".")
     ax_curve.set_xlabel("training env steps")
-    ax_curve.set_ylabel("Brax eval return")
+    ax_curve.set_ylabel("evaluation return (the trainer's, in the training physics)")
     ax_curve.set_title("training")
     fig.tight_layout()
     fig.savefig(path, dpi=80)
