@@ -90,6 +90,38 @@ def test_scan_rollout_equals_python_loop():
         np.testing.assert_allclose(np.asarray(scanned.env.obs[i]), np.asarray(one.env.obs), rtol=1e-5, atol=1e-6)
 
 
+def test_one_compiled_rollout_plans_with_models_of_other_edges_and_temperatures(tmp_path, monkeypatch):
+    """The discretizer's edges and the temperature are arguments of the compiled rollout, not constants: a second
+    model of the same shapes is planned by the program the first one compiled, with its own values (its twin: the
+    rollout with that model's values closed over, jitted on its own)."""
+    import wsts_jax.evaluation.evaluate as ev
+
+    cfg = EvalConfig(env="toy", physics=None, n_seeds=2, max_steps=6, chunk_steps=3)  # this test's own program
+    first = toy_model()
+    second = dataclasses.replace(toy_model(seed=1), temperature=0.7)
+    assert not np.array_equal(first.discretizer.edges, second.discretizer.edges)
+    traced = []
+    monkeypatch.setattr(ev, "make_rollout", lambda *a, **k: (traced.append(1), make_rollout(*a, **k))[1])
+    ev._compiled.cache_clear()
+    kw = dict(ref_returns=(0.0, 6.0), progress=False, log=lambda *_: None)
+    evaluate(first, TINY_PLAN, cfg, str(tmp_path / "first.json"), **kw)
+    got = evaluate(second, TINY_PLAN, cfg, str(tmp_path / "second.json"), **kw)[0]
+    assert len(traced) == 1  # one trace: the second model reused the first one's program
+
+    env = make_env("toy", max_steps=cfg.max_steps)
+
+    def twin(model):
+        carry = jax.vmap(lambda k: init_carry(env, TOY, TINY_PLAN.context_transitions, k, TINY_PLAN.delta,
+                                              horizon=TINY_PLAN.horizon))(jax.vmap(jax.random.PRNGKey)(jnp.arange(2)))
+        run = jax.jit(make_rollout(env, TOY, model.discretizer, _planner_factory(model),
+                                   TINY_PLAN.context_transitions, cfg.chunk_steps))
+        for _ in range(cfg.max_steps // cfg.chunk_steps):
+            carry = run(model.params, carry)
+        return np.asarray(carry.episode_return)
+
+    np.testing.assert_allclose([s["return"] for s in got["seeds"]], twin(second), rtol=1e-5, atol=1e-6)
+
+
 def _push_right(delta):
     """A fake planner: always push with force +1."""
 

@@ -265,29 +265,33 @@ def check_inputs(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: Eval
 
 
 @functools.lru_cache(maxsize=4)
-def _compiled(env_key: tuple, layout: TokenLayout, discretizer_key: tuple, planner_cfg: PlannerConfig,
-              model_config: ModelConfig, temperature: float, chunk_steps: int, mesh):
-    """(``init(keys [N], deltas [N]) -> carry [N]``, ``run_chunk(params, carry) -> carry``), jitted, for an env
-    ``(name, physics, max_steps)``, a discretizer (:func:`_discretizer_key`) and the planner's settings: made once
-    per process, so that evaluations of the same settings (a resumed or a repeated one) trace and compile once
-    (the model's weights are an argument; the discretizer and the temperature are constants of the program)."""
+def _compiled(env_key: tuple, layout: TokenLayout, discretizer_shape: tuple, discretizer_kind: str,
+              planner_cfg: PlannerConfig, model_config: ModelConfig, chunk_steps: int, mesh):
+    """(``init(keys [N], deltas [N]) -> carry [N]``, ``run_chunk((params, discretizer, temperature), carry) ->
+    carry``), jitted, for an env ``(name, physics, max_steps)``, a discretizer's edges' shape and kind, and the
+    planner's settings: made once per process, so that evaluations of the same settings (a resumed or a repeated
+    one) trace and compile once. The model's weights, its discretizer's edges and its temperature are arguments,
+    not constants: one compiled program plans with every model of the same shapes (a stored or persistently cached
+    one, in a later process too)."""
     env = make_env(env_key[0], env_key[1], max_steps=env_key[2])
-    data, shape, kind = discretizer_key
-    discretizer = Discretizer(np.frombuffer(data, np.float32).reshape(shape).copy(), kind)
-    centers = jnp.asarray(discretizer.centers)
 
-    def make_plan(delta):
-        return make_gpt_planner(planner_cfg, model_config, centers, temperature, delta=delta)
+    def chunk(shared, carry):
+        params, discretizer, temperature = shared
+        centers = discretizer.centers  # [T, N], computed in the program from the traced edges
+
+        def make_plan(delta):
+            return make_gpt_planner(planner_cfg, model_config, centers, temperature, delta=delta)
+
+        return make_rollout(env, layout, discretizer, make_plan, planner_cfg.context_transitions,
+                            chunk_steps)(params, carry)
 
     # jitted: run eagerly, MJX's reset dispatches op by op (on a 2-core CPU ~80 s of start-up, a compile per op)
     init = jax.jit(jax.vmap(lambda k, d: init_carry(env, layout, planner_cfg.context_transitions, k, d,
                                                     horizon=planner_cfg.horizon)))
     # each device runs the rollout on its own episodes, as compiled for one device (no collective, no gather)
-    run_chunk = jax.jit(map_over_batch(make_rollout(env, layout, discretizer, make_plan,
-                                                    planner_cfg.context_transitions, chunk_steps), mesh))
+    run_chunk = jax.jit(map_over_batch(chunk, mesh))
     if mesh.devices.size == 1:  # stored traced programs: a warm start neither traces nor compiles them
-        key = repr((env_key, layout, hashlib.sha256(data).hexdigest(), shape, kind, planner_cfg, model_config,
-                    float(temperature), chunk_steps))
+        key = repr((env_key, layout, discretizer_shape, discretizer_kind, planner_cfg, model_config, chunk_steps))
         init = StoredProgram("rollout_init", init, key)
         run_chunk = StoredProgram("rollout_chunk", run_chunk, key)
     return init, run_chunk
@@ -372,14 +376,15 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     total = eval_cfg.n_seeds * len(deltas)
     seeds, batch_deltas = batch_of(eval_cfg, deltas, padded_size(total, mesh) - total)
     init, run_chunk = _compiled((eval_cfg.env, eval_cfg.physics, eval_cfg.max_steps), model.layout,
-                                _discretizer_key(model.discretizer), _same_program(planner_cfg, model.config.dtype),
-                                model.config, model.temperature, eval_cfg.chunk_steps, mesh)
+                                *_discretizer_key(model.discretizer),
+                                _same_program(planner_cfg, model.config.dtype), model.config, eval_cfg.chunk_steps,
+                                mesh)
     fresh = init(jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds)), jnp.asarray(batch_deltas))
     # A state holds the real episodes only ([total] rows), so a run resumes on another number of devices: the
     # padding episodes (whose results are dropped) start afresh.
     episodes = lambda tree: jax.tree_util.tree_map(lambda x: x[:total], tree)  # noqa: E731
     carry = shard_batch(fresh, mesh)
-    params = replicate(model.params, mesh)
+    shared = replicate(_model_inputs(model), mesh)
     steps_done, timing = 0, {"compile_s": 0.0, "run_s": 0.0, "run_steps": 0}
     if meta is not None:
         restored = resume.load_carry(state, episodes(fresh))
@@ -398,7 +403,7 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     chunks = 0
     while steps_done < eval_cfg.max_steps and not bool(jnp.all(carry.env.done[:total])):
         t0 = time.perf_counter()
-        carry = run_chunk(params, carry)
+        carry = run_chunk(shared, carry)
         carry.episode_return.block_until_ready()
         seconds = time.perf_counter() - t0
         # the first chunk of a process (a resumed one too) includes the compile; recorded apart from the run time
@@ -437,7 +442,15 @@ def _same_program(planner_cfg: PlannerConfig, model_dtype: str) -> PlannerConfig
     return dataclasses.replace(planner_cfg, **implied)
 
 
-def _discretizer_key(discretizer: Discretizer) -> tuple:
-    """A hashable key of a discretizer's values (its edges' bytes, shape and kind), for :func:`_compiled`."""
-    edges = np.ascontiguousarray(discretizer.edges, np.float32)
-    return edges.tobytes(), edges.shape, discretizer.kind
+def _discretizer_key(discretizer: Discretizer) -> tuple[tuple[int, ...], str]:
+    """(shape of the edges, kind): what the compiled rollout fixes of a discretizer (:func:`_compiled`); its
+    values are an argument (:func:`_model_inputs`)."""
+    return tuple(np.shape(discretizer.edges)), discretizer.kind
+
+
+def _model_inputs(model: TrainedModel) -> tuple:
+    """``(params, discretizer, temperature)``: the model's part of the compiled rollout's arguments (the edges a
+    float32 array, the temperature a float32 scalar)."""
+    edges = jnp.asarray(np.asarray(model.discretizer.edges, np.float32))
+    return (model.params, dataclasses.replace(model.discretizer, edges=edges),
+            jnp.asarray(model.temperature, jnp.float32))
