@@ -436,8 +436,9 @@ CURVE_DATASET = "halfcheetah-medium-replay"
 PLAN_CALLS = {"embs": "PLANNER=embs TAG=paper", "wsts": "PLANNER=wsts DELTAS=0.1,0.5,1,2,5 TAG=sweep"}
 
 
-#: The training-length study (issue 33, item 3): EM-BS on CURVE_DATASET's model at these milestones of TT's
-#: schedule (``wsts-jax train --export-at``), each a result tagged ``train<pct>``; the 100% one is EM-BS's result.
+#: The training-length study (issue 33, item 3): EM-BS and WSTS (the paper's delta) on CURVE_DATASET's model at these
+#: milestones of TT's schedule (``wsts-jax train --export-at``), each a result tagged ``train<pct>``; the 100% one
+#: is EM-BS's result (WSTS's at 100% is the delta sweep's).
 STUDY = (("train10", "10%"), ("train30", "30%"), ("train100", "100%"))
 #: bf16 training (ModelConfig.dtype) is allowed when its held-out NLL is within this fraction of float32's on the
 #: study's dataset, both at the study's first milestone (the bf16 twin: models/<CURVE_DATASET><BF16_VARIANT>/).
@@ -535,7 +536,7 @@ def _tagged(file_name: str, name: str, planner: str, tag: str) -> bool:
 
 
 def _is_study_milestone(file_name: str) -> bool:
-    return any(_tagged(file_name, CURVE_DATASET, "embs", tag) for tag, _ in STUDY[:-1])
+    return any(_tagged(file_name, CURVE_DATASET, planner, tag) for tag, _ in STUDY[:-1] for planner in PLAN_CALLS)
 
 
 def _result_tagged(name: str, planner: str, tag: str, root: str) -> str | None:
@@ -563,14 +564,28 @@ def bf16_verdict(root: str = ROOT) -> tuple[float, float, bool] | None:
 STUDY_PNG = "training_length.png"
 
 
-def study_points(root: str = ROOT) -> list[dict]:
-    """The study's measured milestones, in order: tag, the model's steps of the planned total, EM-BS's normalized
-    score (mean, standard error, seeds) and the model's held-out NLL, from the committed result files."""
+def _paper_delta_file(paths: list[str]) -> str | None:
+    """The file among WSTS results of CURVE_DATASET whose delta is the paper's for it (``WSTS_DELTA``)."""
+    from wsts_jax.configs import WSTS_DELTA
+
+    for path in paths:
+        with open(path, encoding="utf-8") as f:
+            if json.load(f).get("delta") == WSTS_DELTA[CURVE_DATASET]:
+                return path
+    return None
+
+
+def study_points(root: str = ROOT, planner: str = "embs") -> list[dict]:
+    """The study's measured milestones of a planner, in order: tag, the model's steps of the planned total, the
+    planner's normalized score (mean, standard error, seeds) and the model's held-out NLL, from the committed
+    result files (WSTS's at the paper's delta; its 100% point is the sweep's file of that delta)."""
     from wsts_jax.evaluation.stats import mean_and_stderr
 
     points = []
     for tag, pct in STUDY:
-        path = _result_tagged(CURVE_DATASET, "embs", tag, root)
+        path = _result_tagged(CURVE_DATASET, planner, tag, root)
+        if path is None and planner == "wsts" and tag == STUDY[-1][0]:
+            path = _paper_delta_file(result_files(CURVE_DATASET, "wsts", root))
         if path is None:
             continue
         with open(path, encoding="utf-8") as f:
@@ -584,10 +599,23 @@ def study_points(root: str = ROOT) -> list[dict]:
     return points
 
 
+def _lr_curve(root: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """(steps, learning rate) of the study's model from its ``metrics.jsonl``, or None where it has none."""
+    path = os.path.join(root, MODELS, CURVE_DATASET, "metrics.jsonl")
+    if not os.path.isfile(path):
+        return None
+    with open(path, encoding="utf-8") as f:
+        rows = [json.loads(line) for line in f if line.strip()]
+    rows = [r for r in rows if "train/lr" in r]
+    return (np.asarray([r["step"] for r in rows], float), np.asarray([r["train/lr"] for r in rows])) if rows else None
+
+
 def plot_study(out: str, root: str = ROOT) -> str | None:
-    """EM-BS's score (mean ± s.e. over the seeds) and the held-out NLL against the training steps of the study's
-    model; None while no milestone has a result."""
-    points = study_points(root)
+    """EM-BS's and WSTS's scores (mean ± s.e. over the seeds) and the held-out NLL against the training steps of
+    the study's model, with its learning rate (TT's cosine schedule cycles after its decay ends, so a milestone's
+    NLL depends on where in a cycle it falls); None while no milestone has a result."""
+    by_planner = {name: study_points(root, planner) for planner, name in (("embs", "EM-BS"), ("wsts", "WSTS"))}
+    points = by_planner["EM-BS"] or by_planner["WSTS"]
     if not points:
         return None
     import matplotlib
@@ -595,20 +623,34 @@ def plot_study(out: str, root: str = ROOT) -> str | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from wsts_jax.configs import WSTS_DELTA
     from wsts_jax.io import atomic_path
 
-    steps = np.asarray([p["steps"] for p in points], float) / 1e3
-    fig, (ax, ax_nll) = plt.subplots(1, 2, figsize=(9, 3.6))
-    ax.errorbar(steps, [p["score"] for p in points], yerr=[p["stderr"] for p in points], marker="o", capsize=3)
-    for x, p in zip(steps, points, strict=True):
-        ax.annotate(p["milestone"], (x, p["score"]), textcoords="offset points", xytext=(4, 6), fontsize=8)
-    ax.set(xlabel="TT training steps (thousands)", ylabel="EM-BS normalized score",
+    fig, (ax, ax_nll) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for i, (name, pts) in enumerate(by_planner.items()):
+        if not pts:
+            continue
+        steps = np.asarray([p["steps"] for p in pts], float) / 1e3
+        label = name if name == "EM-BS" else f"WSTS (δ = {WSTS_DELTA[CURVE_DATASET]:g})"
+        ax.errorbar(steps + (i - 0.5) * 0.6, [p["score"] for p in pts], yerr=[p["stderr"] for p in pts],
+                    marker="o", capsize=3, label=label)
+    for p in points:
+        ax.annotate(p["milestone"], (p["steps"] / 1e3, p["score"]), textcoords="offset points", xytext=(4, 8),
+                    fontsize=8)
+    ax.set(xlabel="TT training steps (thousands)", ylabel="normalized score",
            title=f"mean ± s.e. over {points[0]['seeds']} seeds")
-    nll = [(x, p["holdout_nll"]) for x, p in zip(steps, points, strict=True) if p["holdout_nll"] is not None]
+    ax.legend(loc="best", fontsize=8)
+    nll = [(p["steps"] / 1e3, p["holdout_nll"]) for p in points if p["holdout_nll"] is not None]
     if nll:
-        ax_nll.plot(*zip(*nll, strict=True), marker="o", color="C1")
+        ax_nll.plot(*zip(*nll, strict=True), marker="o", color="C2", label="held-out NLL")
     ax_nll.set(xlabel="TT training steps (thousands)", ylabel="held-out NLL (nats / token)",
-               title="the model planned")
+               title="the models planned")
+    lr = _lr_curve(root)
+    if lr is not None:
+        ax_lr = ax_nll.twinx()
+        ax_lr.plot(lr[0] / 1e3, lr[1], color="0.6", lw=0.8, label="learning rate")
+        ax_lr.set_ylabel("learning rate", color="0.4")
+        ax_lr.set_ylim(bottom=0)
     for a in (ax, ax_nll):
         a.grid(alpha=0.3)
         a.set_xlim(left=0)
@@ -624,7 +666,8 @@ def plot_study(out: str, root: str = ROOT) -> str | None:
 def study_command(root: str = ROOT) -> str | None:
     """The training-length study's next call, or None when it is done. A milestone's model is planned by the
     next call, which then trains on to the next milestone (``STAGE="plan tt"``), so the committed model is
-    planned before a later export replaces it; the bf16 twin follows the first milestone."""
+    planned before a later export replaces it (by both planners before 100%, where WSTS's point is the delta
+    sweep's); the bf16 twin follows the first milestone."""
     script = "bash benchmarks/campaign.sh"
     rec = model_record(CURVE_DATASET, root)
     for i, (tag, pct) in enumerate(STUDY):
@@ -637,7 +680,8 @@ def study_command(root: str = ROOT) -> str | None:
             continue  # trained past this milestone before it was planned: the study goes without it
         export = f" EXPORT_AT={pct}" if pct != "100%" else ""
         if rec is not None and rec.at(pct):
-            plan = f"COMMIT=$(git rev-parse HEAD) NAME={CURVE_DATASET} PLANNER=embs TAG={tag}"
+            planners = "PLANNER=embs" if i + 1 == len(STUDY) else 'PLANNER="embs wsts"'
+            plan = f"COMMIT=$(git rev-parse HEAD) NAME={CURVE_DATASET} {planners} TAG={tag}"
             if i + 1 < len(STUDY):
                 later = STUDY[i + 1][1]
                 return f'{plan} STAGE="plan tt"{f" EXPORT_AT={later}" if later != "100%" else ""} {script}'
@@ -703,6 +747,10 @@ def status_lines(root: str = ROOT) -> list[str]:
     study = [f"{pct} " + (f"{points[tag]['score']:.1f} (step {points[tag]['steps']})" if tag in points else "-")
              for tag, pct in STUDY]
     lines.append(f"  the training-length study ({CURVE_DATASET}, EM-BS): " + ", ".join(study))
+    wsts = {p["tag"]: p for p in study_points(root, "wsts")}
+    if wsts:
+        lines.append("  the same models, WSTS at the paper's delta: " + ", ".join(
+            f"{pct} " + (f"{wsts[tag]['score']:.1f}" if tag in wsts else "-") for tag, pct in STUDY))
     verdict = bf16_verdict(root)
     lines.append("  bf16 training: " + ("not measured yet" if verdict is None else
                                         f"held-out NLL {verdict[1]:.4f} vs float32's {verdict[0]:.4f}: "

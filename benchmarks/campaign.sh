@@ -35,7 +35,8 @@
 #       (for what is left of CALL_S).
 #
 #   STAGE=plan NAME=hopper-medium-replay PLANNER=wsts DELTAS=0.1,0.5,1,2,5 TAG=sweep bash benchmarks/campaign.sh
-#       15 seeds x 1000 MPC steps of a committed model (results/campaign/models/<NAME>/), the deltas vmapped;
+#       15 seeds x 1000 MPC steps of a committed model (results/campaign/models/<NAME>/), the deltas vmapped
+#       (PLANNER="embs wsts": one after the other, in the call's time);
 #       EVAL_FLAGS adds planner options (e.g. "--plan-covariance tree"). Returns <NAME>_<PLANNER>_<TAG>*.json,
 #       each with the commit (pass COMMIT=$(git rev-parse HEAD): the machine's copy has no .git), the model's
 #       and the dataset's digests.
@@ -137,20 +138,26 @@ tt)
   if python3 -m benchmarks.campaign reached "$model"; then MODEL=${MODEL:-$model}; else failed=1; fi
   ;;
 plan)
-  NAME=${NAME:?set NAME}; PLANNER=${PLANNER:?set PLANNER (embs or wsts)}; TAG=${TAG:-default}
+  NAME=${NAME:?set NAME}; PLANNER=${PLANNER:?set PLANNER (embs, wsts, or both: "embs wsts")}; TAG=${TAG:-default}
   if [ ! -f "${MODEL:-$CAMPAIGN/models/$NAME}/model.json" ]; then
     echo "== plan: no model to plan with (${MODEL:-$CAMPAIGN/models/$NAME})"; failed=1; continue
   fi
-  out=/tmp/plan/${NAME}_${PLANNER}_${TAG}.json; mkdir -p /tmp/plan
+  mkdir -p /tmp/plan
   deltas=(); [ -n "${DELTAS:-}" ] && deltas=(--deltas "$DELTAS")
   preset=(--preset "${PRESET-$NAME}"); [ -z "${PRESET-$NAME}" ] && preset=()
-  timeout "${TOTAL_S:-560}" python3 -m wsts_jax.cli evaluate --model "${MODEL:-$CAMPAIGN/models/$NAME}" "${preset[@]}" \
-      --planner "$PLANNER" "${deltas[@]}" --out "$out" --no-progress ${EVAL_FLAGS:-} 2>&1 | grep -v -i warning | tail -12
-  for f in /tmp/plan/"${NAME}_${PLANNER}_${TAG}"*.json; do
-    [ -f "$f" ] || { echo "== plan: evaluate wrote no result (above)"; failed=1; break; }
-    python3 -m benchmarks.campaign annotate "$f" "${MODEL:-$CAMPAIGN/models/$NAME}" --commit "${COMMIT:-unknown}" \
-        --dataset-record "/tmp/${NAME}_dataset.json"
-    cp "$f" "$OUT/"
+  for planner in $PLANNER; do  # one evaluate a planner, each inside what is left of CALL_S
+    limit=$((CALL_S - SECONDS)); [ "$limit" -gt "${TOTAL_S:-560}" ] && limit=${TOTAL_S:-560}
+    if [ "$limit" -lt 150 ]; then echo "== plan $planner: skipped, ${limit} s left of CALL_S=$CALL_S"; failed=1; break; fi
+    out=/tmp/plan/${NAME}_${planner}_${TAG}.json
+    timeout "$limit" python3 -m wsts_jax.cli evaluate --model "${MODEL:-$CAMPAIGN/models/$NAME}" "${preset[@]}" \
+        --planner "$planner" "${deltas[@]}" --out "$out" --no-progress ${EVAL_FLAGS:-} 2>&1 | grep -v -i warning \
+        | tail -12
+    for f in /tmp/plan/"${NAME}_${planner}_${TAG}"*.json; do
+      [ -f "$f" ] || { echo "== plan: evaluate wrote no result (above)"; failed=1; break; }
+      python3 -m benchmarks.campaign annotate "$f" "${MODEL:-$CAMPAIGN/models/$NAME}" --commit "${COMMIT:-unknown}" \
+          --dataset-record "/tmp/${NAME}_dataset.json"
+      cp "$f" "$OUT/"
+    done
   done
   ls -la "$OUT"
   ;;

@@ -271,12 +271,15 @@ def test_campaign_next_walks_the_stages_in_order(tmp_path):
     committed model planned before a later export replaces it), the bf16 twin, 30%, 100%; a time budget's model
     is trained on, a milestone trained past is skipped. Then the levels left, a TT per dataset (bf16 when the twin
     allows it), the planners per model, and nothing."""
+    import json
+
     from benchmarks import campaign
 
     progress = {env: campaign.PolicyProgress(env, best_return=1e6, calls=["x"]) for env in campaign.ENVS}
     root, c, sh = tmp_path, campaign.CURVE_DATASET, "bash benchmarks/campaign.sh"
     nxt = lambda: campaign.next_command(progress, str(root))  # noqa: E731
     plan = f"COMMIT=$(git rev-parse HEAD) NAME={c} PLANNER=embs"
+    both = f'COMMIT=$(git rev-parse HEAD) NAME={c} PLANNER="embs wsts"'
     assert nxt() == f"STAGE=levels ENVS=hopper {sh}"
     (root / "levels").mkdir()
     (root / "levels" / "halfcheetah_levels_results.json").write_text("{}")
@@ -285,8 +288,10 @@ def test_campaign_next_walks_the_stages_in_order(tmp_path):
     _campaign_model(root, c, 80, early=budget)
     assert nxt() == f"STAGE=tt NAME={c} EXPORT_AT=10% {sh}"  # cut short by the time budget: on to 10%
     _campaign_model(root, c, 100, early={"step": 100, "planned_steps": 1000, "export_at": 100})
-    assert nxt() == f'{plan} TAG=train10 STAGE="plan tt" EXPORT_AT=30% {sh}'
+    assert nxt() == f'{both} TAG=train10 STAGE="plan tt" EXPORT_AT=30% {sh}'
     _campaign_result(root, c, "embs", "train10", steps=100, nll=2.0)
+    _campaign_result(root, c, "wsts", "train10", steps=100, nll=2.0, scores=(30.0, 31.0))
+    assert "  the same models, WSTS at the paper's delta: 10% 30.5, 30% -, 100% -" in campaign.status_lines(str(root))
     twin = f'STAGE=tt NAME={c} VARIANT=-bf16 TT_FLAGS="--model-dtype bfloat16" EXPORT_AT=10% {sh}'
     assert nxt() == twin
     assert any(line.endswith("bf16 training: not measured yet") for line in campaign.status_lines(str(root)))
@@ -294,7 +299,7 @@ def test_campaign_next_walks_the_stages_in_order(tmp_path):
     assert campaign.bf16_verdict(str(root)) == (2.0, 2.03, False)  # 1.5% worse
     assert nxt() == f"STAGE=tt NAME={c} EXPORT_AT=30% {sh}"
     _campaign_model(root, c, 300, early={"export_at": 300})
-    assert nxt() == f'{plan} TAG=train30 STAGE="plan tt" {sh}'
+    assert nxt() == f'{both} TAG=train30 STAGE="plan tt" {sh}'
     _campaign_result(root, c, "embs", "train30", steps=300)
     _campaign_model(root, c, 700, early=budget)
     assert nxt() == f"STAGE=tt NAME={c} {sh}"
@@ -323,6 +328,11 @@ def test_campaign_next_walks_the_stages_in_order(tmp_path):
     points = campaign.study_points(str(root))
     assert [(p["tag"], p["steps"], p["score"], p["seeds"]) for p in points] == [
         ("train10", 100, 41.0, 2), ("train30", 300, 41.0, 2), ("train100", 1000, 41.0, 2)]
+    sweep = {"delta": 1.0, "seeds": [{"score": 50.0}], "campaign": {"model_steps": 1000}}
+    (root / "results" / f"{c}_wsts_sweep.delta-1.json").write_text(json.dumps(sweep))  # the paper's delta
+    (root / "results" / f"{c}_wsts_sweep.delta-5.json").write_text(json.dumps({**sweep, "delta": 5.0}))
+    assert [(p["tag"], p["score"]) for p in campaign.study_points(str(root), "wsts")] == [
+        ("train10", 30.5), ("train100", 50.0)]
     assert campaign.plot_study(str(tmp_path / "study.png"), str(root)) == str(tmp_path / "study.png")
     assert (tmp_path / "study.png").stat().st_size > 0
     assert campaign.plot_study(str(tmp_path / "none.png"), str(tmp_path / "empty")) is None
@@ -385,6 +395,7 @@ def test_campaign_land_puts_each_returned_file_in_its_place(tmp_path):
     (call / "hopper-medium_dataset.json").write_text(json.dumps({"name": "hopper-medium", "sha256": "ab" * 32}))
     (call / "hopper-medium_embs_paper.json").write_text("{}")
     (call / f"{campaign.CURVE_DATASET}_embs_train10.json").write_text("{}")
+    (call / f"{campaign.CURVE_DATASET}_wsts_train30.json").write_text("{}")
     (call / "notes.txt").write_text("")
     lines = campaign.land(str(call), str(root), str(assets))
     assert (root / "runs" / "hopper_run.tar.gz").read_bytes() == b"run"
@@ -398,6 +409,7 @@ def test_campaign_land_puts_each_returned_file_in_its_place(tmp_path):
                                                                           "--dataset medium --out hopper-medium.hdf5"}}
     assert (root / "results" / "hopper-medium_embs_paper.json").exists()
     assert (tmp_path / "root_study" / f"{campaign.CURVE_DATASET}_embs_train10.json").exists()
+    assert (tmp_path / "root_study" / f"{campaign.CURVE_DATASET}_wsts_train30.json").exists()
     assert "notes.txt: not a campaign file, left where it is" in lines
     # the next call ends the schedule: the model replaced, the old state parts dropped and none kept
     model["metadata"] = {"steps": 1000, "stopped_early": None}
