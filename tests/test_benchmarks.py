@@ -456,3 +456,38 @@ def test_campaign_curves_plot_every_committed_call(tmp_path):
     out = campaign.plot_curves(str(tmp_path / "curves.png"))
     with open(out, "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_diagnose_wsts_reads_the_portfolio_of_the_final_candidates(tmp_path):
+    """diagnose_wsts on a toy model: at delta 0 WSTS's weights are the argmax (about one effective candidate), at
+    a huge delta they spread over all; EM-BS keeps its B distinct beams; the JSON and the figure are written."""
+    import json
+
+    import numpy as np
+
+    from benchmarks import diagnose_wsts
+    from tests.test_rollout import TINY_PLAN, toy_model
+    from wsts_jax.configs import PlannerConfig
+    from wsts_jax.data.dataset import OfflineDataset
+
+    model = toy_model()
+    rng = np.random.default_rng(0)
+    n, episode = 60, 20
+    ends = (np.arange(n) % episode) == episode - 1
+    data = OfflineDataset.from_arrays(rng.normal(size=(n, 2)), rng.uniform(-1, 1, size=(n, 1)), rng.normal(size=n),
+                                      np.zeros(n, bool), ends)
+    embs = PlannerConfig(method="embs", horizon=2, beam_width=2, n_expand=2)
+    record = diagnose_wsts.diagnose(model, data, embs, TINY_PLAN, n_contexts=6, deltas=[0.0, 1e6])
+    assert record["candidates"] == 4 and record["embs"]["n_distinct"] == [2.0, 2.0]
+    greedy, spread = record["wsts"]
+    # delta 0: the argmax (ties split evenly: the toy's coarse bins tie some candidates); a huge delta: close to the
+    # minimum-variance portfolio, here near uniform over the 4
+    assert greedy["effective_candidates"][0] < 1.5 and greedy["max_weight"][0] > 0.75
+    assert greedy["expected_distinct"][0] < 1.25
+    assert spread["effective_candidates"][0] > 3.5 and spread["expected_distinct"][0] > 1.6
+    assert 0.0 <= spread["same_action"] <= 1.0 and record["mu_spread_over_sigma"][0] > 0
+    with pytest.raises(SystemExit, match="--contexts 1"):
+        diagnose_wsts.main(["--model", "x", "--dataset", "y", "--preset", "z", "--contexts", "1", "--out", "o"])
+    png = diagnose_wsts.plot({**record, "preset": "toy"}, str(tmp_path / "d.png"))
+    assert (tmp_path / "d.png").stat().st_size > 0 and png.endswith("d.png")
+    json.dumps(record)  # plain JSON

@@ -11,6 +11,8 @@ import pytest
 from wsts_jax.planning.portfolio import (
     VAR_FLOOR,
     count_distinct,
+    effective_candidates,
+    expected_distinct,
     mean_variance_weights,
     mean_variance_weights_cov,
     sample_beams,
@@ -407,3 +409,17 @@ def test_count_distinct():
     # practical beam width never exceeds the number of draws
     idx = sample_beams(jax.random.key(1), jnp.full(256, 1 / 256), 32)
     assert 1 <= int(count_distinct(idx, 256)) <= 32
+
+
+def test_effective_and_expected_distinct_candidates():
+    """The inverse participation ratio (M uniform, 1 one-hot) and the expected distinct beams of B draws, against
+    the uniform closed form and a Monte Carlo of sample_beams + count_distinct."""
+    m, n = 64, 32
+    uniform = jnp.full((m,), 1.0 / m)
+    np.testing.assert_allclose(float(effective_candidates(uniform)), m, rtol=1e-5)
+    assert float(effective_candidates(jnp.zeros(m).at[3].set(1.0))) == 1.0
+    np.testing.assert_allclose(float(expected_distinct(uniform, n)), m * (1 - (1 - 1 / m) ** n), rtol=1e-5)
+    assert float(expected_distinct(jnp.zeros(m).at[3].set(1.0), n)) == 1.0
+    w = jax.nn.softmax(jax.random.normal(jax.random.PRNGKey(0), (m,)) * 2.0)
+    draws = jax.vmap(lambda k: count_distinct(sample_beams(k, w, n), m))(jax.random.split(jax.random.PRNGKey(1), 4000))
+    np.testing.assert_allclose(float(expected_distinct(w, n)), float(jnp.mean(draws)), rtol=0.01)

@@ -214,3 +214,18 @@ def count_distinct(idx: jax.Array, m: int) -> jax.Array:
     """
     counts = jnp.zeros((m,), jnp.int32).at[idx].add(1, mode="drop")  # [m]
     return jnp.sum(counts > 0).astype(jnp.int32)
+
+
+def effective_candidates(w: jax.Array) -> jax.Array:
+    """The inverse participation ratio ``1 / sum_j w_j^2`` of weights ``w`` ([M], on the simplex): ``M`` for
+    uniform weights, 1 when one candidate holds them all. Returns a float scalar."""
+    w = jnp.asarray(w, jnp.float32)
+    return 1.0 / jnp.sum(w * w)
+
+
+def expected_distinct(w: jax.Array, n: int) -> jax.Array:
+    """The expected number of distinct candidates among ``n`` draws with replacement from ``w`` ([M], on the
+    simplex): ``sum_j 1 - (1 - w_j)^n`` (what :func:`count_distinct` of :func:`sample_beams` averages to). Uniform
+    weights over ``M`` give ``M (1 - (1 - 1/M)^n)``: 25.3 for ``M = 64``, ``n = 32``. Returns a float scalar."""
+    w = jnp.clip(jnp.asarray(w, jnp.float32), 0.0, 1.0)
+    return jnp.sum(-jnp.expm1(n * jnp.log1p(-w)))

@@ -1,0 +1,198 @@
+"""Why WSTS plans as it does on a model: its portfolio weights on real contexts, beside EM-BS (issue 33's "why").
+
+For ``--contexts`` windows cut from a dataset file (the last ``K - 1`` real transitions of an episode and the
+observation after them, tokenized as the MPC rollout does), plan once with EM-BS and once with WSTS at each
+``--deltas`` value, on the same keys, and read the final step's candidates (``PlanInfo``: ``M = B * E`` means
+``mu``, variances ``var``, weights ``w``). Per delta, over the contexts (mean ± s.e.):
+
+- ``effective_candidates``: ``1 / sum w^2`` (``M``: uniform weights; 1: one candidate);
+- ``expected_distinct``: the beams that ``B`` draws with replacement keep on average (uniform over 64 draws of 32:
+  25.3; ``n_distinct`` is what the plan kept, step by step);
+- ``same_action``: the fraction of contexts whose first action equals EM-BS's; ``predicted_return``: the executed
+  plan's ``mu``;
+
+and, of the model alone (EM-BS's candidates), how far apart the candidates' means are against their own spread:
+``mu_spread_over_sigma``, the standard deviation of ``mu`` over the candidates divided by their median ``sigma``.
+When it is far below 1 the model cannot tell its candidates apart, and the mean-variance weights are close to the
+minimum-variance portfolio for any delta that is not tiny.
+
+    python -m benchmarks.diagnose_wsts --model benchmarks/results/campaign/models/halfcheetah-medium-replay \\
+        --dataset hc-mr.hdf5 --preset halfcheetah-medium-replay --out diagnose.json --png diagnose.png
+
+Runs on a CPU in minutes at TT's sizes (32 contexts). Writes the JSON (and the figure) atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wsts_jax.configs import planner_preset
+from wsts_jax.data.dataset import load_dataset
+from wsts_jax.data.episodes import episode_bounds
+from wsts_jax.errors import InputError
+from wsts_jax.evaluation.rollout import transition_tokens
+from wsts_jax.io import write_json_atomic
+from wsts_jax.model.checkpoint import load_model
+from wsts_jax.planning.decoder import make_window
+from wsts_jax.planning.planners import make_gpt_planner
+from wsts_jax.planning.portfolio import effective_candidates, expected_distinct
+
+
+def contexts_from(dataset, layout, discretizer, n_contexts: int, context_transitions: int, seed: int = 0):
+    """``n_contexts`` planning windows from episodes of ``dataset``: (tokens ``[n, C + 1]``, lengths ``[n]``), each
+    the ``K = context_transitions`` real transitions before a step ``t >= K`` of an episode and the observation at
+    ``t``, as the MPC rollout builds them (:func:`~wsts_jax.planning.decoder.make_window`)."""
+    starts, lengths = episode_bounds(dataset, warn=False)
+    k = context_transitions
+    eligible = [(s, n) for s, n in zip(starts, lengths, strict=True) if n > k]
+    if not eligible:
+        raise InputError(f"{dataset.path}: no episode longer than the {k} context transitions a window needs")
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(len(eligible), size=n_contexts)
+    windows, window_lengths = [], []
+    for p in picks:
+        start, length = eligible[p]
+        t = start + int(rng.integers(k, length))  # the current step; its K predecessors are in the episode
+        rows = np.arange(t - k, t)
+        past = jnp.stack([transition_tokens(layout, discretizer, jnp.asarray(dataset.observations[i]),
+                                            jnp.asarray(dataset.actions[i]), jnp.asarray(dataset.rewards[i]))
+                          for i in rows])  # [K, T]
+        tokens, n = make_window(layout, k, past, jnp.asarray(k, jnp.int32),
+                                discretizer.encode(jnp.asarray(dataset.observations[t])))
+        windows.append(tokens)
+        window_lengths.append(n)
+    return jnp.stack(windows), jnp.stack(window_lengths)
+
+
+def _mean_se(x) -> list[float]:
+    x = np.asarray(x, np.float64)
+    return [float(x.mean()), float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0]
+
+
+def diagnose(model, dataset, embs_cfg, wsts_cfg, n_contexts: int, deltas: list[float], seed: int = 0) -> dict:
+    """The JSON record (see the module docstring) of EM-BS's and WSTS's planner configs (their ``delta`` is
+    replaced by each of ``deltas``) on ``n_contexts`` windows of ``dataset``."""
+    layout = model.layout
+    tokens, lengths = contexts_from(dataset, layout, model.discretizer, n_contexts, wsts_cfg.context_transitions,
+                                    seed)
+    keys = jax.random.split(jax.random.PRNGKey(seed), n_contexts)
+    centers = jnp.asarray(model.discretizer.centers)
+
+    def batched(cfg, delta=None):
+        plan = make_gpt_planner(cfg, model.config, centers, model.temperature, delta=delta)
+        return jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0)))
+
+    t0 = time.perf_counter()
+    embs_action, embs = batched(embs_cfg)(model.params, tokens, lengths, keys)
+    sigma = np.sqrt(np.maximum(np.asarray(embs.var), 0.0))  # [n, M]
+    record = {
+        "contexts": n_contexts, "seed": seed,
+        "candidates": int(embs.mu.shape[-1]), "beam_width": wsts_cfg.beam_width,
+        "embs": {"predicted_return": _mean_se(embs.predicted_return),
+                 "n_distinct": np.asarray(embs.n_distinct, np.float64).mean(0).tolist()},
+        "mu_spread_over_sigma": _mean_se(np.std(np.asarray(embs.mu), axis=-1) / np.median(sigma, axis=-1)),
+        "median_sigma": _mean_se(np.median(sigma, axis=-1)),
+        "mu_spread": _mean_se(np.std(np.asarray(embs.mu), axis=-1)),
+        "wsts": [],
+    }
+    # the delta traced: one compile for every delta
+    plan_wsts = jax.jit(jax.vmap(lambda d, p, tok, n, k: make_gpt_planner(
+        wsts_cfg, model.config, centers, model.temperature, delta=d)(p, tok, n, k), in_axes=(None, None, 0, 0, 0)))
+    for delta in deltas:
+        action, info = plan_wsts(jnp.float32(delta), model.params, tokens, lengths, keys)
+        w = np.asarray(info.weights)
+        record["wsts"].append({
+            "delta": float(delta),
+            "effective_candidates": _mean_se(jax.vmap(effective_candidates)(info.weights)),
+            "expected_distinct": _mean_se(jax.vmap(lambda x: expected_distinct(x, wsts_cfg.beam_width))(
+                info.weights)),
+            "n_distinct": np.asarray(info.n_distinct, np.float64).mean(0).tolist(),
+            "max_weight": _mean_se(w.max(-1)),
+            "same_action": float(np.mean(np.all(np.isclose(np.asarray(action), np.asarray(embs_action)), -1))),
+            "predicted_return": _mean_se(info.predicted_return),
+        })
+    record["seconds"] = time.perf_counter() - t0
+    record["device"] = jax.devices()[0].device_kind
+    return record
+
+
+def plot(record: dict, out: str) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from wsts_jax.io import atomic_path
+
+    rows = record["wsts"]
+    deltas = np.asarray([r["delta"] for r in rows])
+    shown = deltas > 0  # log axis
+    m, b = record["candidates"], record["beam_width"]
+    fig, (ax, ax_d) = plt.subplots(1, 2, figsize=(10, 3.8))
+    eff = np.asarray([r["effective_candidates"] for r in rows])
+    ax.errorbar(deltas[shown], eff[shown, 0], yerr=eff[shown, 1], marker="o", capsize=3, label="WSTS")
+    ax.axhline(m, color="0.5", ls="--", lw=1, label=f"uniform over the M = {m} candidates")
+    ax.axhline(b, color="C1", ls=":", lw=1, label=f"EM-BS (its top B = {b}, equal weights)")
+    ax.set(xscale="log", xlabel="delta (risk aversion)", ylabel="effective candidates 1 / sum w²",
+           title="the final step's portfolio weights", ylim=(0, m * 1.08))
+    ax.legend(loc="best", fontsize=8)
+    dist = np.asarray([r["expected_distinct"] for r in rows])
+    kept = np.asarray([np.mean(r["n_distinct"]) for r in rows])
+    ax_d.errorbar(deltas[shown], dist[shown, 0], yerr=dist[shown, 1], marker="o", capsize=3,
+                  label="expected from the weights")
+    ax_d.plot(deltas[shown], kept[shown], marker="x", ls="", color="C3", label="kept by the plans (mean of steps)")
+    ax_d.axhline(m * (1 - (1 - 1 / m) ** b), color="0.5", ls="--", lw=1, label="uniform weights")
+    ax_d.axhline(b, color="C1", ls=":", lw=1, label="EM-BS")
+    ax_d.set(xscale="log", xlabel="delta (risk aversion)", ylabel=f"distinct beams of {b} draws",
+             title="the practical beam width", ylim=(0, b * 1.08))
+    ax_d.legend(loc="best", fontsize=8)
+    for a in (ax, ax_d):
+        a.grid(alpha=0.3)
+    spread = record["mu_spread_over_sigma"][0]
+    fig.suptitle(f"WSTS on {record.get('preset', 'the model')}: {record['contexts']} dataset contexts; the "
+                 f"candidates' means differ by {spread:.2f} of their own sigma")
+    fig.tight_layout()
+    with atomic_path(out, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", required=True, help="a model directory (wsts-jax train's --out)")
+    parser.add_argument("--dataset", required=True, help="a D4RL-layout hdf5 (or Minari) file to cut contexts from")
+    parser.add_argument("--preset", required=True, help="the planning preset, e.g. halfcheetah-medium-replay")
+    parser.add_argument("--contexts", type=int, default=32)
+    parser.add_argument("--deltas", default="0.01,0.1,1,10,100", help="comma-separated WSTS deltas")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", required=True, help="the result JSON")
+    parser.add_argument("--png", help="the figure (optional)")
+    args = parser.parse_args(argv)
+    try:
+        deltas = [float(d) for d in args.deltas.split(",") if d.strip()]
+    except ValueError as err:
+        raise SystemExit(f"--deltas {args.deltas!r}: expected comma-separated numbers ({err})") from None
+    if args.contexts < 2:
+        raise SystemExit(f"--contexts {args.contexts}: expected at least 2 (a standard error needs two)")
+    model = load_model(args.model)
+    record = diagnose(model, load_dataset(args.dataset), planner_preset(args.preset, "embs"),
+                      planner_preset(args.preset, "wsts"), args.contexts, deltas, args.seed)
+    record.update(preset=args.preset, model=args.model, dataset=args.dataset,
+                  model_steps=model.metadata.get("steps"), temperature=model.temperature)
+    write_json_atomic(args.out, record)
+    print(json.dumps({k: v for k, v in record.items() if k != "wsts"}))
+    for row in record["wsts"]:
+        print(json.dumps(row))
+    if args.png:
+        print(plot(record, args.png))
+
+
+if __name__ == "__main__":
+    main()
