@@ -432,8 +432,12 @@ RESULTS = "results"  # <env>-<kind>_<planner>_<tag>*.json (STAGE=plan)
 KINDS = ("medium-replay", "medium", "medium-expert")
 #: The dataset of the training-length study (the issue's "start with one dataset"): the one point measured before.
 CURVE_DATASET = "halfcheetah-medium-replay"
-#: The planners' calls per model: EM-BS, and WSTS over the delta sweep (the paper's delta is one of them).
-PLAN_CALLS = {"embs": "PLANNER=embs TAG=paper", "wsts": "PLANNER=wsts DELTAS=0.1,0.5,1,2,5 TAG=sweep"}
+#: The planners' calls per model: EM-BS, and WSTS over the delta sweep (the paper's delta is one of them). The
+#: issue's 0.1 .. 5, and 0.001 and 0.01 below it: on halfcheetah-medium-replay's model the candidates' means differ
+#: by ~0.05 of their own sigma, so from 0.1 up the weights are close to uniform (50 to 63 of the 64 candidates
+#: effective, 1 / sum w^2) and WSTS prunes its beams almost at random; they concentrate only below 0.1
+#: (``benchmarks/diagnose_wsts.py``, ``results/diagnose/``).
+PLAN_CALLS = {"embs": "PLANNER=embs TAG=paper", "wsts": "PLANNER=wsts DELTAS=0.001,0.01,0.1,0.5,1,2,5 TAG=sweep"}
 
 
 #: The training-length study (issue 33, item 3): EM-BS and WSTS (the paper's delta) on CURVE_DATASET's model at these

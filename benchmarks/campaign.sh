@@ -34,7 +34,7 @@
 #       the same dataset, in models/<NAME><VARIANT>/. STAGE="plan tt" plans the committed model, then trains on
 #       (for what is left of CALL_S).
 #
-#   STAGE=plan NAME=hopper-medium-replay PLANNER=wsts DELTAS=0.1,0.5,1,2,5 TAG=sweep bash benchmarks/campaign.sh
+#   STAGE=plan NAME=hopper-medium-replay PLANNER=wsts DELTAS=0.001,0.01,0.1,0.5,1,2,5 TAG=sweep bash benchmarks/campaign.sh
 #       15 seeds x 1000 MPC steps of a committed model (results/campaign/models/<NAME>/), the deltas vmapped
 #       (PLANNER="embs wsts": one after the other, in the call's time);
 #       EVAL_FLAGS adds planner options (e.g. "--plan-covariance tree"). Returns <NAME>_<PLANNER>_<TAG>*.json,

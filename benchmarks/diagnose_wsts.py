@@ -8,8 +8,8 @@ observation after them, tokenized as the MPC rollout does), plan once with EM-BS
 - ``effective_candidates``: ``1 / sum w^2`` (``M``: uniform weights; 1: one candidate);
 - ``expected_distinct``: the beams that ``B`` draws with replacement keep on average (uniform over 64 draws of 32:
   25.3; ``n_distinct`` is what the plan kept, step by step);
-- ``same_action``: the fraction of contexts whose first action equals EM-BS's; ``predicted_return``: the executed
-  plan's ``mu``;
+- ``same_action``: the fraction of contexts whose first action equals EM-BS's (against EM-BS's own on other keys,
+  ``embs.same_action_other_keys``: the actions are sampled); ``predicted_return``: the executed plan's ``mu``;
 
 and, of the model alone (EM-BS's candidates), how far apart the candidates' means are against their own spread:
 ``mu_spread_over_sigma``, the standard deviation of ``mu`` over the candidates divided by their median ``sigma``.
@@ -89,12 +89,17 @@ def diagnose(model, dataset, embs_cfg, wsts_cfg, n_contexts: int, deltas: list[f
         return jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0)))
 
     t0 = time.perf_counter()
-    embs_action, embs = batched(embs_cfg)(model.params, tokens, lengths, keys)
+    embs_plan = batched(embs_cfg)
+    embs_action, embs = embs_plan(model.params, tokens, lengths, keys)
+    # EM-BS against itself on other keys: how often two plans agree when only the sampled actions differ
+    other_action, _ = embs_plan(model.params, tokens, lengths, jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
     sigma = np.sqrt(np.maximum(np.asarray(embs.var), 0.0))  # [n, M]
     record = {
         "contexts": n_contexts, "seed": seed,
         "candidates": int(embs.mu.shape[-1]), "beam_width": wsts_cfg.beam_width,
         "embs": {"predicted_return": _mean_se(embs.predicted_return),
+                 "same_action_other_keys": float(np.mean(np.all(np.isclose(np.asarray(other_action),
+                                                                           np.asarray(embs_action)), -1))),
                  "n_distinct": np.asarray(embs.n_distinct, np.float64).mean(0).tolist()},
         "mu_spread_over_sigma": _mean_se(np.std(np.asarray(embs.mu), axis=-1) / np.median(sigma, axis=-1)),
         "median_sigma": _mean_se(np.median(sigma, axis=-1)),

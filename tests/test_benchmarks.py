@@ -485,7 +485,8 @@ def test_diagnose_wsts_reads_the_portfolio_of_the_final_candidates(tmp_path):
     assert greedy["effective_candidates"][0] < 1.5 and greedy["max_weight"][0] > 0.75
     assert greedy["expected_distinct"][0] < 1.25
     assert spread["effective_candidates"][0] > 3.5 and spread["expected_distinct"][0] > 1.6
-    assert 0.0 <= spread["same_action"] <= 1.0 and record["mu_spread_over_sigma"][0] > 0
+    assert 0.0 <= spread["same_action"] <= 1.0 and 0.0 <= record["embs"]["same_action_other_keys"] <= 1.0
+    assert record["mu_spread_over_sigma"][0] > 0
     with pytest.raises(SystemExit, match="--contexts 1"):
         diagnose_wsts.main(["--model", "x", "--dataset", "y", "--preset", "z", "--contexts", "1", "--out", "o"])
     png = diagnose_wsts.plot({**record, "preset": "toy"}, str(tmp_path / "d.png"))
