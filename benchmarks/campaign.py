@@ -540,7 +540,10 @@ def _tagged(file_name: str, name: str, planner: str, tag: str) -> bool:
 
 
 def _is_study_milestone(file_name: str) -> bool:
-    return any(_tagged(file_name, CURVE_DATASET, planner, tag) for tag, _ in STUDY[:-1] for planner in PLAN_CALLS)
+    """A result of a study milestone's model before 100%: its tag ``train10`` / ``train30``, or one of those with a
+    suffix (``TAG=train30-lowdelta``: another run on the same model), all kept out of Table 1's folder."""
+    return any(re.fullmatch(rf"{re.escape(f'{CURVE_DATASET}_{planner}_{tag}')}([-.][^/]*)?\.json", file_name)
+               for tag, _ in STUDY[:-1] for planner in PLAN_CALLS)
 
 
 def _result_tagged(name: str, planner: str, tag: str, root: str) -> str | None:

@@ -396,6 +396,7 @@ def test_campaign_land_puts_each_returned_file_in_its_place(tmp_path):
     (call / "hopper-medium_embs_paper.json").write_text("{}")
     (call / f"{campaign.CURVE_DATASET}_embs_train10.json").write_text("{}")
     (call / f"{campaign.CURVE_DATASET}_wsts_train30.json").write_text("{}")
+    (call / f"{campaign.CURVE_DATASET}_wsts_train30-lowdelta.delta-0.001.json").write_text("{}")
     (call / "notes.txt").write_text("")
     lines = campaign.land(str(call), str(root), str(assets))
     assert (root / "runs" / "hopper_run.tar.gz").read_bytes() == b"run"
@@ -410,6 +411,7 @@ def test_campaign_land_puts_each_returned_file_in_its_place(tmp_path):
     assert (root / "results" / "hopper-medium_embs_paper.json").exists()
     assert (tmp_path / "root_study" / f"{campaign.CURVE_DATASET}_embs_train10.json").exists()
     assert (tmp_path / "root_study" / f"{campaign.CURVE_DATASET}_wsts_train30.json").exists()
+    assert (tmp_path / "root_study" / f"{campaign.CURVE_DATASET}_wsts_train30-lowdelta.delta-0.001.json").exists()
     assert "notes.txt: not a campaign file, left where it is" in lines
     # the next call ends the schedule: the model replaced, the old state parts dropped and none kept
     model["metadata"] = {"steps": 1000, "stopped_early": None}
