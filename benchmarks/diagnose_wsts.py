@@ -36,6 +36,7 @@ from wsts_jax.configs import planner_preset
 from wsts_jax.data.dataset import load_dataset
 from wsts_jax.data.episodes import episode_bounds
 from wsts_jax.errors import InputError
+from wsts_jax.evaluation.evaluate import model_digest
 from wsts_jax.evaluation.rollout import transition_tokens
 from wsts_jax.io import write_json_atomic
 from wsts_jax.model.checkpoint import load_model
@@ -189,7 +190,7 @@ def main(argv: list[str] | None = None) -> None:
     model = load_model(args.model)
     record = diagnose(model, load_dataset(args.dataset), planner_preset(args.preset, "embs"),
                       planner_preset(args.preset, "wsts"), args.contexts, deltas, args.seed)
-    record.update(preset=args.preset, model=args.model, dataset=args.dataset,
+    record.update(preset=args.preset, model=args.model, model_digest=model_digest(model), dataset=args.dataset,
                   model_steps=model.metadata.get("steps"), temperature=model.temperature)
     write_json_atomic(args.out, record)
     print(json.dumps({k: v for k, v in record.items() if k != "wsts"}))
