@@ -25,6 +25,7 @@ Runs on a CPU in minutes at TT's sizes (32 contexts). Writes the JSON (and the f
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 
@@ -123,6 +124,7 @@ def diagnose(model, dataset, embs_cfg, wsts_cfg, n_contexts: int, deltas: list[f
             "same_action": float(np.mean(np.all(np.isclose(np.asarray(action), np.asarray(embs_action)), -1))),
             "predicted_return": _mean_se(info.predicted_return),
         })
+    record["wsts_config"] = {"covariance": wsts_cfg.covariance, "risk": wsts_cfg.risk, "execute": wsts_cfg.execute}
     record["seconds"] = time.perf_counter() - t0
     record["device"] = jax.devices()[0].device_kind
     return record
@@ -161,7 +163,11 @@ def plot(record: dict, out: str) -> str:
     for a in (ax, ax_d):
         a.grid(alpha=0.3)
     spread = record["mu_spread_over_sigma"][0]
-    fig.suptitle(f"WSTS on {record.get('preset', 'the model')}: {record['contexts']} dataset contexts; the "
+    variant = record.get("wsts_config", {})
+    variant = ", ".join(f"{k} {v}" for k, v in variant.items() if (k, v) in (("covariance", "tree"),
+                                                                            ("risk", "semivariance")))
+    fig.suptitle(f"WSTS{f' ({variant})' if variant else ''} on {record.get('preset', 'the model')}: "
+                 f"{record['contexts']} dataset contexts; the "
                  f"candidates' means differ by {spread:.2f} of their own sigma")
     fig.tight_layout()
     with atomic_path(out, suffix=".png") as tmp:
@@ -178,6 +184,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--contexts", type=int, default=32)
     parser.add_argument("--deltas", default="0.01,0.1,1,10,100", help="comma-separated WSTS deltas")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--covariance", choices=("diagonal", "tree"), default="diagonal",
+                        help="WSTS's covariance model (PlannerConfig.covariance)")
+    parser.add_argument("--risk", choices=("variance", "semivariance"), default="variance",
+                        help="WSTS's risk per token (PlannerConfig.risk)")
     parser.add_argument("--out", required=True, help="the result JSON")
     parser.add_argument("--png", help="the figure (optional)")
     args = parser.parse_args(argv)
@@ -188,8 +198,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.contexts < 2:
         raise SystemExit(f"--contexts {args.contexts}: expected at least 2 (a standard error needs two)")
     model = load_model(args.model)
-    record = diagnose(model, load_dataset(args.dataset), planner_preset(args.preset, "embs"),
-                      planner_preset(args.preset, "wsts"), args.contexts, deltas, args.seed)
+    wsts_cfg = dataclasses.replace(planner_preset(args.preset, "wsts"), covariance=args.covariance, risk=args.risk)
+    record = diagnose(model, load_dataset(args.dataset), planner_preset(args.preset, "embs"), wsts_cfg,
+                      args.contexts, deltas, args.seed)
     record.update(preset=args.preset, model=args.model, model_digest=model_digest(model), dataset=args.dataset,
                   model_steps=model.metadata.get("steps"), temperature=model.temperature)
     write_json_atomic(args.out, record)

@@ -463,6 +463,7 @@ def test_campaign_curves_plot_every_committed_call(tmp_path):
 def test_diagnose_wsts_reads_the_portfolio_of_the_final_candidates(tmp_path):
     """diagnose_wsts on a toy model: at delta 0 WSTS's weights are the argmax (about one effective candidate), at
     a huge delta they spread over all; EM-BS keeps its B distinct beams; the JSON and the figure are written."""
+    import dataclasses
     import json
 
     import numpy as np
@@ -491,6 +492,10 @@ def test_diagnose_wsts_reads_the_portfolio_of_the_final_candidates(tmp_path):
     assert record["mu_spread_over_sigma"][0] > 0
     with pytest.raises(SystemExit, match="--contexts 1"):
         diagnose_wsts.main(["--model", "x", "--dataset", "y", "--preset", "z", "--contexts", "1", "--out", "o"])
-    png = diagnose_wsts.plot({**record, "preset": "toy"}, str(tmp_path / "d.png"))
+    tree = diagnose_wsts.diagnose(model, data, embs, dataclasses.replace(TINY_PLAN, covariance="tree"),
+                                  n_contexts=3, deltas=[0.0, 1e6])
+    assert tree["wsts_config"]["covariance"] == "tree"
+    assert tree["wsts"][0]["effective_candidates"][0] < 1.5 < tree["wsts"][1]["effective_candidates"][0]
+    png = diagnose_wsts.plot({**tree, "preset": "toy"}, str(tmp_path / "d.png"))
     assert (tmp_path / "d.png").stat().st_size > 0 and png.endswith("d.png")
     json.dumps(record)  # plain JSON
