@@ -167,8 +167,8 @@ def plot(record: dict, out: str) -> str:
     variant = ", ".join(f"{k} {v}" for k, v in variant.items() if (k, v) in (("covariance", "tree"),
                                                                             ("risk", "semivariance")))
     fig.suptitle(f"WSTS{f' ({variant})' if variant else ''} on {record.get('preset', 'the model')}: "
-                 f"{record['contexts']} dataset contexts; the "
-                 f"candidates' means differ by {spread:.2f} of their own sigma")
+                 f"{record['contexts']} dataset contexts\nthe final candidates' means differ by {spread:.2f} of their "
+                 "own sigma (EM-BS's candidates)")
     fig.tight_layout()
     with atomic_path(out, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=110, format="png")
