@@ -14,7 +14,8 @@ observation after them, tokenized as the MPC rollout does), plan once with EM-BS
 and, of the model alone (EM-BS's candidates), how far apart the candidates' means are against their own spread:
 ``mu_spread_over_sigma``, the standard deviation of ``mu`` over the candidates divided by their median ``sigma``.
 When it is far below 1 the model cannot tell its candidates apart, and the mean-variance weights are close to the
-minimum-variance portfolio for any delta that is not tiny.
+minimum-variance portfolio for any delta that is not tiny. ``value_token``: where sigma comes from, the value
+token's distributions at the windows' own value positions (stop mass, mean, within-bins standard deviation).
 
     python -m benchmarks.diagnose_wsts --model benchmarks/results/campaign/models/halfcheetah-medium-replay \\
         --dataset hc-mr.hdf5 --preset halfcheetah-medium-replay --out diagnose.json --png diagnose.png
@@ -72,6 +73,28 @@ def contexts_from(dataset, layout, discretizer, n_contexts: int, context_transit
     return jnp.stack(windows), jnp.stack(window_lengths)
 
 
+def value_spread(model, tokens: jax.Array, lengths: jax.Array) -> dict:
+    """The model's value-token distributions at the context's own value positions (a full forward of each window,
+    at the calibrated temperature): mean stop-token mass, mean expectation and mean within-bins standard deviation,
+    which is where a candidate's sigma comes from. tokens ``[n, C + 1]``, lengths ``[n]``."""
+    lay = model.layout
+    logits = model.logits(tokens[:, :-1]) / model.temperature  # [n, C, N + 1]; position p predicts token p + 1
+    n_past = (np.asarray(lengths) - lay.obs_dim) // lay.transition_dim  # whole past transitions in each window
+    rows, cols = [], []
+    for i, k in enumerate(n_past):
+        for t in range(int(k)):
+            rows.append(i)
+            cols.append(t * lay.transition_dim + lay.value_col - 1)
+    probs = jax.nn.softmax(logits[np.asarray(rows), np.asarray(cols)], axis=-1)  # [m, N + 1]
+    centers = jnp.asarray(model.discretizer.centers[lay.value_col])
+    bins = probs[:, : lay.n_bins]
+    mean = jnp.sum(bins * centers, -1)
+    within = jnp.sqrt(jnp.sum(bins * (centers - mean[:, None]) ** 2, -1))
+    return {"stop_mass": float(jnp.mean(probs[:, -1])), "mean": float(jnp.mean(mean)),
+            "within_sigma": float(jnp.mean(within)), "positions": len(rows),
+            "bin_range": [float(centers.min()), float(centers.max())]}
+
+
 def _mean_se(x) -> list[float]:
     x = np.asarray(x, np.float64)
     return [float(x.mean()), float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0]
@@ -106,6 +129,7 @@ def diagnose(model, dataset, embs_cfg, wsts_cfg, n_contexts: int, deltas: list[f
         "mu_spread_over_sigma": _mean_se(np.std(np.asarray(embs.mu), axis=-1) / np.median(sigma, axis=-1)),
         "median_sigma": _mean_se(np.median(sigma, axis=-1)),
         "mu_spread": _mean_se(np.std(np.asarray(embs.mu), axis=-1)),
+        "value_token": value_spread(model, tokens, lengths),
         "wsts": [],
     }
     # the delta traced: one compile for every delta

@@ -490,6 +490,8 @@ def test_diagnose_wsts_reads_the_portfolio_of_the_final_candidates(tmp_path):
     assert spread["effective_candidates"][0] > 3.5 and spread["expected_distinct"][0] > 1.6
     assert 0.0 <= spread["same_action"] <= 1.0 and 0.0 <= record["embs"]["same_action_other_keys"] <= 1.0
     assert record["mu_spread_over_sigma"][0] > 0
+    value = record["value_token"]
+    assert value["positions"] == 6 * 4 and 0.0 <= value["stop_mass"] <= 1.0 and value["within_sigma"] > 0
     with pytest.raises(SystemExit, match="--contexts 1"):
         diagnose_wsts.main(["--model", "x", "--dataset", "y", "--preset", "z", "--contexts", "1", "--out", "o"])
     tree = diagnose_wsts.diagnose(model, data, embs, dataclasses.replace(TINY_PLAN, covariance="tree"),
