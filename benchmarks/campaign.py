@@ -132,10 +132,9 @@ def plot_curves(out: str, root: str = ROOT) -> str:
     fig.suptitle("Behaviour policies: SAC training curves of the committed calls "
                  "(the trainer's own evaluation: 64 episodes in the training physics)")
     fig.tight_layout()
-    from wsts_jax.io import atomic_path
+    from wsts_jax.io import save_png_atomic
 
-    with atomic_path(out, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
+    save_png_atomic(fig, out, dpi=110)
     plt.close(fig)
     return out
 
@@ -631,7 +630,7 @@ def plot_study(out: str, root: str = ROOT) -> str | None:
     import matplotlib.pyplot as plt
 
     from wsts_jax.configs import WSTS_DELTA
-    from wsts_jax.io import atomic_path
+    from wsts_jax.io import save_png_atomic
 
     fig, (ax, ax_nll) = plt.subplots(1, 2, figsize=(10, 3.8))
     for i, (name, pts) in enumerate(by_planner.items()):
@@ -664,8 +663,7 @@ def plot_study(out: str, root: str = ROOT) -> str | None:
     planned = points[0]["planned"]
     fig.suptitle(f"Training length: {CURVE_DATASET}" + (f" (TT's schedule: {planned:,} steps)" if planned else ""))
     fig.tight_layout()
-    with atomic_path(out, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
+    save_png_atomic(fig, out, dpi=110)
     plt.close(fig)
     return out
 

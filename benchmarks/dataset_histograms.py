@@ -14,7 +14,7 @@ import os
 import numpy as np
 
 from wsts_jax.data import episode_returns, load_dataset
-from wsts_jax.io import atomic_path
+from wsts_jax.io import save_png_atomic
 
 
 def main():
@@ -42,8 +42,7 @@ def main():
               f"min {returns.min():.1f} max {returns.max():.1f}")
     axes[0][0].set_ylabel("episodes")
     fig.tight_layout()
-    with atomic_path(args.out, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=80, format="png")
+    save_png_atomic(fig, args.out, dpi=80)
     plt.close(fig)
 
 

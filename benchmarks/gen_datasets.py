@@ -55,7 +55,7 @@ from wsts_jax.behavior import (
 from wsts_jax.behavior.sac import STATE_DIR, saved_step
 from wsts_jax.behavior.train import load_run, save_snapshot
 from wsts_jax.envs import make_env
-from wsts_jax.io import atomic_path
+from wsts_jax.io import atomic_path, save_png_atomic
 
 
 def _plot(path: str, env_name: str, evals: dict, steps, curve) -> None:
@@ -76,7 +76,7 @@ def _plot(path: str, env_name: str, evals: dict, steps, curve) -> None:
     ax_curve.set_ylabel("evaluation return (the trainer's, in the training physics)")
     ax_curve.set_title("training")
     fig.tight_layout()
-    fig.savefig(path, dpi=80)
+    save_png_atomic(fig, path, dpi=80)
     plt.close(fig)
 
 

@@ -71,6 +71,14 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[str]:
         raise
 
 
+def save_png_atomic(fig: Any, path: str | os.PathLike, **savefig_kwargs: Any) -> str:
+    """Write a matplotlib figure to ``path`` as a PNG, atomically (:func:`atomic_path`); ``savefig_kwargs`` go to
+    ``fig.savefig`` (``dpi``, ``bbox_inches``). Returns ``path``."""
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png", **savefig_kwargs)
+    return os.fspath(path)
+
+
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> str:
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         f.write(data)

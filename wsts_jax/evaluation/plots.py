@@ -14,7 +14,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from wsts_jax.io import atomic_path
+from wsts_jax.io import save_png_atomic
 
 PLANNER_LABELS = {"embs": "EM-BS", "wsts": "WSTS"}
 PLANNER_COLORS = {"embs": "tab:blue", "wsts": "tab:orange"}
@@ -27,9 +27,7 @@ KDE_CUT = 4.0
 def _save_atomic(fig: Figure, path: str | os.PathLike) -> str:
     """Render ``fig`` to ``path`` (PNG) via a temp file in the same directory and ``os.replace``."""
     FigureCanvasAgg(fig)
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
-    return os.fspath(path)
+    return save_png_atomic(fig, path, dpi=120, bbox_inches="tight")
 
 
 def _label(planner: str) -> str:
