@@ -40,6 +40,7 @@ from wsts_jax.data.episodes import episode_bounds
 from wsts_jax.errors import InputError
 from wsts_jax.evaluation.evaluate import model_digest
 from wsts_jax.evaluation.rollout import transition_tokens
+from wsts_jax.evaluation.stats import mean_and_stderr
 from wsts_jax.io import write_json_atomic
 from wsts_jax.model.checkpoint import load_model
 from wsts_jax.planning.decoder import make_window
@@ -96,8 +97,13 @@ def value_spread(model, tokens: jax.Array, lengths: jax.Array) -> dict:
 
 
 def _mean_se(x) -> list[float]:
-    x = np.asarray(x, np.float64)
-    return [float(x.mean()), float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0]
+    """[mean, standard error] over the contexts, as JSON holds it."""
+    return list(mean_and_stderr(np.asarray(x)))
+
+
+def _same_action(a: jax.Array, b: jax.Array) -> float:
+    """The fraction of contexts whose first actions ``[n, act_dim]`` agree."""
+    return float(np.mean(np.all(np.isclose(np.asarray(a), np.asarray(b)), -1)))
 
 
 def diagnose(model, dataset, embs_cfg, wsts_cfg, n_contexts: int, deltas: list[float], seed: int = 0) -> dict:
@@ -109,22 +115,26 @@ def diagnose(model, dataset, embs_cfg, wsts_cfg, n_contexts: int, deltas: list[f
     keys = jax.random.split(jax.random.PRNGKey(seed), n_contexts)
     centers = jnp.asarray(model.discretizer.centers)
 
-    def batched(cfg, delta=None):
-        plan = make_gpt_planner(cfg, model.config, centers, model.temperature, delta=delta)
-        return jax.jit(jax.vmap(plan, in_axes=(None, 0, 0, 0)))
+    def batched(cfg):
+        """``plan(delta, params, tokens [n], lengths [n], keys [n])``, jitted; the delta traced, so one compile serves
+        every delta (EM-BS ignores it)."""
+        def plan(delta, params, tok, n, key):
+            return make_gpt_planner(cfg, model.config, centers, model.temperature, delta=delta)(params, tok, n, key)
+
+        return jax.jit(jax.vmap(plan, in_axes=(None, None, 0, 0, 0)))
 
     t0 = time.perf_counter()
     embs_plan = batched(embs_cfg)
-    embs_action, embs = embs_plan(model.params, tokens, lengths, keys)
+    embs_action, embs = embs_plan(jnp.float32(0.0), model.params, tokens, lengths, keys)
     # EM-BS against itself on other keys: how often two plans agree when only the sampled actions differ
-    other_action, _ = embs_plan(model.params, tokens, lengths, jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
+    other_action, _ = embs_plan(jnp.float32(0.0), model.params, tokens, lengths,
+                                jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
     sigma = np.sqrt(np.maximum(np.asarray(embs.var), 0.0))  # [n, M]
     record = {
         "contexts": n_contexts, "seed": seed,
         "candidates": int(embs.mu.shape[-1]), "beam_width": wsts_cfg.beam_width,
         "embs": {"predicted_return": _mean_se(embs.predicted_return),
-                 "same_action_other_keys": float(np.mean(np.all(np.isclose(np.asarray(other_action),
-                                                                           np.asarray(embs_action)), -1))),
+                 "same_action_other_keys": _same_action(other_action, embs_action),
                  "n_distinct": np.asarray(embs.n_distinct, np.float64).mean(0).tolist()},
         "mu_spread_over_sigma": _mean_se(np.std(np.asarray(embs.mu), axis=-1) / np.median(sigma, axis=-1)),
         "median_sigma": _mean_se(np.median(sigma, axis=-1)),
@@ -132,9 +142,7 @@ def diagnose(model, dataset, embs_cfg, wsts_cfg, n_contexts: int, deltas: list[f
         "value_token": value_spread(model, tokens, lengths),
         "wsts": [],
     }
-    # the delta traced: one compile for every delta
-    plan_wsts = jax.jit(jax.vmap(lambda d, p, tok, n, k: make_gpt_planner(
-        wsts_cfg, model.config, centers, model.temperature, delta=d)(p, tok, n, k), in_axes=(None, None, 0, 0, 0)))
+    plan_wsts = batched(wsts_cfg)
     for delta in deltas:
         action, info = plan_wsts(jnp.float32(delta), model.params, tokens, lengths, keys)
         w = np.asarray(info.weights)
@@ -145,7 +153,7 @@ def diagnose(model, dataset, embs_cfg, wsts_cfg, n_contexts: int, deltas: list[f
                 info.weights)),
             "n_distinct": np.asarray(info.n_distinct, np.float64).mean(0).tolist(),
             "max_weight": _mean_se(w.max(-1)),
-            "same_action": float(np.mean(np.all(np.isclose(np.asarray(action), np.asarray(embs_action)), -1))),
+            "same_action": _same_action(action, embs_action),
             "predicted_return": _mean_se(info.predicted_return),
         })
     record["wsts_config"] = {"covariance": wsts_cfg.covariance, "risk": wsts_cfg.risk, "execute": wsts_cfg.execute}
@@ -160,7 +168,7 @@ def plot(record: dict, out: str) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from wsts_jax.io import atomic_path
+    from wsts_jax.io import save_png_atomic
 
     rows = record["wsts"]
     deltas = np.asarray([r["delta"] for r in rows])
@@ -194,8 +202,7 @@ def plot(record: dict, out: str) -> str:
                  f"{record['contexts']} dataset contexts\nthe final candidates' means differ by {spread:.2f} of their "
                  "own sigma (EM-BS's candidates)")
     fig.tight_layout()
-    with atomic_path(out, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
+    save_png_atomic(fig, out, dpi=110)
     plt.close(fig)
     return out
 
