@@ -40,3 +40,28 @@ def test_atomic_write_fsyncs_content_before_rename_and_directory_after(tmp_path,
     io.write_bytes_atomic(tmp_path / "x.bin", b"data")
     tmp = next(path for kind, path in events if kind == "replace")
     assert events == [("fsync", tmp), ("replace", tmp), ("fsync", os.path.realpath(tmp_path))]
+
+
+def test_request_deterministic_xla_sets_the_flag_only_before_jax_starts(monkeypatch):
+    """Before any computation the flag is added to XLA_FLAGS (a fresh process); once a backend has started, the
+    request reports False and leaves XLA_FLAGS alone, unless the flag is already there."""
+    import subprocess
+    import sys
+
+    import jax.numpy as jnp
+
+    from wsts_jax.io import DETERMINISTIC_XLA_FLAG, request_deterministic_xla
+
+    code = ("import os; os.environ['XLA_FLAGS'] = '--xla_force_host_platform_device_count=1'; "
+            "from wsts_jax.io import request_deterministic_xla as r; ok = r(); import jax.numpy as jnp; "
+            "print(ok, float(jnp.ones(2).sum()), os.environ['XLA_FLAGS'])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out[:2] == ["True", "2.0"] and out[2:] == ["--xla_force_host_platform_device_count=1",
+                                                      DETERMINISTIC_XLA_FLAG]
+
+    jnp.zeros(1).block_until_ready()  # this process's backend has started
+    monkeypatch.setenv("XLA_FLAGS", "")
+    assert request_deterministic_xla() is False
+    assert __import__("os").environ["XLA_FLAGS"] == ""
+    monkeypatch.setenv("XLA_FLAGS", DETERMINISTIC_XLA_FLAG)
+    assert request_deterministic_xla() is True

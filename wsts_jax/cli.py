@@ -253,7 +253,7 @@ def cmd_generate(args) -> int:
     import os
 
     from wsts_jax.behavior import KINDS, behaviour_policies, default_policy_root, generate_dataset, write_dataset
-    from wsts_jax.io import file_digest
+    from wsts_jax.io import DETERMINISTIC_XLA_FLAG, file_digest, request_deterministic_xla
 
     if args.dataset not in KINDS:
         raise InputError(f"--dataset must be one of {KINDS}, got {args.dataset!r}")
@@ -270,6 +270,10 @@ def cmd_generate(args) -> int:
     if os.path.exists(args.out) and not args.force:
         print(f"{args.out} exists (generated once; --force to regenerate)")
         return 0
+    # The same command must give the same file (its sha256): on a GPU only with XLA's deterministic scatters.
+    if not request_deterministic_xla():
+        print(f"generate: note: JAX started before {DETERMINISTIC_XLA_FLAG} could be set; on a GPU the file may "
+              "differ from run to run", file=sys.stderr)
     policy, refs, recorded_physics = behaviour_policies(args.policies or default_policy_root(), args.env,
                                                         args.dataset)
     # The reference returns were measured in the policies' own physics: use it unless told otherwise.

@@ -107,3 +107,28 @@ def check_writable(path: str) -> None:
             pass
     except OSError as e:
         raise InputError(f"cannot write {path}: {e.strerror or e} (directory {directory})") from None
+
+
+#: XLA's flag for run-to-run identical GPU results (deterministic scatter-adds, no atomics; ~5% slower for MJX
+#: rollouts on an H100). MJX's GPU step is not reproducible without it: two generations of the same dataset
+#: differ from the first step on (``benchmarks/check_determinism.sh``). CPU results are reproducible either way.
+DETERMINISTIC_XLA_FLAG = "--xla_gpu_deterministic_ops=true"
+
+
+def request_deterministic_xla() -> bool:
+    """Ask XLA for run-to-run deterministic GPU results (:data:`DETERMINISTIC_XLA_FLAG` added to ``XLA_FLAGS``).
+
+    XLA reads its flags when JAX first starts a backend, so this must run before any computation. Returns True
+    when the flag is (now) in effect, False when a backend had already started without it (the caller says
+    so)."""
+    import os
+
+    from jax._src import xla_bridge
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_gpu_deterministic_ops" in flags:
+        return True
+    if xla_bridge.backends_are_initialized():
+        return False
+    os.environ["XLA_FLAGS"] = (flags + " " + DETERMINISTIC_XLA_FLAG).strip()
+    return True
