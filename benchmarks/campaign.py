@@ -446,6 +446,12 @@ STUDY = (("train10", "10%"), ("train30", "30%"), ("train100", "100%"))
 #: bf16 training (ModelConfig.dtype) is allowed when its held-out NLL is within this fraction of float32's on the
 #: study's dataset, both at the study's first milestone (the bf16 twin: models/<CURVE_DATASET><BF16_VARIANT>/).
 BF16_NLL_TOLERANCE = 0.01
+#: The study's first run (its 10% and 30% milestones, H100, 9f46b0e) trained on a file of the study's dataset made
+#: before ``wsts-jax generate`` asked XLA for deterministic GPU ops (sha256 a2654f7e...): that file cannot be made
+#: again, so its model cannot train on (the training state checks the data). The study starts again on the
+#: reproducible file; the first run's results carry this suffix on their tags (``train10-run1``), its model is
+#: ``<study dir>/models/<CURVE_DATASET>-run1``, and both runs are shown side by side.
+STUDY_RUN1 = "-run1"
 BF16_VARIANT = "-bf16"
 BF16_FLAGS = 'TT_FLAGS="--model-dtype bfloat16"'
 
@@ -538,11 +544,20 @@ def _tagged(file_name: str, name: str, planner: str, tag: str) -> bool:
     return re.fullmatch(rf"{re.escape(f'{name}_{planner}_{tag}')}(\.delta-[^/]*)?\.json", file_name) is not None
 
 
+#: The tag prefix of a result planned with a model on its way to its training length (``TAG=early18k``: a first
+#: look at a dataset before its model is trained on); such results stay out of Table 1's folder, as the study's do.
+EARLY_TAG = "early"
+
+
 def _is_study_milestone(file_name: str) -> bool:
-    """A result of a study milestone's model before 100%: its tag ``train10`` / ``train30``, or one of those with a
-    suffix (``TAG=train30-lowdelta``: another run on the same model), all kept out of Table 1's folder."""
-    return any(re.fullmatch(rf"{re.escape(f'{CURVE_DATASET}_{planner}_{tag}')}([-.][^/]*)?\.json", file_name)
-               for tag, _ in STUDY[:-1] for planner in PLAN_CALLS)
+    """A result of a model before its training length: the study's ``train10`` / ``train30`` tags, or one of those
+    with a suffix (``TAG=train30-lowdelta``: another run on the same model), or any dataset's ``early*`` tag;
+    all kept out of Table 1's folder."""
+    if any(re.fullmatch(rf"{re.escape(f'{CURVE_DATASET}_{planner}_{tag}')}([-.][^/]*)?\.json", file_name)
+           for tag, _ in STUDY[:-1] for planner in PLAN_CALLS):
+        return True
+    return any(re.fullmatch(rf"{re.escape(f'{name}_{planner}_{EARLY_TAG}')}[^/]*\.json", file_name)
+               for name in dataset_names() for planner in PLAN_CALLS)
 
 
 def _result_tagged(name: str, planner: str, tag: str, root: str) -> str | None:
@@ -553,15 +568,21 @@ def _result_tagged(name: str, planner: str, tag: str, root: str) -> str | None:
 
 
 def bf16_verdict(root: str = ROOT) -> tuple[float, float, bool] | None:
-    """(float32 NLL, bf16 NLL, allowed) at the study's first milestone, or None while either is missing. The
-    float32 NLL is the one the first milestone's result recorded (its model is trained on, and overwritten)."""
+    """(float32 NLL, bf16 NLL, allowed) at the study's first milestone, or None while either is missing or the
+    two trained on different data. The float32 NLL is the one the first milestone's result recorded (its model
+    is trained on, and overwritten); the data is each one's content digest (the result's, the twin's
+    ``train.json``)."""
     first = _result_tagged(CURVE_DATASET, "embs", STUDY[0][0], root)
     twin = model_record(CURVE_DATASET + BF16_VARIANT, root)
     if first is None or twin is None or not twin.at(STUDY[0][1]) or twin.holdout_nll is None:
         return None
     with open(first, encoding="utf-8") as f:
-        nll32 = json.load(f).get("campaign", {}).get("model_holdout_nll")
-    if nll32 is None:
+        info = json.load(f).get("campaign", {})
+    nll32, data32 = info.get("model_holdout_nll"), info.get("dataset_digest")
+    train_json = os.path.join(root, MODELS, CURVE_DATASET + BF16_VARIANT, "train.json")
+    with open(train_json, encoding="utf-8") as f:
+        data16 = json.load(f).get("dataset_digest")
+    if nll32 is None or (data32 and data16 and data32 != data16):
         return None
     return nll32, twin.holdout_nll, twin.holdout_nll <= nll32 * (1 + BF16_NLL_TOLERANCE)
 
@@ -581,16 +602,17 @@ def _paper_delta_file(paths: list[str]) -> str | None:
     return None
 
 
-def study_points(root: str = ROOT, planner: str = "embs") -> list[dict]:
+def study_points(root: str = ROOT, planner: str = "embs", run: str = "") -> list[dict]:
     """The study's measured milestones of a planner, in order: tag, the model's steps of the planned total, the
     planner's normalized score (mean, standard error, seeds) and the model's held-out NLL, from the committed
-    result files (WSTS's at the paper's delta; its 100% point is the sweep's file of that delta)."""
+    result files (WSTS's at the paper's delta; its 100% point is the sweep's file of that delta). ``run``:
+    ``""`` the study on the dataset's reproducible file, :data:`STUDY_RUN1` its first run."""
     from wsts_jax.evaluation.stats import mean_and_stderr
 
     points = []
     for tag, pct in STUDY:
-        path = _result_tagged(CURVE_DATASET, planner, tag, root)
-        if path is None and planner == "wsts" and tag == STUDY[-1][0]:
+        path = _result_tagged(CURVE_DATASET, planner, tag + run, root)
+        if path is None and planner == "wsts" and tag == STUDY[-1][0] and not run:
             path = _paper_delta_file(result_files(CURVE_DATASET, "wsts", root))
         if path is None:
             continue
@@ -606,22 +628,29 @@ def study_points(root: str = ROOT, planner: str = "embs") -> list[dict]:
 
 
 def _lr_curve(root: str) -> tuple[np.ndarray, np.ndarray] | None:
-    """(steps, learning rate) of the study's model from its ``metrics.jsonl``, or None where it has none."""
-    path = os.path.join(root, MODELS, CURVE_DATASET, "metrics.jsonl")
-    if not os.path.isfile(path):
-        return None
-    with open(path, encoding="utf-8") as f:
-        rows = [json.loads(line) for line in f if line.strip()]
-    rows = [r for r in rows if "train/lr" in r]
-    return (np.asarray([r["step"] for r in rows], float), np.asarray([r["train/lr"] for r in rows])) if rows else None
+    """(steps, learning rate) of the study's model from its ``metrics.jsonl`` (both runs share TT's schedule: the
+    longer run's), or None where neither has one."""
+    best = None
+    for path in (os.path.join(root, MODELS, CURVE_DATASET, "metrics.jsonl"),
+                 os.path.join(study_dir(root), MODELS, CURVE_DATASET + STUDY_RUN1, "metrics.jsonl")):
+        if not os.path.isfile(path):
+            continue
+        with open(path, encoding="utf-8") as f:
+            rows = [json.loads(line) for line in f if line.strip()]
+        rows = [r for r in rows if "train/lr" in r]
+        if rows and (best is None or rows[-1]["step"] > best[0][-1]):
+            best = (np.asarray([r["step"] for r in rows], float), np.asarray([r["train/lr"] for r in rows]))
+    return best
 
 
 def plot_study(out: str, root: str = ROOT) -> str | None:
     """EM-BS's and WSTS's scores (mean ± s.e. over the seeds) and the held-out NLL against the training steps of
     the study's model, with its learning rate (TT's cosine schedule cycles after its decay ends, so a milestone's
     NLL depends on where in a cycle it falls); None while no milestone has a result."""
-    by_planner = {name: study_points(root, planner) for planner, name in (("embs", "EM-BS"), ("wsts", "WSTS"))}
-    points = by_planner["EM-BS"] or by_planner["WSTS"]
+    series = {(name, run): study_points(root, planner, run) for planner, name in (("embs", "EM-BS"), ("wsts", "WSTS"))
+              for run in ("", STUDY_RUN1)}
+    runs = {run: series[("EM-BS", run)] or series[("WSTS", run)] for run in ("", STUDY_RUN1)}
+    points = runs[""] or runs[STUDY_RUN1]
     if not points:
         return None
     import matplotlib
@@ -633,22 +662,29 @@ def plot_study(out: str, root: str = ROOT) -> str | None:
     from wsts_jax.io import save_png_atomic
 
     fig, (ax, ax_nll) = plt.subplots(1, 2, figsize=(10, 3.8))
-    for i, (name, pts) in enumerate(by_planner.items()):
+    for (name, run), pts in series.items():
         if not pts:
             continue
+        i = ("EM-BS", "WSTS").index(name)
         steps = np.asarray([p["steps"] for p in pts], float) / 1e3
-        label = name if name == "EM-BS" else f"WSTS (δ = {WSTS_DELTA[CURVE_DATASET]:g})"
-        ax.errorbar(steps + (i - 0.5) * 0.6, [p["score"] for p in pts], yerr=[p["stderr"] for p in pts],
-                    marker="o", capsize=3, label=label)
+        label = (name if name == "EM-BS" else f"WSTS (δ = {WSTS_DELTA[CURVE_DATASET]:g})") + (
+            ", first run (a file not remakeable)" if run else "")
+        ax.errorbar(steps + (i - 0.5) * 0.6 + (0.3 if run else 0.0), [p["score"] for p in pts],
+                    yerr=[p["stderr"] for p in pts], marker="o", capsize=3, label=label, color=f"C{i}",
+                    ls="--" if run else "-", mfc="white" if run else None)
     for p in points:
         ax.annotate(p["milestone"], (p["steps"] / 1e3, p["score"]), textcoords="offset points", xytext=(4, 8),
                     fontsize=8)
     ax.set(xlabel="TT training steps (thousands)", ylabel="normalized score",
            title=f"mean ± s.e. over {points[0]['seeds']} seeds")
     ax.legend(loc="best", fontsize=8)
-    nll = [(p["steps"] / 1e3, p["holdout_nll"]) for p in points if p["holdout_nll"] is not None]
-    if nll:
-        ax_nll.plot(*zip(*nll, strict=True), marker="o", color="C2", label="held-out NLL")
+    for run, pts in runs.items():
+        nll = [(p["steps"] / 1e3, p["holdout_nll"]) for p in pts if p["holdout_nll"] is not None]
+        if nll:
+            ax_nll.plot(*zip(*nll, strict=True), marker="o", color="C2", ls="--" if run else "-",
+                        mfc="white" if run else None, label="held-out NLL" + (", first run" if run else ""))
+    if any(runs.values()):
+        ax_nll.legend(loc="upper right", fontsize=8)
     ax_nll.set(xlabel="TT training steps (thousands)", ylabel="held-out NLL (nats / token)",
                title="the models planned")
     lr = _lr_curve(root)
@@ -666,6 +702,27 @@ def plot_study(out: str, root: str = ROOT) -> str | None:
     save_png_atomic(fig, out, dpi=110)
     plt.close(fig)
     return out
+
+
+def early_lines(root: str = ROOT) -> list[str]:
+    """One line per first-look result (``TAG=early*``: a model on its way to its training length), e.g.
+    ``first look, walker2d-medium-replay at 18600 of 296900 steps: embs 89.9 ± 1.0 (15 seeds)``."""
+    from wsts_jax.evaluation.stats import mean_and_stderr
+
+    lines = []
+    for path in sorted(glob.glob(os.path.join(study_dir(root), f"*_*_{EARLY_TAG}*.json"))):
+        file_name = os.path.basename(path)
+        name = next((n for n in dataset_names() if file_name.startswith(n + "_")), None)
+        if name is None or not _is_study_milestone(file_name):
+            continue
+        with open(path, encoding="utf-8") as f:
+            result = json.load(f)
+        mean, se = mean_and_stderr([row["score"] for row in result["seeds"]])
+        info, planner = result.get("campaign", {}), file_name[len(name) + 1:].split("_")[0]
+        delta = f" (delta {result['delta']:g})" if result.get("delta") is not None else ""
+        lines.append(f"first look, {name} at {info.get('model_steps')} of {info.get('model_planned_steps')} steps: "
+                     f"{planner}{delta} {mean:.1f} ± {se:.1f} ({len(result['seeds'])} seeds)")
+    return lines
 
 
 def study_command(root: str = ROOT) -> str | None:
@@ -756,6 +813,13 @@ def status_lines(root: str = ROOT) -> list[str]:
     if wsts:
         lines.append("  the same models, WSTS at the paper's delta: " + ", ".join(
             f"{pct} " + (f"{wsts[tag]['score']:.1f}" if tag in wsts else "-") for tag, pct in STUDY))
+    first = {planner: {p["tag"]: p for p in study_points(root, planner, STUDY_RUN1)} for planner in PLAN_CALLS}
+    if any(first.values()):
+        lines.append("  its first run (a dataset file not remakeable; EM-BS / WSTS): " + ", ".join(
+            f"{pct} " + " / ".join(f"{first[pl][tag]['score']:.1f}" if tag in first[pl] else "-" for pl in PLAN_CALLS)
+            for tag, pct in STUDY[:-1]))
+    for line in early_lines(root):
+        lines.append("  " + line)
     verdict = bf16_verdict(root)
     lines.append("  bf16 training: " + ("not measured yet" if verdict is None else
                                         f"held-out NLL {verdict[1]:.4f} vs float32's {verdict[0]:.4f}: "

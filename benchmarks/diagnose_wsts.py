@@ -17,7 +17,8 @@ When it is far below 1 the model cannot tell its candidates apart, and the mean-
 minimum-variance portfolio for any delta that is not tiny. ``value_token``: where sigma comes from, the value
 token's distributions at the windows' own value positions (stop mass, mean, within-bins standard deviation).
 
-    python -m benchmarks.diagnose_wsts --model benchmarks/results/campaign/models/halfcheetah-medium-replay \\
+    python -m benchmarks.diagnose_wsts \\
+        --model benchmarks/results/campaign_study/models/halfcheetah-medium-replay-run1 \\
         --dataset hc-mr.hdf5 --preset halfcheetah-medium-replay --out diagnose.json --png diagnose.png
 
 Runs on a CPU in minutes at TT's sizes (32 contexts). Writes the JSON (and the figure) atomically.

@@ -397,6 +397,7 @@ def test_campaign_land_puts_each_returned_file_in_its_place(tmp_path):
     (call / f"{campaign.CURVE_DATASET}_embs_train10.json").write_text("{}")
     (call / f"{campaign.CURVE_DATASET}_wsts_train30.json").write_text("{}")
     (call / f"{campaign.CURVE_DATASET}_wsts_train30-lowdelta.delta-0.001.json").write_text("{}")
+    (call / "walker2d-medium-replay_embs_early18k.json").write_text("{}")  # a first look: not Table 1's
     (call / "notes.txt").write_text("")
     lines = campaign.land(str(call), str(root), str(assets))
     assert (root / "runs" / "hopper_run.tar.gz").read_bytes() == b"run"
@@ -412,6 +413,8 @@ def test_campaign_land_puts_each_returned_file_in_its_place(tmp_path):
     assert (tmp_path / "root_study" / f"{campaign.CURVE_DATASET}_embs_train10.json").exists()
     assert (tmp_path / "root_study" / f"{campaign.CURVE_DATASET}_wsts_train30.json").exists()
     assert (tmp_path / "root_study" / f"{campaign.CURVE_DATASET}_wsts_train30-lowdelta.delta-0.001.json").exists()
+    assert (tmp_path / "root_study" / "walker2d-medium-replay_embs_early18k.json").exists()
+    assert not (root / "results" / "walker2d-medium-replay_embs_early18k.json").exists()
     assert "notes.txt: not a campaign file, left where it is" in lines
     # the next call ends the schedule: the model replaced, the old state parts dropped and none kept
     model["metadata"] = {"steps": 1000, "stopped_early": None}
@@ -501,3 +504,39 @@ def test_diagnose_wsts_reads_the_portfolio_of_the_final_candidates(tmp_path):
     png = diagnose_wsts.plot({**tree, "preset": "toy"}, str(tmp_path / "d.png"))
     assert (tmp_path / "d.png").stat().st_size > 0 and png.endswith("d.png")
     json.dumps(record)  # plain JSON
+
+
+def test_campaign_study_first_run_first_looks_and_bf16_on_other_data(tmp_path):
+    """The study's first run (``-run1`` tags, in the study's folder) is read apart from the current one and drawn
+    beside it; a first-look result (``early*``) gets a status line and no Table-1 count; the bf16 twin trained
+    on other data than float32's gives no verdict."""
+    import json
+
+    from benchmarks import campaign
+
+    root, c = tmp_path / "root", campaign.CURVE_DATASET
+    root.mkdir()
+    study = type(root)(campaign.study_dir(str(root)))
+    study.mkdir()
+    for planner, scores in (("embs", (34.0, 36.0)), ("wsts", (30.0, 32.0))):
+        (study / f"{c}_{planner}_train10{campaign.STUDY_RUN1}.json").write_text(json.dumps(
+            {"seeds": [{"score": x} for x in scores], "campaign": {"model_steps": 100, "model_holdout_nll": 2.5}}))
+    assert campaign.study_points(str(root)) == []
+    assert [(p["tag"], p["score"]) for p in campaign.study_points(str(root), "wsts", campaign.STUDY_RUN1)] == [
+        ("train10", 31.0)]
+    assert campaign.plot_study(str(tmp_path / "s.png"), str(root)) == str(tmp_path / "s.png")
+    (study / "walker2d-medium-replay_embs_early18k.json").write_text(json.dumps(
+        {"seeds": [{"score": 80.0}, {"score": 90.0}], "campaign": {"model_steps": 18600,
+                                                                     "model_planned_steps": 296900}}))
+    lines = campaign.status_lines(str(root))
+    assert "  its first run (a dataset file not remakeable; EM-BS / WSTS): 10% 35.0 / 31.0, 30% - / -" in lines
+    assert "  first look, walker2d-medium-replay at 18600 of 296900 steps: embs 85.0 ± 5.0 (2 seeds)" in lines
+    assert campaign.result_files("walker2d-medium-replay", "embs", str(root)) == []
+    (study / f"{c}_embs_train10.json").write_text(json.dumps(
+        {"seeds": [{"score": 1.0}], "campaign": {"model_holdout_nll": 2.0, "dataset_digest": "aaaa"}}))
+    twin = _campaign_model(root, c + "-bf16", 100, early={"export_at": 100}, nll=2.0)
+    train = json.loads((twin / "train.json").read_text())
+    (twin / "train.json").write_text(json.dumps({**train, "dataset_digest": "bbbb"}))
+    assert campaign.bf16_verdict(str(root)) is None  # other data: not comparable
+    (twin / "train.json").write_text(json.dumps({**train, "dataset_digest": "aaaa"}))
+    assert campaign.bf16_verdict(str(root)) == (2.0, 2.0, True)
