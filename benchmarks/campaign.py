@@ -352,7 +352,9 @@ def land(call_dir: str, root: str = ROOT, policies_root: str = POLICY_ASSETS) ->
     ``<env>_policies.tar.gz`` -> its tree replaces ``wsts_jax/assets/policies/<env>/``; ``<name>_model.tar.gz``
     -> ``models/<name>/`` (with ``<name>_state.tgz.part-*`` beside it as ``train_state.tgz.part-*``, dropped once
     the model is its schedule's end); ``<name>_dataset.json`` -> ``datasets.json``; ``<name>_<planner>_*.json``
-    -> ``results/`` (the study's earlier milestones: :func:`study_dir`).
+    -> ``results/`` (the study's earlier milestones: :func:`study_dir`), a complete one only;
+    ``<name>_<planner>_<tag>_planstate.tgz.part-*`` (a plan a time budget stopped) -> ``plan_state/`` (replacing
+    that run's earlier parts; dropped once its complete result lands).
 
     Raises:
       ValueError: a dataset's sha256 differs from the one ``datasets.json`` records.
@@ -362,8 +364,13 @@ def land(call_dir: str, root: str = ROOT, policies_root: str = POLICY_ASSETS) ->
     lines = []
     names = sorted(os.listdir(call_dir))
     parts: dict[str, list[str]] = {}
+    plan_parts: dict[str, list[str]] = {}
+    finished_runs = set()
     for name in names:
         src = os.path.join(call_dir, name)
+        if PLAN_STATE_PART in name:
+            plan_parts.setdefault(name.split(PLAN_STATE_PART)[0], []).append(src)
+            continue
         if ".tgz.part-" in name:
             parts.setdefault(name.split("_state.tgz.part-")[0], []).append(src)
             continue
@@ -400,7 +407,12 @@ def land(call_dir: str, root: str = ROOT, policies_root: str = POLICY_ASSETS) ->
             lines.append(f"{name} -> {path} ({record['name']}: {record['sha256'][:12]}...)")
             continue
         elif name.endswith(".json") and any(f"_{p}_" in name for p in PLAN_CALLS):
+            with open(src, encoding="utf-8") as f:
+                if json.load(f).get("complete") is False:
+                    lines.append(f"{name}: an unfinished result, left where it is (its plan state goes on)")
+                    continue
             dest = os.path.join(study_dir(root) if _is_study_milestone(name) else os.path.join(root, RESULTS), name)
+            finished_runs.add(re.sub(r"(\.delta-[^/]*)?\.json$", "", name))
         else:
             lines.append(f"{name}: not a campaign file, left where it is")
             continue
@@ -421,13 +433,36 @@ def land(call_dir: str, root: str = ROOT, policies_root: str = POLICY_ASSETS) ->
             dest = os.path.join(dest_dir, "train_state.tgz.part-" + src.rsplit(".tgz.part-", 1)[1])
             shutil.copyfile(src, dest)
         lines.append(f"{model}: training state ({len(srcs)} parts) -> {dest_dir}/train_state.tgz.part-*")
+    state_dir = os.path.join(root, PLAN_STATE)
+    for run in sorted(set(plan_parts) | finished_runs):
+        old_parts = glob.glob(os.path.join(state_dir, run + PLAN_STATE_PART + "*"))
+        for old in old_parts:
+            os.remove(old)
+        if run in finished_runs:
+            if old_parts:
+                lines.append(f"{run}: finished, its plan state dropped")
+            continue
+        os.makedirs(state_dir, exist_ok=True)
+        for src in sorted(plan_parts[run]):
+            shutil.copyfile(src, os.path.join(state_dir, os.path.basename(src)))
+        lines.append(f"{run}: an unfinished plan's state ({len(plan_parts[run])} parts) -> "
+                     f"{state_dir}/{run}{PLAN_STATE_PART}*")
     return lines
+
+
+def plan_in_progress(root: str = ROOT) -> list[str]:
+    """The runs (``<name>_<planner>_<tag>``) whose plan a time budget stopped, their state committed."""
+    paths = glob.glob(os.path.join(root, PLAN_STATE, "*" + PLAN_STATE_PART + "*"))
+    return sorted({os.path.basename(p).split(PLAN_STATE_PART)[0] for p in paths})
 
 
 #: Where the later stages' committed files go (under the campaign's root).
 LEVELS = "levels"  # <env>_levels_results.json (STAGE=levels; the tree itself is shipped in wsts_jax/assets)
 MODELS = "models"  # <env>-<kind>/ (STAGE=tt: model.json, params/, discretizer, calibration, train.json, ...)
 RESULTS = "results"  # <env>-<kind>_<planner>_<tag>*.json (STAGE=plan)
+#: An unfinished plan's resume state (``evaluate --time-budget-s`` stopped it), in parts, for the next call.
+PLAN_STATE = "plan_state"
+PLAN_STATE_PART = "_planstate.tgz.part-"
 KINDS = ("medium-replay", "medium", "medium-expert")
 #: The dataset of the training-length study (the issue's "start with one dataset"): the one point measured before.
 CURVE_DATASET = "halfcheetah-medium-replay"
@@ -820,6 +855,8 @@ def status_lines(root: str = ROOT) -> list[str]:
             for tag, pct in STUDY[:-1]))
     for line in early_lines(root):
         lines.append("  " + line)
+    for run in plan_in_progress(root):
+        lines.append(f"  plan in progress (a time budget stopped it; the same command goes on): {run}")
     verdict = bf16_verdict(root)
     lines.append("  bf16 training: " + ("not measured yet" if verdict is None else
                                         f"held-out NLL {verdict[1]:.4f} vs float32's {verdict[0]:.4f}: "

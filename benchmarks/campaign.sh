@@ -39,7 +39,10 @@
 #       (PLANNER="embs wsts": one after the other, in the call's time);
 #       EVAL_FLAGS adds planner options (e.g. "--plan-covariance tree"). Returns <NAME>_<PLANNER>_<TAG>*.json,
 #       each with the commit (pass COMMIT=$(git rev-parse HEAD): the machine's copy has no .git), the model's
-#       and the dataset's digests.
+#       and the dataset's digests. A plan longer than the call (walker2d's horizon 20 over a delta sweep) stops
+#       resumably PLAN_MARGIN_S before the call's limit and returns its state instead
+#       (<NAME>_<PLANNER>_<TAG>_planstate.tgz.part-*, landed in results/campaign/plan_state/); the same command
+#       goes on from there, on a warm machine from its own /tmp/plan.
 #
 #   python -m benchmarks.campaign land /work/.device/N   # (here) every returned file into its committed place
 set -u
@@ -148,11 +151,22 @@ plan)
   for planner in $PLANNER; do  # one evaluate a planner, each inside what is left of CALL_S
     limit=$((CALL_S - SECONDS)); [ "$limit" -gt "${TOTAL_S:-560}" ] && limit=${TOTAL_S:-560}
     if [ "$limit" -lt 150 ]; then echo "== plan $planner: skipped, ${limit} s left of CALL_S=$CALL_S"; failed=1; break; fi
-    out=/tmp/plan/${NAME}_${planner}_${TAG}.json
+    run=${NAME}_${planner}_${TAG}; out=/tmp/plan/$run.json
+    # an unfinished plan goes on: from this (warm) machine's state, else from the committed parts
+    if [ ! -d "$out.state" ] && ls "$CAMPAIGN/plan_state/${run}_planstate.tgz.part-"* >/dev/null 2>&1; then
+      echo "== plan $run: going on from $CAMPAIGN/plan_state/"
+      cat "$CAMPAIGN/plan_state/${run}_planstate.tgz.part-"* | tar -xz -C /tmp/plan
+    fi
+    # stop (resumably) a chunk before the call's limit, then return the state (PLAN_MARGIN_S: a chunk and packing)
     timeout "$limit" python3 -m wsts_jax.cli evaluate --model "${MODEL:-$CAMPAIGN/models/$NAME}" "${preset[@]}" \
-        --planner "$planner" "${deltas[@]}" --out "$out" --no-progress ${EVAL_FLAGS:-} 2>&1 | grep -v -i warning \
-        | tail -12
-    for f in /tmp/plan/"${NAME}_${planner}_${TAG}"*.json; do
+        --planner "$planner" "${deltas[@]}" --out "$out" --no-progress \
+        --time-budget-s $((limit - ${PLAN_MARGIN_S:-75})) ${EVAL_FLAGS:-} 2>&1 | grep -v -i warning | tail -12
+    if [ -d "$out.state" ]; then
+      (cd /tmp/plan && tar -cz "$run.json.state" | split -b 15M - "$OUT/${run}_planstate.tgz.part-")
+      echo "== plan $run: stopped by the time budget, its state returned (the same command goes on)"
+      failed=1; ls -la "$OUT"; break
+    fi
+    for f in /tmp/plan/"${run}"*.json; do
       [ -f "$f" ] || { echo "== plan: evaluate wrote no result (above)"; failed=1; break; }
       python3 -m benchmarks.campaign annotate "$f" "${MODEL:-$CAMPAIGN/models/$NAME}" --commit "${COMMIT:-unknown}" \
           --dataset-record "/tmp/${NAME}_dataset.json"

@@ -540,3 +540,35 @@ def test_campaign_study_first_run_first_looks_and_bf16_on_other_data(tmp_path):
     assert campaign.bf16_verdict(str(root)) is None  # other data: not comparable
     (twin / "train.json").write_text(json.dumps({**train, "dataset_digest": "aaaa"}))
     assert campaign.bf16_verdict(str(root)) == (2.0, 2.0, True)
+
+
+def test_campaign_land_keeps_an_unfinished_plan_state_until_its_result(tmp_path):
+    """A plan a time budget stopped returns its state in parts (landed in plan_state/, replacing the run's older
+    parts; status lists it) and an unfinished result JSON, which stays out; its complete result drops the state."""
+    import json
+
+    from benchmarks import campaign
+
+    root, call = tmp_path / "root", tmp_path / "call"
+    root.mkdir()
+    call.mkdir()
+    run = "walker2d-medium-replay_wsts_sweep"
+    state = root / campaign.PLAN_STATE
+    state.mkdir()
+    (state / f"{run}{campaign.PLAN_STATE_PART}ac").write_bytes(b"older")  # a longer, older state
+    (call / f"{run}{campaign.PLAN_STATE_PART}aa").write_bytes(b"a")
+    (call / f"{run}{campaign.PLAN_STATE_PART}ab").write_bytes(b"b")
+    (call / f"{run}.delta-2.json").write_text(json.dumps({"complete": False, "seeds": []}))
+    lines = campaign.land(str(call), str(root), str(tmp_path / "assets"))
+    assert sorted(p.name for p in state.iterdir()) == [f"{run}{campaign.PLAN_STATE_PART}aa",
+                                                       f"{run}{campaign.PLAN_STATE_PART}ab"]
+    assert f"{run}.delta-2.json: an unfinished result, left where it is (its plan state goes on)" in lines
+    assert not (root / "results").exists()
+    assert campaign.plan_in_progress(str(root)) == [run]
+    assert any(line.endswith(f"the same command goes on): {run}") for line in campaign.status_lines(str(root)))
+    for p in call.iterdir():
+        p.unlink()
+    (call / f"{run}.delta-2.json").write_text(json.dumps({"complete": True, "seeds": []}))
+    assert f"{run}: finished, its plan state dropped" in campaign.land(str(call), str(root), str(tmp_path / "a"))
+    assert list(state.iterdir()) == [] and campaign.plan_in_progress(str(root)) == []
+    assert (root / "results" / f"{run}.delta-2.json").exists()

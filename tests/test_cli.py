@@ -151,6 +151,7 @@ def test_train_evaluate_report_end_to_end(tmp_path, capsys):
                          (["--ref-returns", "0,4", "--deltas", "0.1,,1"], "--deltas: expected comma-separated"),
                          (["--ref-returns", "0,4", "--deltas", "-1"], "--deltas: every value must be >= 0"),
                          (["--ref-returns", "0,4", "--deltas", "0.5,0.5"], "a delta appears twice"),
+                         (["--ref-returns", "0,4", "--time-budget-s", "-1"], "--time-budget-s must be >= 0"),
                          (["--ref-returns", "0,4", "--preset", "hopper-medium"], "is env 'hopper', but --env"),
                          (["--ref-returns", "0,4", "--out", str(tmp_path)], "is a directory")):
         assert cli.main(evaluate + bad) == 2

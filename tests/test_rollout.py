@@ -188,6 +188,21 @@ def test_evaluate_resumes_after_interruption(tmp_path):
                                [100 * s["return"] / 12.0 for s in full["seeds"]], rtol=1e-6)
     evaluate(model, TINY_PLAN, cfg, out, ref_returns=ref, progress=False, log=lambda *_: None,
              stop_after_chunks=1, force=True)  # a finished run starts again only when forced
+    # a time budget spent by the first chunk (compile included) stops there too, and the rerun goes on
+    timed = str(tmp_path / "timed.json")
+    lines = []
+    cut = evaluate(model, TINY_PLAN, cfg, timed, ref_returns=ref, progress=False, log=lines.append,
+                   time_budget_s=0.0)[0]
+    assert not cut["complete"] and cut["steps_done"] == 4 and "the time budget (0 s)" in lines[-1]
+    done = evaluate(model, TINY_PLAN, cfg, timed, ref_returns=ref, progress=False, log=lambda *_: None,
+                    time_budget_s=1e9)[0]
+    assert done["complete"]
+    np.testing.assert_allclose([s["return"] for s in done["seeds"]], [s["return"] for s in full["seeds"]],
+                               rtol=1e-5)
+    # a budget that ends with the episodes' last chunk finishes the run rather than stopping it
+    last = str(tmp_path / "last.json")
+    assert evaluate(model, TINY_PLAN, cfg, last, ref_returns=ref, progress=False, log=lambda *_: None,
+                    stop_after_chunks=cfg.max_steps // cfg.chunk_steps)[0]["complete"]
     with pytest.raises(ValueError, match="other settings"):
         evaluate(model, PlannerConfig(method="embs", horizon=2, beam_width=2, n_expand=2), cfg, out,
                  ref_returns=ref, progress=False, log=lambda *_: None)

@@ -209,6 +209,8 @@ def cmd_evaluate(args) -> int:
         raise InputError(f"--deltas: a delta appears twice in {args.deltas!r}")
     if deltas and args.planner == "embs":
         raise InputError("--deltas applies to --planner wsts only (EM-BS has no risk aversion)")
+    if args.time_budget_s is not None and not args.time_budget_s >= 0:
+        raise InputError(f"--time-budget-s must be >= 0 seconds, got {args.time_budget_s}")
     check_writable(args.out)
     initialize_distributed()  # before any other JAX call (multi-host runs)
     model = load_model(args.model)
@@ -218,7 +220,8 @@ def cmd_evaluate(args) -> int:
     if ref is None and model.metadata.get("reference_returns"):
         ref = tuple(model.metadata["reference_returns"])
     results = evaluate(model, planner_cfg, eval_cfg, args.out, dataset=dataset, deltas=deltas, ref_returns=ref,
-                       progress=not args.no_progress, n_devices=args.devices, force=args.force)
+                       progress=not args.no_progress, n_devices=args.devices, force=args.force,
+                       time_budget_s=args.time_budget_s)
     for r in results:
         scores = [s["score"] for s in r["seeds"]]
         print(json.dumps({"dataset": r["dataset"], "planner": r["planner"], "delta": r["delta"],
@@ -355,6 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset-name", help="dataset name recorded in the results")
     p.add_argument("--out", required=True, help="result JSON (resumes from the state in <out>.state/)")
     p.add_argument("--devices", type=int, help="spread seeds x deltas over this many devices (default: all)")
+    p.add_argument("--time-budget-s", type=float,
+                   help="stop after the first chunk that ends this long after the start (compile included), "
+                        "resumably: the same command again goes on from <out>.state/")
     p.add_argument("--force", action="store_true",
                    help="recompute even if --out already holds a complete result of these settings and model, "
                         "and replace a complete result of other settings (without --force: an error naming them)")

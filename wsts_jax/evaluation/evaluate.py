@@ -328,7 +328,8 @@ def check_resumable(meta: Mapping, run: Run, directory: str) -> None:
 def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConfig, out: str,
              dataset: str | None = None, deltas: list[float] | None = None,
              ref_returns: tuple[float, float] | None = None, progress: bool = True, log=print,
-             stop_after_chunks: int | None = None, n_devices: int | None = None, force: bool = False) -> list[dict]:
+             stop_after_chunks: int | None = None, n_devices: int | None = None, force: bool = False,
+             time_budget_s: float | None = None) -> list[dict]:
     """Evaluate a planner by MPC for ``eval_cfg.n_seeds`` seeds (times ``deltas``) in one compiled batch.
 
     Args:
@@ -340,6 +341,8 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
       deltas: WSTS risk aversions to sweep (vmapped with the seeds); default ``[planner_cfg.delta]``.
       ref_returns: (random, expert) returns for the normalized score; default D4RL's for the env.
       stop_after_chunks: stop (resumably) after this many chunks, for time-boxed runs and tests.
+      time_budget_s: stop (resumably) after the first chunk that ends this many seconds after the call began
+        (compile included): a time-boxed run (a GPU call of a few minutes) that a later call resumes.
       n_devices: spread the batch (seeds x deltas) over this many devices with ``jax.sharding`` (default: all
         visible devices). The batch is padded to a multiple of the device count; padded episodes are dropped.
         Results do not depend on the device count. Each device runs the rollout of its own episodes
@@ -354,6 +357,7 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
     """
     from tqdm.auto import tqdm
 
+    started = time.perf_counter()
     deltas, ref_returns = check_inputs(model, planner_cfg, eval_cfg, deltas, ref_returns)
     run = describe_run(model, planner_cfg, eval_cfg, out, dataset or model.metadata.get("env_name") or eval_cfg.env,
                        deltas, ref_returns)
@@ -422,9 +426,13 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
         mean_return = float(jnp.mean(carry.episode_return[:total]))
         bar.set_postfix(mean_return=f"{mean_return:.1f}", alive=int(jnp.sum(~carry.env.done[:total])))
         bar.update(eval_cfg.chunk_steps)
-        if stop_after_chunks is not None and chunks >= stop_after_chunks:
+        out_of_time = time_budget_s is not None and time.perf_counter() - started >= time_budget_s
+        if (stop_after_chunks is not None and chunks >= stop_after_chunks) or out_of_time:
+            if steps_done >= eval_cfg.max_steps or bool(jnp.all(carry.env.done[:total])):
+                break  # that chunk ended the episodes: finish, not stop
             bar.close()
-            log(f"[evaluate] stopped after {chunks} chunks at step {steps_done}; rerun to resume")
+            why = f"the time budget ({time_budget_s:g} s)" if out_of_time else f"{chunks} chunks"
+            log(f"[evaluate] stopped after {why} at step {steps_done}; rerun to resume")
             return records(False)
     bar.close()
     final = records(True)
