@@ -16,6 +16,8 @@
 #   profile   kernels and kernel time per planning call from a jax.profiler trace, GPU (profile_planning)
 #   levers    the planner's queued speed levers (bf16 compute, bf16 cache, split-K off, the shared base cache),
 #             each beside the default, hopper 1 and 15 contexts, one process each (bench_levers; issue 35)
+#   variants  issue 34's planning latency at 15 contexts per variant (EM-BS, WSTS diagonal / tree / semivariance),
+#             random weights at TT's size, each of VARIANT_DATASETS' planning configs, one process each (variants.py)
 #   startup   whole-process wall time of a tiny `wsts-jax evaluate` (gym halfcheetah, 1 seed, 2 steps), cold then
 #             warm compilation cache, on whatever device runs it (bench_startup; issue 35's CPU targets)
 # Knobs (environment): OUT (default /tmp/bench), CASE_S (each case's time box, s; default per case below),
@@ -28,6 +30,7 @@ CASES=${CASES:-planning mpc training}
 OUT=${OUT:-/tmp/bench}
 CONFIGS=${CONFIGS:-hopper}; METHODS=${METHODS:-embs}; BATCHES=${BATCHES:-1,15}
 SEEDS=${SEEDS:-15}; PHYSICS=${PHYSICS:-gym}; TARGET=${TARGET:-h100}; EXTRA=${EXTRA:-}
+VARIANT_DATASETS=${VARIANT_DATASETS:-halfcheetah-medium-replay,walker2d-medium-replay}
 
 command_of() {  # case -> "box_s command..."
   case $1 in
@@ -41,6 +44,7 @@ command_of() {  # case -> "box_s command..."
     kernels) echo 300 env JAX_PLATFORMS=cpu python3 -m benchmarks.aot_kernels --configs "$CONFIGS" \
                --method "$METHODS" --batches "$BATCHES" --target "$TARGET" ;;
     levers) echo 520 python3 -m benchmarks.bench_levers ;;
+    variants) echo 540 python3 -m benchmarks.variants latency --datasets "$VARIANT_DATASETS" ;;
     startup) echo 400 python3 -m benchmarks.bench_startup --runs 3 ;;
     profile) echo 240 python3 -m benchmarks.profile_planning --configs "$CONFIGS" --method "$METHODS" \
                --batches "$BATCHES" --top 25 ;;
@@ -50,7 +54,7 @@ command_of() {  # case -> "box_s command..."
 
 for case in $CASES; do
   command_of "$case" >/dev/null || {
-    echo "bench.sh: unknown case '$case' (known: planning mpc training physics kernels profile)" >&2; exit 2; }
+    echo "bench.sh: unknown case '$case' (known: planning mpc training physics kernels profile levers variants startup)" >&2; exit 2; }
 done
 if [ "${DRY:-0}" = 1 ]; then
   for case in $CASES; do

@@ -29,7 +29,8 @@ from wsts_jax.planning.planners import make_gpt_planner
 from wsts_jax.types import TokenLayout
 
 CONFIGS = {"hopper": "hopper-medium", "walker2d-medium": "walker2d-medium",
-           "halfcheetah-medium": "halfcheetah-medium"}
+           "halfcheetah-medium": "halfcheetah-medium", **{f"{env}-medium-replay": f"{env}-medium-replay"
+                                                          for env in ("hopper", "walker2d", "halfcheetah")}}
 
 
 def contexts(layout: TokenLayout, batch: int, key: jax.Array):

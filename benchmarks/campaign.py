@@ -352,7 +352,8 @@ def land(call_dir: str, root: str = ROOT, policies_root: str = POLICY_ASSETS) ->
     ``<env>_policies.tar.gz`` -> its tree replaces ``wsts_jax/assets/policies/<env>/``; ``<name>_model.tar.gz``
     -> ``models/<name>/`` (with ``<name>_state.tgz.part-*`` beside it as ``train_state.tgz.part-*``, dropped once
     the model is its schedule's end); ``<name>_dataset.json`` -> ``datasets.json``; ``<name>_<planner>_*.json``
-    -> ``results/`` (the study's earlier milestones: :func:`study_dir`), a complete one only;
+    -> ``results/`` (the study's earlier milestones: :func:`study_dir`; issue 34's ``var-*``: :func:`variants_dir`),
+    a complete one only;
     ``<name>_<planner>_<tag>_planstate.tgz.part-*`` (a plan a time budget stopped) -> ``plan_state/`` (replacing
     that run's earlier parts; dropped once its complete result lands).
 
@@ -411,7 +412,9 @@ def land(call_dir: str, root: str = ROOT, policies_root: str = POLICY_ASSETS) ->
                 if json.load(f).get("complete") is False:
                     lines.append(f"{name}: an unfinished result, left where it is (its plan state goes on)")
                     continue
-            dest = os.path.join(study_dir(root) if _is_study_milestone(name) else os.path.join(root, RESULTS), name)
+            folder = (variants_dir(root) if _is_variant_run(name) else study_dir(root) if _is_study_milestone(name)
+                      else os.path.join(root, RESULTS))
+            dest = os.path.join(folder, name)
             finished_runs.add(re.sub(r"(\.delta-[^/]*)?\.json$", "", name))
         else:
             lines.append(f"{name}: not a campaign file, left where it is")
@@ -571,6 +574,16 @@ def study_dir(root: str = ROOT) -> str:
     ``wsts-jax report benchmarks/results/campaign`` (Table 1) holds one model per dataset, the fully trained one
     (the last milestone's result is the dataset's EM-BS result, in ``results/``)."""
     return os.path.normpath(root) + "_study"
+
+
+def variants_dir(root: str = ROOT) -> str:
+    """Where issue 34's runs (``TAG=var-*``: the WSTS variants on a campaign model, ``benchmarks/variants.py``)
+    land: beside the campaign's folder, out of Table 1's."""
+    return os.path.normpath(root) + "_variants"
+
+
+def _is_variant_run(file_name: str) -> bool:
+    return re.fullmatch(rf"[^/]+_({'|'.join(PLAN_CALLS)})_var-[^/]*\.json", file_name) is not None
 
 
 def _tagged(file_name: str, name: str, planner: str, tag: str) -> bool:

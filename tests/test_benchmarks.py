@@ -572,3 +572,56 @@ def test_campaign_land_keeps_an_unfinished_plan_state_until_its_result(tmp_path)
     assert f"{run}: finished, its plan state dropped" in campaign.land(str(call), str(root), str(tmp_path / "a"))
     assert list(state.iterdir()) == [] and campaign.plan_in_progress(str(root)) == []
     assert (root / "results" / f"{run}.delta-2.json").exists()
+
+
+def test_variants_table_classifies_results_by_their_own_settings(tmp_path, monkeypatch):
+    """Issue 34's table reads every result of the campaign, its study and its variants' runs, classifies each by
+    its planner, delta and planner_config (another delta, an unfinished run or unknown settings: no cell), groups
+    them by model, and names the next missing variant's command; land puts ``var-*`` runs in their folder."""
+    import json
+
+    from benchmarks import campaign, variants
+
+    root = tmp_path / "campaign"
+    study, var = type(root)(campaign.study_dir(str(root))), type(root)(campaign.variants_dir(str(root)))
+    for folder in (root / "results", study, var):
+        folder.mkdir(parents=True)
+
+    def result(folder, name, planner, delta=None, digest="m1", complete=True, scores=(30.0, 32.0), **cfg):
+        record = {"dataset": "walker2d-medium-replay", "planner": planner, "delta": delta, "complete": complete,
+                  "model_digest": digest, "device": "H100",
+                  "planner_config": {"covariance": "diagonal", "risk": "variance", "execute": "mean", **cfg},
+                  "seeds": [{"score": s, "plan/mean_distinct_beams": 20.0} for s in scores],
+                  "campaign": {"model_steps": 100, "model_planned_steps": 1000}}
+        (folder / name).write_text(json.dumps(record))
+
+    result(study, "walker2d-medium-replay_embs_early.json", "embs")
+    result(study, "walker2d-medium-replay_wsts_early.delta-2.json", "wsts", 2.0)  # the paper's delta
+    result(study, "walker2d-medium-replay_wsts_early.delta-5.json", "wsts", 5.0, scores=(0.0, 0.0))
+    result(var, "walker2d-medium-replay_wsts_var-tree.json", "wsts", 2.0, covariance="tree")
+    result(var, "walker2d-medium-replay_wsts_var-weight.json", "wsts", 2.0, complete=False, execute="weight")
+    result(var, "walker2d-medium-replay_wsts_var-qp.json", "wsts", 2.0, covariance="qp")
+    result(var, "walker2d-medium-replay_embs_var-embs.json", "embs", digest="m2", scores=(50.0, 50.0))
+    rows = variants.rows(str(root))
+    assert [(r.model_digest, sorted(r.cells)) for r in rows] == [("m1", ["embs", "wsts", "wsts-tree"]),
+                                                                 ("m2", ["embs"])]
+    assert rows[0].cells["wsts"].mean == 31.0 and rows[0].cells["wsts"].distinct_beams == 20.0
+    table = variants.table(str(root)).splitlines()
+    assert table[2] == ("| walker2d-medium-replay (100 of 1,000) | 31.0 ± 1.0 (20.0 beams) | 31.0 ± 1.0 (20.0 beams) "
+                        "| 31.0 ± 1.0 (20.0 beams) | – | – |")
+
+    model = root / "models" / "walker2d-medium-replay"
+    model.mkdir(parents=True)
+    (model / "model.json").write_text("{}")
+    monkeypatch.setattr("wsts_jax.model.checkpoint.load_model", lambda path: path)
+    monkeypatch.setattr("wsts_jax.evaluation.evaluate.model_digest", lambda model: "m1")
+    nxt = variants.next_command(str(root))
+    assert "NAME=walker2d-medium-replay MODEL=" in nxt and "TAG=var-semivariance" in nxt
+    assert nxt.endswith('EVAL_FLAGS="--plan-risk semivariance" bash benchmarks/campaign.sh')
+
+    call = tmp_path / "call"
+    call.mkdir()
+    (call / "walker2d-medium-replay_wsts_var-semivariance.json").write_text(json.dumps({"complete": True}))
+    campaign.land(str(call), str(root), str(tmp_path / "assets"))
+    assert (var / "walker2d-medium-replay_wsts_var-semivariance.json").exists()
+    assert not (root / "results" / "walker2d-medium-replay_wsts_var-semivariance.json").exists()
