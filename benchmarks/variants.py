@@ -46,8 +46,9 @@ VARIANTS: dict[str, tuple[str, dict[str, str], str]] = {
 }
 #: The planner_config fields a variant may change, and their defaults (the ``wsts`` row).
 DEFAULTS = {"covariance": "diagonal", "risk": "variance", "execute": "mean"}
-#: One model per env (issue 34: "three campaign models, one per env"): each env's medium-replay dataset, its
-#: campaign model where one is committed, else the study's first-run model (halfcheetah, while the study restarts).
+#: One model per env (issue 34: "three campaign models, one per env"): each env's medium-replay dataset, planned with
+#: whichever of its committed models has the most variants measured (the study's first-run model first on a tie: a
+#: model that no longer trains, where the campaign's own goes on training and changes).
 DATASETS = ("halfcheetah-medium-replay", "walker2d-medium-replay", "hopper-medium-replay")
 #: bench_planning's latency at 15 contexts per variant (random weights at TT's size, each dataset's planning
 #: config); the execute rule costs nothing, so wsts-weight is wsts's latency.
@@ -146,25 +147,32 @@ def table(root: str = ROOT) -> str:
     return "\n".join(lines)
 
 
-def variant_model(dataset: str, root: str = ROOT) -> str | None:
-    """The model folder issue 34's runs plan for ``dataset``, or None."""
-    for folder in (os.path.join(root, "models", dataset), os.path.join(study_dir(root), "models", dataset + "-run1")):
+def variant_model(dataset: str, root: str = ROOT, measured: dict[str, dict] | None = None) -> tuple[str, str] | None:
+    """(model folder, model digest) issue 34's runs plan for ``dataset``, or None: of the study's first-run model
+    and the campaign's, the one with the most variants in ``measured`` (model digest -> cells), the first on a
+    tie."""
+    from wsts_jax.evaluation.evaluate import model_digest
+    from wsts_jax.model.checkpoint import load_model
+
+    measured = {row.model_digest: row.cells for row in rows(root)} if measured is None else measured
+    best = None
+    for folder in (os.path.join(study_dir(root), "models", dataset + "-run1"), os.path.join(root, "models", dataset)):
         if os.path.isfile(os.path.join(folder, "model.json")):
-            return folder
-    return None
+            digest = model_digest(load_model(folder))
+            if best is None or len(measured.get(digest, {})) > len(measured.get(best[1], {})):
+                best = (folder, digest)
+    return best
 
 
 def next_command(root: str = ROOT) -> str | None:
     """The next device command of issue 34's table: the first dataset whose model lacks a variant's result."""
-    from wsts_jax.evaluation.evaluate import model_digest
-    from wsts_jax.model.checkpoint import load_model
-
     have = {row.model_digest: row.cells for row in rows(root)}
     for dataset in DATASETS:
-        model = variant_model(dataset, root)
-        if model is None:
+        chosen = variant_model(dataset, root, have)
+        if chosen is None:
             continue
-        cells = have.get(model_digest(load_model(model)), {})
+        model, digest = chosen
+        cells = have.get(digest, {})
         for name, (_, _, settings) in VARIANTS.items():
             if name not in cells:
                 return (f"COMMIT=$(git rev-parse HEAD) STAGE=plan NAME={dataset} MODEL={os.path.relpath(model, REPO)} "

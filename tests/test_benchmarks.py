@@ -613,10 +613,15 @@ def test_variants_table_classifies_results_by_their_own_settings(tmp_path, monke
     model = root / "models" / "walker2d-medium-replay"
     model.mkdir(parents=True)
     (model / "model.json").write_text("{}")
+    first_run = study / "models" / "walker2d-medium-replay-run1"  # a model with fewer variants measured: not it
+    first_run.mkdir(parents=True)
+    (first_run / "model.json").write_text("{}")
     monkeypatch.setattr("wsts_jax.model.checkpoint.load_model", lambda path: path)
-    monkeypatch.setattr("wsts_jax.evaluation.evaluate.model_digest", lambda model: "m1")
+    monkeypatch.setattr("wsts_jax.evaluation.evaluate.model_digest", lambda path: "m2" if "run1" in path else "m1")
+    assert variants.variant_model("walker2d-medium-replay", str(root)) == (str(model), "m1")
     nxt = variants.next_command(str(root))
-    assert "NAME=walker2d-medium-replay MODEL=" in nxt and "TAG=var-semivariance" in nxt
+    assert f"NAME=walker2d-medium-replay MODEL={os.path.relpath(model, variants.REPO)} " in nxt
+    assert "TAG=var-semivariance" in nxt
     assert nxt.endswith('EVAL_FLAGS="--plan-risk semivariance" bash benchmarks/campaign.sh')
 
     call = tmp_path / "call"
