@@ -366,11 +366,15 @@ def land(call_dir: str, root: str = ROOT, policies_root: str = POLICY_ASSETS) ->
     names = sorted(os.listdir(call_dir))
     parts: dict[str, list[str]] = {}
     plan_parts: dict[str, list[str]] = {}
+    plan_records: dict[str, str] = {}
     finished_runs = set()
     for name in names:
         src = os.path.join(call_dir, name)
         if PLAN_STATE_PART in name:
             plan_parts.setdefault(name.split(PLAN_STATE_PART)[0], []).append(src)
+            continue
+        if name.endswith(PLAN_RECORD):
+            plan_records[name.removesuffix(PLAN_RECORD)] = src
             continue
         if ".tgz.part-" in name:
             parts.setdefault(name.split("_state.tgz.part-")[0], []).append(src)
@@ -438,15 +442,18 @@ def land(call_dir: str, root: str = ROOT, policies_root: str = POLICY_ASSETS) ->
         lines.append(f"{model}: training state ({len(srcs)} parts) -> {dest_dir}/train_state.tgz.part-*")
     state_dir = os.path.join(root, PLAN_STATE)
     for run in sorted(set(plan_parts) | finished_runs):
-        old_parts = glob.glob(os.path.join(state_dir, run + PLAN_STATE_PART + "*"))
-        for old in old_parts:
-            os.remove(old)
+        old = glob.glob(os.path.join(state_dir, run + PLAN_STATE_PART + "*")) + glob.glob(
+            os.path.join(state_dir, run + PLAN_RECORD))
+        for path in old:
+            os.remove(path)
         if run in finished_runs:
-            if old_parts:
+            if old:
                 lines.append(f"{run}: finished, its plan state dropped")
+            if run in plan_parts:
+                lines.append(f"{run}: finished in this call, the state parts it also returned are not kept")
             continue
         os.makedirs(state_dir, exist_ok=True)
-        for src in sorted(plan_parts[run]):
+        for src in sorted(plan_parts[run]) + ([plan_records[run]] if run in plan_records else []):
             shutil.copyfile(src, os.path.join(state_dir, os.path.basename(src)))
         lines.append(f"{run}: an unfinished plan's state ({len(plan_parts[run])} parts) -> "
                      f"{state_dir}/{run}{PLAN_STATE_PART}*")
@@ -459,6 +466,35 @@ def plan_in_progress(root: str = ROOT) -> list[str]:
     return sorted({os.path.basename(p).split(PLAN_STATE_PART)[0] for p in paths})
 
 
+def resume_command(run: str, root: str = ROOT) -> str | None:
+    """The command that goes on with an unfinished plan ``run``, from its record (``<run>_planstate.json``: the
+    plan stage's NAME, PLANNER, TAG, DELTAS, EVAL_FLAGS, MODEL, PRESET), or None where it has none."""
+    path = os.path.join(root, PLAN_STATE, run + PLAN_RECORD)
+    if not os.path.isfile(path):
+        return None
+    with open(path, encoding="utf-8") as f:
+        rec = json.load(f)
+    name = run[: -len(f"_{rec['planner']}_{rec['tag']}")]
+    parts = [f"COMMIT=$(git rev-parse HEAD) STAGE=plan NAME={name} PLANNER={rec['planner']} TAG={rec['tag']}"]
+    parts += [f"DELTAS={rec['deltas']}"] if rec.get("deltas") else []
+    parts += [f'EVAL_FLAGS="{rec["eval_flags"]}"'] if rec.get("eval_flags") else []
+    parts += [f"MODEL={rec['model']}"] if rec.get("model") else []
+    parts += [f"PRESET={rec['preset']}"] if rec.get("preset", name) != name else []
+    return " ".join(parts + ["bash benchmarks/campaign.sh"])
+
+
+def run_finished(run: str, root: str = ROOT) -> bool:
+    """Whether a complete result of ``run`` (``<name>_<planner>_<tag>``, a delta sweep's files included) is
+    committed, in Table 1's folder, the study's or the variants'."""
+    for folder in (os.path.join(root, RESULTS), study_dir(root), variants_dir(root)):
+        for path in glob.glob(os.path.join(folder, run + "*.json")):
+            if re.fullmatch(rf"{re.escape(run)}(\.delta-[^/]*)?\.json", os.path.basename(path)):
+                with open(path, encoding="utf-8") as f:
+                    if json.load(f).get("complete", True):
+                        return True
+    return False
+
+
 #: Where the later stages' committed files go (under the campaign's root).
 LEVELS = "levels"  # <env>_levels_results.json (STAGE=levels; the tree itself is shipped in wsts_jax/assets)
 MODELS = "models"  # <env>-<kind>/ (STAGE=tt: model.json, params/, discretizer, calibration, train.json, ...)
@@ -466,6 +502,8 @@ RESULTS = "results"  # <env>-<kind>_<planner>_<tag>*.json (STAGE=plan)
 #: An unfinished plan's resume state (``evaluate --time-budget-s`` stopped it), in parts, for the next call.
 PLAN_STATE = "plan_state"
 PLAN_STATE_PART = "_planstate.tgz.part-"
+PLAN_RECORD = "_planstate.json"  # its settings, for the command that goes on (``resume_command``)
+PLAN_RECORD_FIELDS = ("run", "planner", "tag", "deltas", "eval_flags", "model", "preset")
 KINDS = ("medium-replay", "medium", "medium-expert")
 #: The dataset of the training-length study (the issue's "start with one dataset"): the one point measured before.
 CURVE_DATASET = "halfcheetah-medium-replay"
@@ -617,9 +655,9 @@ def _result_tagged(name: str, planner: str, tag: str, root: str) -> str | None:
 
 def bf16_verdict(root: str = ROOT) -> tuple[float, float, bool] | None:
     """(float32 NLL, bf16 NLL, allowed) at the study's first milestone, or None while either is missing or the
-    two trained on different data. The float32 NLL is the one the first milestone's result recorded (its model
-    is trained on, and overwritten); the data is each one's content digest (the result's, the twin's
-    ``train.json``)."""
+    two are not known to have trained on the same data. The float32 NLL is the one the first milestone's result
+    recorded (its model is trained on, and overwritten); the data is each one's content digest (the result's,
+    the twin's ``train.json``)."""
     first = _result_tagged(CURVE_DATASET, "embs", STUDY[0][0], root)
     twin = model_record(CURVE_DATASET + BF16_VARIANT, root)
     if first is None or twin is None or not twin.at(STUDY[0][1]) or twin.holdout_nll is None:
@@ -630,7 +668,7 @@ def bf16_verdict(root: str = ROOT) -> tuple[float, float, bool] | None:
     train_json = os.path.join(root, MODELS, CURVE_DATASET + BF16_VARIANT, "train.json")
     with open(train_json, encoding="utf-8") as f:
         data16 = json.load(f).get("dataset_digest")
-    if nll32 is None or (data32 and data16 and data32 != data16):
+    if nll32 is None or not data32 or data32 != data16:
         return None
     return nll32, twin.holdout_nll, twin.holdout_nll <= nll32 * (1 + BF16_NLL_TOLERANCE)
 
@@ -809,6 +847,10 @@ def next_command(progress: dict[str, PolicyProgress], root: str = ROOT) -> str:
     3. tt: the first dataset (``dataset_names``' order) of an env with levels whose model is not committed;
     4. plan: the first committed model lacking a planner's results.
     """
+    for run in plan_in_progress(root):  # an unfinished plan first: what it has done is not lost to a later export
+        command = resume_command(run, root)
+        if command is not None:
+            return command
     leveled = {env for env in ENVS if os.path.isfile(os.path.join(root, LEVELS, f"{env}_levels_results.json"))}
     if CURVE_DATASET.split("-")[0] in leveled:  # evidence first: the study needs only its own env's policies
         study = study_command(root)
@@ -871,6 +913,10 @@ def status_lines(root: str = ROOT) -> list[str]:
     for run in plan_in_progress(root):
         lines.append(f"  plan in progress (a time budget stopped it; the same command goes on): {run}")
     verdict = bf16_verdict(root)
+    twin = model_record(CURVE_DATASET + BF16_VARIANT, root)
+    if verdict is None and twin is not None and twin.at(STUDY[0][1]):
+        lines.append(f"  bf16 twin: trained, but not on the data of float32's {STUDY[0][1]} result (or that is not "
+                     f"planned yet); to train it again, remove {MODELS}/{CURVE_DATASET}{BF16_VARIANT}/")
     lines.append("  bf16 training: " + ("not measured yet" if verdict is None else
                                         f"held-out NLL {verdict[1]:.4f} vs float32's {verdict[0]:.4f}: "
                                         f"{'allowed' if verdict[2] else 'not allowed'} "
@@ -882,17 +928,21 @@ def status_lines(root: str = ROOT) -> list[str]:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("what", choices=("status", "next", "pack", "unpack", "digest", "annotate", "curves",
-                                         "reached", "land", "study"))
+                                         "reached", "land", "study", "finished", "plan-record"))
     parser.add_argument("paths", nargs="*",
                         help="pack: RUN_DIR OUT.tar.gz; unpack: ARCHIVE RUNS_DIR; digest: NAME DATASET.hdf5; "
                              "annotate: RESULT.json MODEL_DIR; curves: OUT.png (default: the campaign's "
                              "policies_curves.png); reached: MODEL_DIR (exit 1: a time budget cut it short); "
                              "land: DIR (a device call's returned files, e.g. /work/.device/3); "
-                             "study: OUT.png (default: the campaign's training_length.png)")
+                             "study: OUT.png (default: the campaign's training_length.png); finished: RUN "
+                             "(<name>_<planner>_<tag>; exit 1 unless its complete result is committed); "
+                             "plan-record: OUT.json (an unfinished plan's settings, from the options below)")
     parser.add_argument("--commit", default=os.environ.get("COMMIT", "unknown"), help="annotate: the commit run")
     parser.add_argument("--root", default=ROOT, help="the campaign's results folder")
     parser.add_argument("--dataset-record", help="annotate: the call's own digest line of the dataset (tt stage)")
     parser.add_argument("--no-state", action="store_true", help="pack: leave the saved state out (a finished run)")
+    for key in PLAN_RECORD_FIELDS:
+        parser.add_argument("--" + key.replace("_", "-"), default="", help=f"plan-record: the plan stage's {key}")
     args = parser.parse_args(argv)
     if args.what in ("pack", "unpack", "digest", "annotate") and len(args.paths) != 2:
         parser.error(f"{args.what} takes two paths")
@@ -925,6 +975,14 @@ def main(argv: list[str] | None = None) -> None:
             parser.error("land takes the folder of a call's returned files")
         for line in land(args.paths[0], args.root):
             print(line)
+    elif args.what == "finished":
+        raise SystemExit(0 if len(args.paths) == 1 and run_finished(args.paths[0], args.root) else 1)
+    elif args.what == "plan-record":
+        if len(args.paths) != 1:
+            parser.error("plan-record takes OUT.json")
+        from wsts_jax.io import write_json_atomic
+
+        write_json_atomic(args.paths[0], {key: getattr(args, key) for key in PLAN_RECORD_FIELDS})
     elif args.what == "annotate":
         print(json.dumps(annotate_result(*args.paths, commit=args.commit, root=args.root,
                                          dataset_record=args.dataset_record)))

@@ -152,18 +152,27 @@ plan)
     limit=$((CALL_S - SECONDS)); [ "$limit" -gt "${TOTAL_S:-560}" ] && limit=${TOTAL_S:-560}
     if [ "$limit" -lt 150 ]; then echo "== plan $planner: skipped, ${limit} s left of CALL_S=$CALL_S"; failed=1; break; fi
     run=${NAME}_${planner}_${TAG}; out=/tmp/plan/$run.json
+    # a planner whose complete result is committed (a call that stopped in a later planner) is not run again
+    if python3 -m benchmarks.campaign finished "$run"; then echo "== plan $run: its complete result is committed"; continue; fi
     # an unfinished plan goes on: from this (warm) machine's state, else from the committed parts
     if [ ! -d "$out.state" ] && ls "$CAMPAIGN/plan_state/${run}_planstate.tgz.part-"* >/dev/null 2>&1; then
       echo "== plan $run: going on from $CAMPAIGN/plan_state/"
       cat "$CAMPAIGN/plan_state/${run}_planstate.tgz.part-"* | tar -xz -C /tmp/plan
     fi
-    # stop (resumably) a chunk before the call's limit, then return the state (PLAN_MARGIN_S: a chunk and packing)
+    # stop (resumably) before the call's limit, then return the state (PLAN_MARGIN_S: start-up and packing; evaluate
+    # stops where one more chunk would pass its budget)
     timeout "$limit" python3 -m wsts_jax.cli evaluate --model "${MODEL:-$CAMPAIGN/models/$NAME}" "${preset[@]}" \
         --planner "$planner" "${deltas[@]}" --out "$out" --no-progress \
-        --time-budget-s $((limit - ${PLAN_MARGIN_S:-75})) ${EVAL_FLAGS:-} 2>&1 | grep -v -i warning | tail -12
+        --time-budget-s $((limit - ${PLAN_MARGIN_S:-75})) ${EVAL_FLAGS:-} > "/tmp/plan/$run.log" 2>&1
+    rc=$?; grep -v -i warning "/tmp/plan/$run.log" | tail -12
+    if [ "$rc" != 0 ] && [ "$rc" != 124 ]; then  # 124: timeout's kill; the state of the last chunk stays
+      echo "== plan $run: evaluate failed (exit $rc, above); nothing returned for it"; failed=1; break
+    fi
     if [ -d "$out.state" ]; then
       (cd /tmp/plan && tar -cz "$run.json.state" | split -b 15M - "$OUT/${run}_planstate.tgz.part-")
-      echo "== plan $run: stopped by the time budget, its state returned (the same command goes on)"
+      python3 -m benchmarks.campaign plan-record "$OUT/${run}_planstate.json" --run="$run" --planner="$planner" \
+          --tag="$TAG" --deltas="${DELTAS:-}" --eval-flags="${EVAL_FLAGS:-}" --model="${MODEL:-}" --preset="${PRESET-$NAME}"
+      echo "== plan $run: stopped by its time budget (exit $rc), its state returned (the same command goes on)"
       failed=1; ls -la "$OUT"; break
     fi
     for f in /tmp/plan/"${run}"*.json; do

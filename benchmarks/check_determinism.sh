@@ -1,3 +1,8 @@
+#!/usr/bin/env bash
+# Is MJX dataset generation run-to-run identical on this GPU? Two generations of a 30k-transition
+# halfcheetah-medium-replay without XLA's deterministic ops, two as `wsts-jax generate` makes them by default
+# (with them), then where they differ.
+#   bash benchmarks/check_determinism.sh      (on the device, carry .whl)
 source benchmarks/gpu_env.sh >/dev/null 2>&1
 gen() { # $1 label, rest env
   local label=$1; shift
@@ -12,10 +17,10 @@ with h5py.File(p) as f:
 print(f"{label}: sha {h} wall {s}s obs_sum {o.sum():.9g} rew_sum {r.sum():.9g} obs0 {o[1000].tolist()[:3]}", flush=True)
 PY
 }
-gen plain1
-gen plain2
-gen det1 XLA_FLAGS=--xla_gpu_deterministic_ops=true
-gen det2 XLA_FLAGS=--xla_gpu_deterministic_ops=true
+gen plain1 XLA_FLAGS=--xla_gpu_deterministic_ops=false  # generate's own default is deterministic
+gen plain2 XLA_FLAGS=--xla_gpu_deterministic_ops=false
+gen det1
+gen det2
 python3 - <<'PY'
 import h5py, numpy as np
 a = {k: np.asarray(h5py.File(f'/tmp/d_{k}.hdf5')['observations']) for k in ['plain1','plain2','det1','det2']}

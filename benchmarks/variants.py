@@ -23,6 +23,7 @@ tags start with ``var-``: ``python -m benchmarks.campaign land`` puts them there
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import glob
 import json
 import os
@@ -46,6 +47,10 @@ VARIANTS: dict[str, tuple[str, dict[str, str], str]] = {
 }
 #: The planner_config fields a variant may change, and their defaults (the ``wsts`` row).
 DEFAULTS = {"covariance": "diagonal", "risk": "variance", "execute": "mean"}
+#: The search's own fields, which every variant leaves at the dataset's TT planning config (``planner_preset``);
+#: the kernels' and dtypes' fields are not among them (they plan the same search).
+SEARCH_FIELDS = ("horizon", "beam_width", "n_expand", "cdf_act", "k_act", "temperature", "context_transitions",
+                 "discount")
 #: One model per env (issue 34: "three campaign models, one per env"): each env's medium-replay dataset, planned with
 #: whichever of its committed models has the most variants measured (the study's first-run model first on a tie: a
 #: model that no longer trains, where the campaign's own goes on training and changes).
@@ -60,11 +65,14 @@ LATENCY_FLAGS = {"embs": ["--methods", "embs"], "wsts": ["--methods", "wsts"],
 def classify(result: dict) -> str | None:
     """The variant a result file is (:data:`VARIANTS`), or None: another delta than the paper's, a complete-less
     run, or settings no variant has."""
-    from wsts_jax.configs import WSTS_DELTA
+    from wsts_jax.configs import WSTS_DELTA, planner_preset
 
     if not result.get("complete", True) or result.get("dataset") not in WSTS_DELTA:
         return None
     planner, cfg = result.get("planner"), result.get("planner_config", {})
+    preset = dataclasses.asdict(planner_preset(result["dataset"], planner if planner in ("embs", "wsts") else "wsts"))
+    if any(cfg.get(k, preset[k]) != preset[k] for k in SEARCH_FIELDS):
+        return None  # another search than the dataset's TT config (a beam width, a horizon, ...)
     if planner == "embs":
         return "embs"
     if planner != "wsts" or result.get("delta") != WSTS_DELTA[result["dataset"]]:

@@ -249,7 +249,7 @@ def _campaign_model(root, name, steps, planned=1000, chunk=100, early=None, nll=
     (folder / "model.json").write_text(json.dumps(
         {"metadata": {"steps": steps, "stopped_early": early, "calibration": {"nll_after": nll}}}))
     (folder / "train.json").write_text(json.dumps(
-        {"schedule": {"total_steps": planned}, "train": {"steps_per_call": chunk}}))
+        {"schedule": {"total_steps": planned}, "train": {"steps_per_call": chunk}, "dataset_digest": "data"}))
     return folder
 
 
@@ -263,7 +263,8 @@ def _campaign_result(root, name, planner, tag, steps=None, nll=None, scores=(40.
         folder = type(root)(campaign.study_dir(str(root)))
     folder.mkdir(exist_ok=True)
     (folder / f"{name}_{planner}_{tag}.json").write_text(json.dumps(
-        {"seeds": [{"score": x} for x in scores], "campaign": {"model_steps": steps, "model_holdout_nll": nll}}))
+        {"seeds": [{"score": x} for x in scores],
+         "campaign": {"model_steps": steps, "model_holdout_nll": nll, "dataset_digest": "data"}}))
 
 
 def test_campaign_next_walks_the_stages_in_order(tmp_path):
@@ -538,6 +539,8 @@ def test_campaign_study_first_run_first_looks_and_bf16_on_other_data(tmp_path):
     train = json.loads((twin / "train.json").read_text())
     (twin / "train.json").write_text(json.dumps({**train, "dataset_digest": "bbbb"}))
     assert campaign.bf16_verdict(str(root)) is None  # other data: not comparable
+    lines = campaign.status_lines(str(root))
+    assert any(line.startswith("  bf16 twin: trained, but not on the data") for line in lines)
     (twin / "train.json").write_text(json.dumps({**train, "dataset_digest": "aaaa"}))
     assert campaign.bf16_verdict(str(root)) == (2.0, 2.0, True)
 
@@ -559,9 +562,18 @@ def test_campaign_land_keeps_an_unfinished_plan_state_until_its_result(tmp_path)
     (call / f"{run}{campaign.PLAN_STATE_PART}aa").write_bytes(b"a")
     (call / f"{run}{campaign.PLAN_STATE_PART}ab").write_bytes(b"b")
     (call / f"{run}.delta-2.json").write_text(json.dumps({"complete": False, "seeds": []}))
+    campaign.main(["plan-record", str(call / f"{run}{campaign.PLAN_RECORD}"), f"--run={run}", "--planner=wsts",
+                   "--tag=sweep", "--deltas=1,2", "--eval-flags=--plan-risk semivariance", "--model=",
+                   "--preset=walker2d-medium-replay"])
     lines = campaign.land(str(call), str(root), str(tmp_path / "assets"))
-    assert sorted(p.name for p in state.iterdir()) == [f"{run}{campaign.PLAN_STATE_PART}aa",
-                                                       f"{run}{campaign.PLAN_STATE_PART}ab"]
+    assert sorted(p.name for p in state.iterdir()) == sorted([f"{run}{campaign.PLAN_STATE_PART}aa",
+                                                              f"{run}{campaign.PLAN_STATE_PART}ab",
+                                                              f"{run}{campaign.PLAN_RECORD}"])
+    progress = {env: campaign.PolicyProgress(env, best_return=0.0) for env in campaign.ENVS}
+    assert campaign.next_command(progress, str(root)) == (  # before anything else: the unfinished plan
+        "COMMIT=$(git rev-parse HEAD) STAGE=plan NAME=walker2d-medium-replay PLANNER=wsts TAG=sweep DELTAS=1,2 "
+        'EVAL_FLAGS="--plan-risk semivariance" bash benchmarks/campaign.sh')
+    assert not campaign.run_finished(run, str(root))
     assert f"{run}.delta-2.json: an unfinished result, left where it is (its plan state goes on)" in lines
     assert not (root / "results").exists()
     assert campaign.plan_in_progress(str(root)) == [run]
@@ -572,6 +584,7 @@ def test_campaign_land_keeps_an_unfinished_plan_state_until_its_result(tmp_path)
     assert f"{run}: finished, its plan state dropped" in campaign.land(str(call), str(root), str(tmp_path / "a"))
     assert list(state.iterdir()) == [] and campaign.plan_in_progress(str(root)) == []
     assert (root / "results" / f"{run}.delta-2.json").exists()
+    assert campaign.run_finished(run, str(root)) and not campaign.run_finished(run + "x", str(root))
 
 
 def test_variants_table_classifies_results_by_their_own_settings(tmp_path, monkeypatch):
@@ -601,6 +614,7 @@ def test_variants_table_classifies_results_by_their_own_settings(tmp_path, monke
     result(var, "walker2d-medium-replay_wsts_var-tree.json", "wsts", 2.0, covariance="tree")
     result(var, "walker2d-medium-replay_wsts_var-weight.json", "wsts", 2.0, complete=False, execute="weight")
     result(var, "walker2d-medium-replay_wsts_var-qp.json", "wsts", 2.0, covariance="qp")
+    result(var, "walker2d-medium-replay_wsts_var-wide.json", "wsts", 2.0, covariance="tree", beam_width=64)
     result(var, "walker2d-medium-replay_embs_var-embs.json", "embs", digest="m2", scores=(50.0, 50.0))
     rows = variants.rows(str(root))
     assert [(r.model_digest, sorted(r.cells)) for r in rows] == [("m1", ["embs", "wsts", "wsts-tree"]),

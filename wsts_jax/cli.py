@@ -275,8 +275,8 @@ def cmd_generate(args) -> int:
         return 0
     # The same command must give the same file (its sha256): on a GPU only with XLA's deterministic scatters.
     if not request_deterministic_xla():
-        print(f"generate: note: JAX started before {DETERMINISTIC_XLA_FLAG} could be set; on a GPU the file may "
-              "differ from run to run", file=sys.stderr)
+        print(f"generate: note: {DETERMINISTIC_XLA_FLAG} is not in effect (JAX started first, or XLA_FLAGS sets it "
+              "otherwise); on a GPU the file may differ from run to run", file=sys.stderr)
     policy, refs, recorded_physics = behaviour_policies(args.policies or default_policy_root(), args.env,
                                                         args.dataset)
     # The reference returns were measured in the policies' own physics: use it unless told otherwise.

@@ -119,15 +119,15 @@ def request_deterministic_xla() -> bool:
     """Ask XLA for run-to-run deterministic GPU results (:data:`DETERMINISTIC_XLA_FLAG` added to ``XLA_FLAGS``).
 
     XLA reads its flags when JAX first starts a backend, so this must run before any computation. Returns True
-    when the flag is (now) in effect, False when a backend had already started without it (the caller says
-    so)."""
+    when the flag is (now) in effect, False when a backend had already started without it or ``XLA_FLAGS``
+    already names it otherwise (``--xla_gpu_deterministic_ops=false``: left as the caller set it)."""
     import os
 
     from jax._src import xla_bridge
 
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_gpu_deterministic_ops" in flags:
-        return True
+    if "xla_gpu_deterministic_ops" in flags:  # the caller's own choice stands
+        return DETERMINISTIC_XLA_FLAG in flags.split()
     if xla_bridge.backends_are_initialized():
         return False
     os.environ["XLA_FLAGS"] = (flags + " " + DETERMINISTIC_XLA_FLAG).strip()

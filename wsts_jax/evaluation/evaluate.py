@@ -341,8 +341,9 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
       deltas: WSTS risk aversions to sweep (vmapped with the seeds); default ``[planner_cfg.delta]``.
       ref_returns: (random, expert) returns for the normalized score; default D4RL's for the env.
       stop_after_chunks: stop (resumably) after this many chunks, for time-boxed runs and tests.
-      time_budget_s: stop (resumably) after the first chunk that ends this many seconds after the call began
-        (compile included): a time-boxed run (a GPU call of a few minutes) that a later call resumes.
+      time_budget_s: stop (resumably) after the chunk past which one more chunk (as long as the last) would end
+        later than this many seconds after the call began (compile included): a time-boxed run (a GPU call of
+        a few minutes) that a later call resumes. 0: stop after the first chunk.
       n_devices: spread the batch (seeds x deltas) over this many devices with ``jax.sharding`` (default: all
         visible devices). The batch is padded to a multiple of the device count; padded episodes are dropped.
         Results do not depend on the device count. Each device runs the rollout of its own episodes
@@ -426,7 +427,7 @@ def evaluate(model: TrainedModel, planner_cfg: PlannerConfig, eval_cfg: EvalConf
         mean_return = float(jnp.mean(carry.episode_return[:total]))
         bar.set_postfix(mean_return=f"{mean_return:.1f}", alive=int(jnp.sum(~carry.env.done[:total])))
         bar.update(eval_cfg.chunk_steps)
-        out_of_time = time_budget_s is not None and time.perf_counter() - started >= time_budget_s
+        out_of_time = time_budget_s is not None and time.perf_counter() - started + seconds > time_budget_s
         if (stop_after_chunks is not None and chunks >= stop_after_chunks) or out_of_time:
             if steps_done >= eval_cfg.max_steps or bool(jnp.all(carry.env.done[:total])):
                 break  # that chunk ended the episodes: finish, not stop
