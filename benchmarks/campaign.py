@@ -254,17 +254,23 @@ def pack_run(run_dir: str, out_path: str, *, state: bool = True, buffer_keep: in
     return packed
 
 
-#: The campaign's datasets: name -> {"sha256", "command"} (recorded from the first ``STAGE=tt`` call that made it).
+#: The campaign's datasets: name -> {"sha256", "content_digest", "command"} (recorded from the first ``STAGE=tt``
+#: call that made it; ``content_digest``: the rows' digest, as a model's ``train.json`` records its data's).
 DATASETS_JSON = "datasets.json"
 
 
-def recorded_sha256(name: str, root: str = ROOT) -> str | None:
-    """The sha256 ``datasets.json`` records for dataset ``name``, or None (no record yet)."""
+def recorded_sha256(name: str, root: str = ROOT, content_digest: str | None = None) -> str | None:
+    """The sha256 ``datasets.json`` records for dataset ``name``, or None (no record yet). With
+    ``content_digest`` (a model's ``train.json`` ``dataset_digest``): None unless the record's rows are those
+    (a model trained on another file of the same name, such as the study's first run)."""
     record_path = os.path.join(root, DATASETS_JSON)
     if not os.path.isfile(record_path):
         return None
     with open(record_path, encoding="utf-8") as f:
-        return json.load(f).get(name, {}).get("sha256")
+        record = json.load(f).get(name, {})
+    if content_digest is not None and record.get("content_digest") not in (None, content_digest):
+        return None
+    return record.get("sha256")
 
 
 def check_digest(name: str, path: str, root: str = ROOT) -> tuple[str, str | None]:
@@ -298,11 +304,12 @@ def annotate_result(result_path: str, model_dir: str, commit: str, root: str = R
     name = result.get("dataset")
     model_json = os.path.join(model_dir, "model.json")
     model_meta = json.load(open(model_json, encoding="utf-8"))["metadata"] if os.path.isfile(model_json) else {}
-    sha256 = recorded_sha256(name, root)
+    sha256 = recorded_sha256(name, root, train.get("dataset_digest"))
     if sha256 is None and dataset_record and os.path.isfile(dataset_record):
         with open(dataset_record, encoding="utf-8") as f:
             record = json.load(f)
-        sha256 = record.get("sha256") if record.get("name") == name else None
+        same_rows = record.get("content_digest") in (None, train.get("dataset_digest"))
+        sha256 = record.get("sha256") if record.get("name") == name and same_rows else None
     added = {"commit": commit, "dataset_digest": train.get("dataset_digest"),
              "dataset_sha256": sha256, "model_steps": model_meta.get("steps"),
              "model_planned_steps": train.get("schedule", {}).get("total_steps"),
@@ -406,6 +413,8 @@ def land(call_dir: str, root: str = ROOT, policies_root: str = POLICY_ASSETS) ->
                 raise ValueError(f"{src}: sha256 {record['sha256']}, but {path} records {known} for {record['name']}")
             env, kind = record["name"].split("-", 1)
             datasets[record["name"]] = {"sha256": record["sha256"],
+                                        **({"content_digest": record["content_digest"]}
+                                           if record.get("content_digest") else {}),
                                         "command": f"wsts-jax generate --env {env} --dataset {kind} "
                                                    f"--out {record['name']}.hdf5"}
             write_json_atomic(path, dict(sorted(datasets.items())))
@@ -959,7 +968,10 @@ def main(argv: list[str] | None = None) -> None:
             digest, recorded = check_digest(*args.paths, root=args.root)
         except ValueError as err:
             raise SystemExit(f"campaign digest: {err}") from None
+        from wsts_jax.data.dataset import load_dataset
+
         print(json.dumps({"name": args.paths[0], "sha256": digest,
+                          "content_digest": load_dataset(args.paths[1]).content_digest(),
                           "matches": "not recorded yet" if recorded is None else "yes"}))
     elif args.what == "study":
         for p in study_points(args.root):

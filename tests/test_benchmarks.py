@@ -238,6 +238,14 @@ def test_campaign_checks_dataset_digests_and_annotates_results(tmp_path):
     result.write_text(json.dumps({"dataset": "walker2d-medium", "seeds": []}))  # another dataset's line: no sha256
     assert campaign.annotate_result(str(result), str(model), "c0ffee", root=str(tmp_path),
                                     dataset_record=str(record))["dataset_sha256"] is None
+    # a model trained on other rows of the same name (the study's first run): the recorded file is not its data
+    def sha_with(rows_digest):
+        (tmp_path / "datasets.json").write_text(json.dumps(
+            {"hopper-medium": {"sha256": "cd" * 32, "content_digest": rows_digest}}))
+        result.write_text(json.dumps({"dataset": "hopper-medium", "seeds": []}))
+        return campaign.annotate_result(str(result), str(model), "c0ffee", root=str(tmp_path))["dataset_sha256"]
+
+    assert sha_with("d2") is None and sha_with("d1") == "cd" * 32
 
 
 def _campaign_model(root, name, steps, planned=1000, chunk=100, early=None, nll=2.0):

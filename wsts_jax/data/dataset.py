@@ -187,6 +187,13 @@ class OfflineDataset:
         ends = np.flatnonzero(self.terminals | self.timeouts)
         return self.n_transitions - (int(ends[-1]) + 1 if ends.size else 0)
 
+    def content_digest(self) -> str:
+        """A digest of the D4RL keys' contents (:func:`wsts_jax.io.content_digest`): the same rows give the same
+        digest whatever file or format held them (``train.json``'s ``dataset_digest``)."""
+        from wsts_jax.io import content_digest
+
+        return content_digest(getattr(self, key) for key in D4RL_REQUIRED_KEYS)
+
     def summary(self) -> str:
         """A few human-readable lines: source, sizes, episode counts, reward range."""
         ends = self.terminals | self.timeouts

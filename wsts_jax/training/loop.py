@@ -37,9 +37,8 @@ from wsts_jax.data import (
     make_token_store,
     split_holdout,
 )
-from wsts_jax.data.dataset import D4RL_REQUIRED_KEYS
 from wsts_jax.errors import InputError
-from wsts_jax.io import content_digest, write_json_atomic, write_text_atomic
+from wsts_jax.io import write_json_atomic, write_text_atomic
 from wsts_jax.model.checkpoint import TrainedModel, round_params
 from wsts_jax.model.gpt import GPT, init_params
 from wsts_jax.sharding import batch_mesh, replicate
@@ -176,7 +175,7 @@ def train(dataset: str | OfflineDataset, out_dir: str, data_cfg: DataConfig = Da
         raise InputError(f"batch size {train_cfg.batch_size} does not split over {mesh.devices.size} devices")
     record = {"data": to_dict(data_cfg), "model": to_dict(model_cfg), "train": to_dict(train_cfg),
               "dataset": dataset_path, "env_name": dataset.env_name,
-              "dataset_digest": content_digest(getattr(dataset, key) for key in D4RL_REQUIRED_KEYS),
+              "dataset_digest": dataset.content_digest(),
               "n_windows": int(store.n_windows),
               "schedule": {"warmup_steps": warmup, "decay_end_steps": final, "total_steps": total}}
     record = json.loads(json.dumps(record))  # the JSON view (tuples -> lists), as it is stored
