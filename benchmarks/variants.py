@@ -143,7 +143,7 @@ def rows(root: str = ROOT) -> list[Row]:
 def table(root: str = ROOT) -> str:
     """The markdown table: a row per model, a column per variant (mean ± s.e., distinct beams of B)."""
     names = list(VARIANTS)
-    lines = ["| dataset (model steps) | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    lines = ["| dataset (model steps; model digest) | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
     for row in rows(root):
         steps = f"{row.model_steps:,} of {row.planned_steps:,}" if row.model_steps and row.planned_steps else "?"
         cells = []
@@ -151,7 +151,7 @@ def table(root: str = ROOT) -> str:
             c = row.cells.get(name)
             cells.append("–" if c is None else f"{c.mean:.1f} ± {c.stderr:.1f}" + (
                 f" ({c.distinct_beams:.1f} beams)" if c.distinct_beams is not None else ""))
-        lines.append(f"| {row.dataset} ({steps}) | " + " | ".join(cells) + " |")
+        lines.append(f"| {row.dataset} ({steps}; {row.model_digest[:8]}) | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

@@ -629,8 +629,8 @@ def test_variants_table_classifies_results_by_their_own_settings(tmp_path, monke
                                                                  ("m2", ["embs"])]
     assert rows[0].cells["wsts"].mean == 31.0 and rows[0].cells["wsts"].distinct_beams == 20.0
     table = variants.table(str(root)).splitlines()
-    assert table[2] == ("| walker2d-medium-replay (100 of 1,000) | 31.0 ± 1.0 (20.0 beams) | 31.0 ± 1.0 (20.0 beams) "
-                        "| 31.0 ± 1.0 (20.0 beams) | – | – |")
+    assert table[2] == ("| walker2d-medium-replay (100 of 1,000; m1) | 31.0 ± 1.0 (20.0 beams) "
+                        "| 31.0 ± 1.0 (20.0 beams) | 31.0 ± 1.0 (20.0 beams) | – | – |")
 
     model = root / "models" / "walker2d-medium-replay"
     model.mkdir(parents=True)
