@@ -497,7 +497,7 @@ def run_finished(run: str, root: str = ROOT) -> bool:
     committed, in Table 1's folder, the study's or the variants'."""
     for folder in (os.path.join(root, RESULTS), study_dir(root), variants_dir(root)):
         for path in glob.glob(os.path.join(folder, run + "*.json")):
-            if re.fullmatch(rf"{re.escape(run)}(\.delta-[^/]*)?\.json", os.path.basename(path)):
+            if _of_run(os.path.basename(path), run):
                 with open(path, encoding="utf-8") as f:
                     if json.load(f).get("complete", True):
                         return True
@@ -566,6 +566,7 @@ class ModelRecord:
     chunk: int  # steps per compiled call (milestones are rounded up to these)
     stopped_early: dict | None  # None: the schedule's end; {"export_at": ...}: a milestone; else a time budget
     holdout_nll: float | None
+    dataset_digest: str | None = None  # the training rows' digest (``OfflineDataset.content_digest``)
 
     @property
     def finished(self) -> bool:
@@ -597,7 +598,7 @@ def read_model_record(folder: str) -> ModelRecord | None:
             train = json.load(f)
         return ModelRecord(int(meta["steps"]), int(train["schedule"]["total_steps"]),
                            int(train["train"]["steps_per_call"]), meta.get("stopped_early"),
-                           meta.get("calibration", {}).get("nll_after"))
+                           meta.get("calibration", {}).get("nll_after"), train.get("dataset_digest"))
     except (OSError, KeyError, ValueError, TypeError):
         return None
 
@@ -633,10 +634,15 @@ def _is_variant_run(file_name: str) -> bool:
     return re.fullmatch(rf"[^/]+_({'|'.join(PLAN_CALLS)})_var-[^/]*\.json", file_name) is not None
 
 
+def _of_run(file_name: str, run: str) -> bool:
+    """Whether ``file_name`` is a result of ``evaluate --out <run>.json`` (a delta sweep's ``.delta-<d>.json`` files
+    included; ``..._train10`` is not ``..._train100``)."""
+    return re.fullmatch(rf"{re.escape(run)}(\.delta-[^/]*)?\.json", file_name) is not None
+
+
 def _tagged(file_name: str, name: str, planner: str, tag: str) -> bool:
-    """Whether ``file_name`` is a result of ``evaluate --out <name>_<planner>_<tag>.json`` (a delta sweep's
-    ``.delta-<d>.json`` files included; ``train10`` is not ``train100``)."""
-    return re.fullmatch(rf"{re.escape(f'{name}_{planner}_{tag}')}(\.delta-[^/]*)?\.json", file_name) is not None
+    """Whether ``file_name`` is a result of ``evaluate --out <name>_<planner>_<tag>.json`` (:func:`_of_run`)."""
+    return _of_run(file_name, f"{name}_{planner}_{tag}")
 
 
 #: The tag prefix of a result planned with a model on its way to its training length (``TAG=early18k``: a first
@@ -674,10 +680,7 @@ def bf16_verdict(root: str = ROOT) -> tuple[float, float, bool] | None:
     with open(first, encoding="utf-8") as f:
         info = json.load(f).get("campaign", {})
     nll32, data32 = info.get("model_holdout_nll"), info.get("dataset_digest")
-    train_json = os.path.join(root, MODELS, CURVE_DATASET + BF16_VARIANT, "train.json")
-    with open(train_json, encoding="utf-8") as f:
-        data16 = json.load(f).get("dataset_digest")
-    if nll32 is None or not data32 or data32 != data16:
+    if nll32 is None or not data32 or data32 != twin.dataset_digest:
         return None
     return nll32, twin.holdout_nll, twin.holdout_nll <= nll32 * (1 + BF16_NLL_TOLERANCE)
 

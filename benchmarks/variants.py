@@ -31,7 +31,7 @@ import subprocess
 import sys
 from dataclasses import dataclass
 
-from benchmarks.campaign import ROOT, study_dir, variants_dir
+from benchmarks.campaign import MODELS, RESULTS, ROOT, STUDY_RUN1, study_dir, variants_dir
 
 #: The repository's root: the device runs campaign.sh there, so a model's path in a command is relative to it.
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -106,7 +106,7 @@ class Row:
 
 def result_paths(root: str = ROOT) -> list[str]:
     """Every result file of the campaign, its study and its variants' runs."""
-    folders = (os.path.join(root, "results"), study_dir(root), variants_dir(root))
+    folders = (os.path.join(root, RESULTS), study_dir(root), variants_dir(root))
     return sorted(p for folder in folders for p in glob.glob(os.path.join(folder, "*.json")))
 
 
@@ -164,7 +164,7 @@ def variant_model(dataset: str, root: str = ROOT, measured: dict[str, dict] | No
 
     measured = {row.model_digest: row.cells for row in rows(root)} if measured is None else measured
     best = None
-    for folder in (os.path.join(study_dir(root), "models", dataset + "-run1"), os.path.join(root, "models", dataset)):
+    for folder in (os.path.join(study_dir(root), MODELS, dataset + STUDY_RUN1), os.path.join(root, MODELS, dataset)):
         if os.path.isfile(os.path.join(folder, "model.json")):
             digest = model_digest(load_model(folder))
             if best is None or len(measured.get(digest, {})) > len(measured.get(best[1], {})):

@@ -359,8 +359,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="result JSON (resumes from the state in <out>.state/)")
     p.add_argument("--devices", type=int, help="spread seeds x deltas over this many devices (default: all)")
     p.add_argument("--time-budget-s", type=float,
-                   help="stop after the first chunk that ends this long after the start (compile included), "
-                        "resumably: the same command again goes on from <out>.state/")
+                   help="stop, resumably, where one more chunk (as long as the last) would end later than this "
+                        "long after the start (compile included); the same command again goes on from "
+                        "<out>.state/")
     p.add_argument("--force", action="store_true",
                    help="recompute even if --out already holds a complete result of these settings and model, "
                         "and replace a complete result of other settings (without --force: an error naming them)")
