@@ -10,6 +10,9 @@ observation after them, tokenized as the MPC rollout does), plan once with EM-BS
   25.3; ``n_distinct`` is what the plan kept, step by step);
 - ``same_action``: the fraction of contexts whose first action equals EM-BS's (against EM-BS's own on other keys,
   ``embs.same_action_other_keys``: the actions are sampled); ``predicted_return``: the executed plan's ``mu``;
+- the selection's pressure: ``zero_weight``, the candidates the portfolio drops (``w = 0``), and
+  ``weight_below_median``, the weight left on the candidates whose ``mu`` is below the median (uniform: 0.5; EM-BS,
+  which keeps its top ``B = M / 2`` by ``mu``, about 0);
 
 and, of the model alone (EM-BS's candidates), how far apart the candidates' means are against their own spread:
 ``mu_spread_over_sigma``, the standard deviation of ``mu`` over the candidates divided by their median ``sigma``.
@@ -147,6 +150,8 @@ def diagnose(model, dataset, embs_cfg, wsts_cfg, n_contexts: int, deltas: list[f
     for delta in deltas:
         action, info = plan_wsts(jnp.float32(delta), model.params, tokens, lengths, keys)
         w = np.asarray(info.weights)
+        mu = np.asarray(info.mu)
+        below = mu < np.median(mu, axis=-1, keepdims=True)
         record["wsts"].append({
             "delta": float(delta),
             "effective_candidates": _mean_se(jax.vmap(effective_candidates)(info.weights)),
@@ -154,6 +159,8 @@ def diagnose(model, dataset, embs_cfg, wsts_cfg, n_contexts: int, deltas: list[f
                 info.weights)),
             "n_distinct": np.asarray(info.n_distinct, np.float64).mean(0).tolist(),
             "max_weight": _mean_se(w.max(-1)),
+            "zero_weight": _mean_se(np.sum(w <= 0.0, axis=-1)),
+            "weight_below_median": _mean_se(np.sum(np.where(below, w, 0.0), axis=-1)),
             "same_action": _same_action(action, embs_action),
             "predicted_return": _mean_se(info.predicted_return),
         })

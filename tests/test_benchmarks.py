@@ -500,6 +500,10 @@ def test_diagnose_wsts_reads_the_portfolio_of_the_final_candidates(tmp_path):
     assert greedy["effective_candidates"][0] < 1.5 and greedy["max_weight"][0] > 0.75
     assert greedy["expected_distinct"][0] < 1.25
     assert spread["effective_candidates"][0] > 3.5 and spread["expected_distinct"][0] > 1.6
+    # the selection's pressure: the argmax drops the others and leaves nothing below the median; a huge delta
+    # drops none and leaves some weight there
+    assert greedy["zero_weight"][0] >= 2 and greedy["weight_below_median"][0] < 0.05
+    assert spread["zero_weight"][0] == 0 and spread["weight_below_median"][0] > 0.05
     assert 0.0 <= spread["same_action"] <= 1.0 and 0.0 <= record["embs"]["same_action_other_keys"] <= 1.0
     assert record["mu_spread_over_sigma"][0] > 0
     value = record["value_token"]
