@@ -656,3 +656,42 @@ def test_variants_table_classifies_results_by_their_own_settings(tmp_path, monke
     campaign.land(str(call), str(root), str(tmp_path / "assets"))
     assert (var / "walker2d-medium-replay_wsts_var-semivariance.json").exists()
     assert not (root / "results" / "walker2d-medium-replay_wsts_var-semivariance.json").exists()
+
+
+def test_delta_study_tabulates_one_model_and_refuses_mixed_results(tmp_path):
+    """delta_study: EM-BS first, WSTS by delta, whole episodes counted against max_steps; results of two models,
+    two files in one cell or no WSTS are named errors; the figure is written."""
+    import json
+
+    from benchmarks import delta_study
+    from wsts_jax.errors import InputError
+
+    def result(planner, delta, scores, lengths, digest="m1"):
+        seeds = [{"seed": i, "return": s, "score": s, "length": n, "plan/mean_distinct_beams": 30.0 - i}
+                 for i, (s, n) in enumerate(zip(scores, lengths, strict=True))]
+        r = {"dataset": "walker2d-medium-replay", "env": "walker2d", "planner": planner, "delta": delta,
+             "device": "cpu", "model_digest": digest, "eval_config": {"max_steps": 100}, "seeds": seeds}
+        path = tmp_path / f"{planner}_{delta}_{digest}.json"
+        path.write_text(json.dumps(r))
+        return str(path)
+
+    embs = result("embs", None, [90.0, 80.0], [100, 100])
+    low = result("wsts", 0.5, [70.0, 60.0], [100, 40])
+    high = result("wsts", 2.0, [10.0, 30.0], [20, 60])
+    rows = delta_study.study_rows(delta_study.load_results([high, embs, low]))
+    assert [(r.planner, r.delta, r.full) for r in rows] == [("embs", None, 2), ("wsts", 0.5, 1), ("wsts", 2.0, 0)]
+    assert rows[1].mean_se == (65.0, 5.0) and rows[1].beams == 29.5 and rows[1].predicted is None
+    text = delta_study.table(rows)
+    assert "| WSTS | 2 | 20.0 ± 10.0 | 0 of 2 | 20 / 40 | 29.5 | – |" in text
+    with pytest.raises(InputError, match="2 different model_digests"):
+        delta_study.study_rows(delta_study.load_results([embs, result("wsts", 1.0, [1.0], [5], digest="m2")]))
+    twin = tmp_path / "twin.json"
+    twin.write_text(open(low).read())
+    with pytest.raises(InputError, match="both wsts at delta 0.5"):
+        delta_study.study_rows(delta_study.load_results([low, str(twin)]))
+    with pytest.raises(InputError, match="no WSTS result"):
+        delta_study.study_rows(delta_study.load_results([embs]))
+    png = delta_study.plot(rows, str(tmp_path / "d.png"), "title", paper_delta=2.0)
+    assert (tmp_path / "d.png").stat().st_size > 0 and png.endswith("d.png")
+    with pytest.raises(SystemExit, match="no WSTS result"):
+        delta_study.main([embs])

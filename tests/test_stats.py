@@ -412,6 +412,15 @@ def test_delta_kde_reaches_zero_at_both_ends(tmp_path, monkeypatch):
     for line in lines:
         density = line.get_ydata()
         assert density[0] < 1e-3 * density.max() and density[-1] < 1e-3 * density.max()
+    # a reference (EM-BS) outside the deltas' range widens the grid, so it too reaches zero at both ends
+    plots.delta_kde_plot({0.5: [66, 67, 68]}, tmp_path / "kde2.png", reference=("EM-BS", [150, 160, 170]),
+                         title="t")
+    ax = figures[1].axes[0]
+    *deltas, ref = ax.get_lines()
+    assert len(deltas) == 1 and ref.get_linestyle() == "--" and ref.get_label() == "EM-BS (mean 160.0)"
+    assert deltas[0].get_label() == "delta = 0.5 (mean 67.0)" and ax.get_title() == "t"
+    density = ref.get_ydata()
+    assert density[0] < 1e-3 * density.max() and density[-1] < 1e-3 * density.max()
 
 
 def test_box_plot_marks_the_mean(tmp_path, monkeypatch):

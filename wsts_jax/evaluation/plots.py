@@ -150,27 +150,51 @@ def kde_grid(samples: Sequence[np.ndarray], n: int = 400, cut: float = KDE_CUT) 
     return np.linspace(lo - cut * h, hi + cut * h, n)
 
 
-def delta_kde_plot(scores_by_delta: Mapping[float, Sequence[float]], path: str | os.PathLike) -> str:
-    """Density of normalized scores for each risk aversion delta (a Gaussian KDE per delta), drawn on
-    :func:`kde_grid` so each curve reaches zero at both ends.
+def draw_delta_kde(
+    ax,
+    scores_by_delta: Mapping[float, Sequence[float]],
+    reference: tuple[str, Sequence[float]] | None = None,
+) -> None:
+    """Draw :func:`delta_kde_plot`'s curves on a matplotlib axes ``ax`` (for figures with more panels)."""
+    items = [(float(d), np.asarray(s, np.float64).ravel()) for d, s in scores_by_delta.items()]
+    items = sorted((d, s) for d, s in items if s.size)
+    ref = None if reference is None else (reference[0], np.asarray(reference[1], np.float64).ravel())
+    if ref is not None and not ref[1].size:
+        ref = None
+    if items:
+        grid = kde_grid([s for _, s in items] + ([ref[1]] if ref is not None else []))
+        for i, (d, s) in enumerate(items):
+            density = gaussian_kde(s, grid)
+            ax.plot(grid, density, color=f"C{i}", label=f"delta = {d:g} (mean {s.mean():.1f})")
+            ax.fill_between(grid, density, color=f"C{i}", alpha=0.15)
+        if ref is not None:
+            ax.plot(grid, gaussian_kde(ref[1], grid), color="k", ls="--", lw=1.5,
+                    label=f"{ref[0]} (mean {ref[1].mean():.1f})")
+        ax.set_xlim(grid[0], grid[-1])
+        ax.set_ylim(bottom=0)
+        ax.legend(fontsize=8)
+    ax.set_xlabel("normalized score")
+    ax.set_ylabel("density")
+
+
+def delta_kde_plot(
+    scores_by_delta: Mapping[float, Sequence[float]],
+    path: str | os.PathLike,
+    reference: tuple[str, Sequence[float]] | None = None,
+    title: str | None = None,
+) -> str:
+    """Density of normalized scores for each risk aversion delta (a Gaussian KDE per delta; the paper's Fig. 4),
+    drawn on :func:`kde_grid` so each curve reaches zero at both ends.
 
     Args:
       scores_by_delta: {delta: per-seed normalized scores}.
       path: output PNG.
+      reference: optional (label, per-seed scores) drawn as a dashed black curve, e.g. EM-BS on the same model.
+      title: optional axes title.
     """
-    items = [(float(d), np.asarray(s, np.float64).ravel()) for d, s in scores_by_delta.items()]
-    items = sorted((d, s) for d, s in items if s.size)
     fig = Figure(figsize=(6.0, 4.0))
     ax = fig.add_subplot()
-    if items:
-        grid = kde_grid([s for _, s in items])
-        for i, (d, s) in enumerate(items):
-            density = gaussian_kde(s, grid)
-            ax.plot(grid, density, color=f"C{i}", label=f"delta = {d:g}")
-            ax.fill_between(grid, density, color=f"C{i}", alpha=0.15)
-        ax.set_xlim(grid[0], grid[-1])
-        ax.set_ylim(bottom=0)
-        ax.legend()
-    ax.set_xlabel("normalized score")
-    ax.set_ylabel("density")
+    draw_delta_kde(ax, scores_by_delta, reference)
+    if title:
+        ax.set_title(title, fontsize=10)
     return _save_atomic(fig, path)

@@ -402,7 +402,7 @@ def write_report(
     seed: int = 0,
 ) -> dict[str, str]:
     """Write ``table.md``, ``box.png``, ``aggregate_ci.png`` and one ``delta_kde_<dataset>.png`` per dataset
-    with WSTS results; returns {name: path}.
+    with WSTS results (EM-BS's scores on the same dataset drawn beside the deltas'); returns {name: path}.
 
     The aggregate CIs (median, IQM, mean; stratified bootstrap over seeds within datasets, ``reps``
     replicates) use the table's selected result per (dataset, planner), over the datasets both planners have
@@ -440,5 +440,10 @@ def write_report(
             by_dataset.setdefault(r["dataset"], {}).setdefault(float(r["delta"]), []).extend(_scores(r))
     for dataset, sbd in by_dataset.items():
         name = f"delta_kde_{dataset}"
-        paths[name] = plots.delta_kde_plot(sbd, os.path.join(out_dir, f"{name}.png"))
+        embs = chosen.get((dataset, "embs"))
+        reference = ("EM-BS", _scores(embs)) if embs is not None else None
+        n = {len(s) for s in sbd.values()}
+        seeds = f"{n.pop()} seeds" if len(n) == 1 else "seeds per delta differ"
+        paths[name] = plots.delta_kde_plot(sbd, os.path.join(out_dir, f"{name}.png"), reference=reference,
+                                           title=f"{dataset}: WSTS at each delta ({seeds})")
     return paths
