@@ -137,7 +137,7 @@ def mean_variance_weights_cov(
     cov: jax.Array,
     delta: jax.Array | float,
     maxiter: int = 2000,
-    tol: float = 1e-9,
+    tol: float = 1e-6,
 ) -> jax.Array:
     """Maximiser of ``w.mu - (delta/2) w^T cov w`` over the probability simplex, for a full covariance.
 
@@ -155,7 +155,11 @@ def mean_variance_weights_cov(
       cov: [M, M] symmetric positive semi-definite covariance (singular allowed; symmetrised as ``(C + C^T)/2``).
       delta: scalar risk aversion ``>= 0`` (traced allowed). ``delta = 0`` gives the argmax of ``mu``, ties split
         evenly (the linear problem's optimum, exactly).
-      maxiter, tol: ProjectedGradient's iteration cap and fixed-point tolerance.
+      maxiter, tol: ProjectedGradient's iteration cap and fixed-point tolerance (on the rescaled objective). A
+        tol much below 1e-6 is out of float32's reach on planner-size problems: at 1e-9 every call ran all 2000
+        iterations (the tree-covariance planner 3.6x slower than the diagonal one on an H100); at 1e-6 a
+        64-candidate tree covariance at the campaign's scale converges in 8-9 iterations, and 150 random problems
+        (3-9 candidates, rank 1 to full, delta 0.01-30) came within 1.7e-5 of the exact optimum's value, relative.
 
     Returns:
       w: [M] float32 on the simplex.
