@@ -7,7 +7,10 @@ executed plans' predicted return (means over seeds and steps); and writes a figu
 EM-BS's (left, the paper's Fig. 4) and the mean ± s.e. against delta with EM-BS's as a band (right).
 
     python -m benchmarks.delta_study benchmarks/results/campaign_study/walker2d-medium-replay_*_early18k*.json \\
-        --png benchmarks/results/campaign_study/walker2d-medium-replay_delta_early18k.png
+        --png walker2d-delta.png
+    # every model with WSTS at two or more deltas (the default variant), one figure each:
+    python -m benchmarks.delta_study benchmarks/results/campaign_study benchmarks/results/campaign \\
+        --out-dir benchmarks/results/campaign_study/delta
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import sys
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -77,6 +81,32 @@ def study_rows(results: Sequence[Mapping]) -> list[Row]:
     return sorted(rows, key=lambda row: (row.planner != "embs", row.delta or 0.0))
 
 
+#: WSTS's default variant (issue 34): a delta study compares deltas of this one only. A result without ``execute``
+#: is older than the option and executed its largest weight (``report._section_defaults``).
+DEFAULT_WSTS = {"covariance": "diagonal", "risk": "variance", "execute": "mean"}
+
+
+def _is_default(result: Mapping) -> bool:
+    cfg = result.get("planner_config", {})
+    if result["planner"] == "embs":
+        return True
+    return all(cfg.get(k, "weight" if k == "execute" else v) == v for k, v in DEFAULT_WSTS.items())
+
+
+def group_by_model(results: Sequence[Mapping]) -> dict[tuple[str, str], list[Mapping]]:
+    """{(dataset, model digest): results} for every model with complete WSTS results (the default variant) at two
+    or more deltas, its EM-BS result beside them. Where two files are the same planner and delta on a model, the
+    first by path is kept."""
+    cells: dict = {}
+    for r in sorted(results, key=lambda r: r["source"]):
+        if r.get("complete") is False or not r.get("model_digest") or not _is_default(r):
+            continue
+        delta = None if r["planner"] == "embs" or r["delta"] is None else float(r["delta"])
+        cells.setdefault((r["dataset"], r["model_digest"]), {}).setdefault((r["planner"], delta), r)
+    return {key: list(by_cell.values()) for key, by_cell in sorted(cells.items())
+            if sum(planner == "wsts" for planner, _ in by_cell) >= 2}
+
+
 def table(rows: Sequence[Row]) -> str:
     """The markdown table (see the module docstring)."""
     lines = ["| planner | delta | score (mean ± s.e.) | whole episodes | shortest / median length | distinct beams "
@@ -124,14 +154,14 @@ def plot(rows: Sequence[Row], out: str, title: str, paper_delta: float | None = 
            ylabel="normalized score (mean ± s.e.)")
     ax.set_title("the mean per delta; k/n: episodes that ran all their steps", fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower left")
+    ax.legend(fontsize=8, loc="best")
     fig.suptitle(title, fontsize=11)
     fig.tight_layout()
     fig.subplots_adjust(top=0.82)
     return save_png_atomic(fig, out, dpi=110)
 
 
-def _title(results: Sequence[Mapping]) -> str:
+def title(results: Sequence[Mapping]) -> str:
     r = results[0]
     info = r.get("campaign", {})
     steps = (f", TT at {info['model_steps']:,} of {info['model_planned_steps']:,} steps"
@@ -143,22 +173,67 @@ def _title(results: Sequence[Mapping]) -> str:
             f"{steps})\n{seeds} each, {' / '.join(sorted(map(str, device)))}")
 
 
+def figure_name(dataset: str, digest: str) -> str:
+    """The figure's file name for a model's delta study in ``--out-dir``."""
+    return f"{dataset}_delta_{digest[:8]}.png"
+
+
+def figure(results: Sequence[Mapping], png: str) -> str:
+    """:func:`plot` of one model's results, titled by :func:`title`, the paper's delta for the dataset marked."""
+    from wsts_jax.configs import WSTS_DELTA
+
+    paper = WSTS_DELTA.get(results[0]["dataset"].removeprefix("gen-"))
+    return plot(study_rows(results), png, title(results), paper_delta=paper)
+
+
+def _report(results: Sequence[Mapping], png: str | None) -> None:
+    print(table(study_rows(results)), end="")
+    if png:
+        print(figure(results, png))
+
+
+def load_folders(paths: Sequence[str]) -> list[dict]:
+    """The results under ``paths``; a folder with none is a note (the campaign's results folder before its first
+    result), unless no path has any."""
+    def note(message):
+        print(f"note: {message}", file=sys.stderr)
+
+    results = []
+    for path in paths:
+        try:
+            results += load_results([path], note=note)
+        except InputError as err:
+            if not os.path.isdir(path):
+                raise
+            note(str(err))
+    if not results:
+        raise InputError(f"{list(paths)}: no result files")
+    return results
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("results", nargs="+", help="result files of one model (EM-BS and WSTS at each delta)")
-    parser.add_argument("--png", help="write the figure here")
+    parser.add_argument("results", nargs="+", help="result files or folders: one model's (EM-BS and WSTS at each "
+                                                   "delta), or with --out-dir any number of models'")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--png", help="write the one model's figure here")
+    where.add_argument("--out-dir", help="group the results by model (those with WSTS at two or more deltas, the "
+                                         "default variant) and write each one's figure here, "
+                                         "<dataset>_delta_<digest>.png")
     args = parser.parse_args(argv)
     try:
-        results = load_results(args.results)
-        rows = study_rows(results)
+        results = load_folders(args.results)
+        if args.out_dir is None:
+            _report(results, args.png)
+            return
+        groups = group_by_model(results)
+        if not groups:
+            raise InputError(f"{args.results}: no model has WSTS results (the default variant) at two deltas")
+        for (dataset, digest), group in groups.items():
+            print(f"\n{dataset}, model {digest}:")
+            _report(group, os.path.join(args.out_dir, figure_name(dataset, digest)))
     except InputError as err:
         raise SystemExit(str(err)) from None
-    print(table(rows), end="")
-    if args.png:
-        from wsts_jax.configs import WSTS_DELTA
-
-        paper = WSTS_DELTA.get(results[0]["dataset"].removeprefix("gen-"))
-        print(plot(rows, args.png, _title(results), paper_delta=paper))
 
 
 if __name__ == "__main__":

@@ -670,7 +670,8 @@ def test_delta_study_tabulates_one_model_and_refuses_mixed_results(tmp_path):
         seeds = [{"seed": i, "return": s, "score": s, "length": n, "plan/mean_distinct_beams": 30.0 - i}
                  for i, (s, n) in enumerate(zip(scores, lengths, strict=True))]
         r = {"dataset": "walker2d-medium-replay", "env": "walker2d", "planner": planner, "delta": delta,
-             "device": "cpu", "model_digest": digest, "eval_config": {"max_steps": 100}, "seeds": seeds}
+             "device": "cpu", "model_digest": digest, "eval_config": {"max_steps": 100}, "seeds": seeds,
+             "planner_config": {"method": planner, "execute": "mean"}}
         path = tmp_path / f"{planner}_{delta}_{digest}.json"
         path.write_text(json.dumps(r))
         return str(path)
@@ -695,3 +696,20 @@ def test_delta_study_tabulates_one_model_and_refuses_mixed_results(tmp_path):
     assert (tmp_path / "d.png").stat().st_size > 0 and png.endswith("d.png")
     with pytest.raises(SystemExit, match="no WSTS result"):
         delta_study.main([embs])
+    # grouping by model: a second model with one delta, a variant and an unfinished run are left out
+    other = result("wsts", 1.0, [5.0], [5], digest="m2")
+    tree = json.loads(open(high).read()) | {"delta": 1.0, "planner_config": {"covariance": "tree", "execute": "mean"}}
+    (tmp_path / "tree.json").write_text(json.dumps(tree))
+    part = json.loads(open(high).read()) | {"delta": 3.0, "complete": False}
+    (tmp_path / "part.json").write_text(json.dumps(part))
+    results = delta_study.load_results([embs, low, high, other, str(tmp_path / "tree.json"),
+                                        str(tmp_path / "part.json")])
+    groups = delta_study.group_by_model(results)
+    assert list(groups) == [("walker2d-medium-replay", "m1")]
+    assert sorted((r["planner"], r["delta"]) for r in groups[("walker2d-medium-replay", "m1")]) == [
+        ("embs", None), ("wsts", 0.5), ("wsts", 2.0)]
+    out = tmp_path / "figs"
+    for name in ("twin.json", "tree.json", "part.json"):
+        (tmp_path / name).unlink()
+    delta_study.main([str(tmp_path), "--out-dir", str(out)])
+    assert os.listdir(out) == [delta_study.figure_name("walker2d-medium-replay", "m1")]
