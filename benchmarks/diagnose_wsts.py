@@ -52,21 +52,28 @@ from wsts_jax.planning.planners import make_gpt_planner
 from wsts_jax.planning.portfolio import effective_candidates, expected_distinct
 
 
-def contexts_from(dataset, layout, discretizer, n_contexts: int, context_transitions: int, seed: int = 0):
+def contexts_from(dataset, layout, discretizer, n_contexts: int, context_transitions: int, seed: int = 0,
+                  before_terminal: int | None = None):
     """``n_contexts`` planning windows from episodes of ``dataset``: (tokens ``[n, C + 1]``, lengths ``[n]``), each
     the ``K = context_transitions`` real transitions before a step ``t >= K`` of an episode and the observation at
-    ``t``, as the MPC rollout builds them (:func:`~wsts_jax.planning.decoder.make_window`)."""
+    ``t``, as the MPC rollout builds them (:func:`~wsts_jax.planning.decoder.make_window`). With
+    ``before_terminal = D``, only episodes that end in a termination (a fall), and ``t`` among their last ``D``
+    steps: the states where a closed loop's failures happen."""
     starts, lengths = episode_bounds(dataset, warn=False)
     k = context_transitions
     eligible = [(s, n) for s, n in zip(starts, lengths, strict=True) if n > k]
+    if before_terminal is not None:
+        eligible = [(s, n) for s, n in eligible if dataset.terminals[s + n - 1]]
     if not eligible:
-        raise InputError(f"{dataset.path}: no episode longer than the {k} context transitions a window needs")
+        which = " that ends in a termination (terminals)" if before_terminal is not None else ""
+        raise InputError(f"{dataset.path}: no episode{which} longer than the {k} context transitions a window needs")
     rng = np.random.default_rng(seed)
     picks = rng.integers(len(eligible), size=n_contexts)
     windows, window_lengths = [], []
     for p in picks:
         start, length = eligible[p]
-        t = start + int(rng.integers(k, length))  # the current step; its K predecessors are in the episode
+        first = k if before_terminal is None else max(k, length - before_terminal)
+        t = start + int(rng.integers(first, length))  # the current step; its K predecessors are in the episode
         rows = np.arange(t - k, t)
         past = jnp.stack([transition_tokens(layout, discretizer, jnp.asarray(dataset.observations[i]),
                                             jnp.asarray(dataset.actions[i]), jnp.asarray(dataset.rewards[i]))
@@ -110,12 +117,14 @@ def _same_action(a: jax.Array, b: jax.Array) -> float:
     return float(np.mean(np.all(np.isclose(np.asarray(a), np.asarray(b)), -1)))
 
 
-def diagnose(model, dataset, embs_cfg, wsts_cfg, n_contexts: int, deltas: list[float], seed: int = 0) -> dict:
+def diagnose(model, dataset, embs_cfg, wsts_cfg, n_contexts: int, deltas: list[float], seed: int = 0,
+             before_terminal: int | None = None) -> dict:
     """The JSON record (see the module docstring) of EM-BS's and WSTS's planner configs (their ``delta`` is
-    replaced by each of ``deltas``) on ``n_contexts`` windows of ``dataset``."""
+    replaced by each of ``deltas``) on ``n_contexts`` windows of ``dataset`` (``before_terminal``: see
+    :func:`contexts_from`)."""
     layout = model.layout
     tokens, lengths = contexts_from(dataset, layout, model.discretizer, n_contexts, wsts_cfg.context_transitions,
-                                    seed)
+                                    seed, before_terminal)
     keys = jax.random.split(jax.random.PRNGKey(seed), n_contexts)
     centers = jnp.asarray(model.discretizer.centers)
 
@@ -135,7 +144,7 @@ def diagnose(model, dataset, embs_cfg, wsts_cfg, n_contexts: int, deltas: list[f
                                 jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
     sigma = np.sqrt(np.maximum(np.asarray(embs.var), 0.0))  # [n, M]
     record = {
-        "contexts": n_contexts, "seed": seed,
+        "contexts": n_contexts, "seed": seed, "before_terminal": before_terminal,
         "candidates": int(embs.mu.shape[-1]), "beam_width": wsts_cfg.beam_width,
         "embs": {"predicted_return": _mean_se(embs.predicted_return),
                  "same_action_other_keys": _same_action(other_action, embs_action),
@@ -203,12 +212,14 @@ def plot(record: dict, out: str) -> str:
     for a in (ax, ax_d):
         a.grid(alpha=0.3)
     spread = record["mu_spread_over_sigma"][0]
+    d = record.get("before_terminal")
+    before = f" from the last {d} steps before a fall" if d else ""
     variant = record.get("wsts_config", {})
     variant = ", ".join(f"{k} {v}" for k, v in variant.items() if (k, v) in (("covariance", "tree"),
                                                                             ("risk", "semivariance")))
     fig.suptitle(f"WSTS{f' ({variant})' if variant else ''} on {record.get('preset', 'the model')}: "
-                 f"{record['contexts']} dataset contexts\nthe final candidates' means differ by {spread:.2f} of their "
-                 "own sigma (EM-BS's candidates)")
+                 f"{record['contexts']} dataset contexts{before}\nthe final candidates' means differ by {spread:.2f} "
+                 "of their own sigma (EM-BS's candidates)")
     fig.tight_layout()
     save_png_atomic(fig, out, dpi=110)
     plt.close(fig)
@@ -223,6 +234,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--contexts", type=int, default=32)
     parser.add_argument("--deltas", default="0.01,0.1,1,10,100", help="comma-separated WSTS deltas")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--before-terminal", type=int, metavar="D",
+                        help="cut the windows from the last D steps of episodes that end in a termination (a fall)")
     parser.add_argument("--covariance", choices=("diagonal", "tree"), default="diagonal",
                         help="WSTS's covariance model (PlannerConfig.covariance)")
     parser.add_argument("--risk", choices=("variance", "semivariance"), default="variance",
@@ -234,12 +247,14 @@ def main(argv: list[str] | None = None) -> None:
         deltas = [float(d) for d in args.deltas.split(",") if d.strip()]
     except ValueError as err:
         raise SystemExit(f"--deltas {args.deltas!r}: expected comma-separated numbers ({err})") from None
+    if args.before_terminal is not None and args.before_terminal < 1:
+        raise SystemExit(f"--before-terminal {args.before_terminal}: expected a positive number of steps")
     if args.contexts < 2:
         raise SystemExit(f"--contexts {args.contexts}: expected at least 2 (a standard error needs two)")
     model = load_model(args.model)
     wsts_cfg = dataclasses.replace(planner_preset(args.preset, "wsts"), covariance=args.covariance, risk=args.risk)
     record = diagnose(model, load_dataset(args.dataset), planner_preset(args.preset, "embs"), wsts_cfg,
-                      args.contexts, deltas, args.seed)
+                      args.contexts, deltas, args.seed, args.before_terminal)
     record.update(preset=args.preset, model=args.model, model_digest=model_digest(model), dataset=args.dataset,
                   model_steps=model.metadata.get("steps"), temperature=model.temperature)
     write_json_atomic(args.out, record)

@@ -478,12 +478,14 @@ def test_diagnose_wsts_reads_the_portfolio_of_the_final_candidates(tmp_path):
     import dataclasses
     import json
 
+    import jax.numpy as jnp
     import numpy as np
 
     from benchmarks import diagnose_wsts
     from tests.test_rollout import TINY_PLAN, toy_model
     from wsts_jax.configs import PlannerConfig
     from wsts_jax.data.dataset import OfflineDataset
+    from wsts_jax.errors import InputError
 
     model = toy_model()
     rng = np.random.default_rng(0)
@@ -514,7 +516,19 @@ def test_diagnose_wsts_reads_the_portfolio_of_the_final_candidates(tmp_path):
                                   n_contexts=3, deltas=[0.0, 1e6])
     assert tree["wsts_config"]["covariance"] == "tree"
     assert tree["wsts"][0]["effective_candidates"][0] < 1.5 < tree["wsts"][1]["effective_candidates"][0]
-    png = diagnose_wsts.plot({**tree, "preset": "toy"}, str(tmp_path / "d.png"))
+    # windows before a termination: none without one; else their current step is among an ending's last D steps
+    with pytest.raises(InputError, match="ends in a termination"):
+        diagnose_wsts.contexts_from(data, model.layout, model.discretizer, 4, 2, before_terminal=3)
+    terminals = np.zeros(n, bool)
+    terminals[39] = True  # the second episode (rows 20-39) ends in a fall
+    fell = OfflineDataset.from_arrays(data.observations, data.actions, data.rewards, terminals, ends)
+    tokens, lengths = diagnose_wsts.contexts_from(fell, model.layout, model.discretizer, 8, 2, before_terminal=3)
+    obs_dim = model.layout.obs_dim
+    expected = {tuple(np.asarray(model.discretizer.encode(jnp.asarray(fell.observations[t]))).tolist())
+                for t in (37, 38, 39)}
+    for row, length in zip(np.asarray(tokens), np.asarray(lengths), strict=True):
+        assert tuple(row[length - obs_dim:length].tolist()) in expected
+    png = diagnose_wsts.plot({**tree, "preset": "toy", "before_terminal": 3}, str(tmp_path / "d.png"))
     assert (tmp_path / "d.png").stat().st_size > 0 and png.endswith("d.png")
     json.dumps(record)  # plain JSON
 
