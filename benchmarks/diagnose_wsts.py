@@ -191,7 +191,9 @@ def plot(record: dict, out: str) -> str:
     deltas = np.asarray([r["delta"] for r in rows])
     shown = deltas > 0  # log axis
     m, b = record["candidates"], record["beam_width"]
-    fig, (ax, ax_d) = plt.subplots(1, 2, figsize=(10, 3.8))
+    pressure = all("weight_below_median" in r for r in rows)  # records before it have two panels
+    fig, axes = plt.subplots(1, 3 if pressure else 2, figsize=(15 if pressure else 10, 3.8))
+    ax, ax_d = axes[:2]
     eff = np.asarray([r["effective_candidates"] for r in rows])
     ax.errorbar(deltas[shown], eff[shown, 0], yerr=eff[shown, 1], marker="o", capsize=3, label="WSTS")
     ax.axhline(m, color="0.5", ls="--", lw=1, label=f"uniform over the M = {m} candidates")
@@ -209,7 +211,16 @@ def plot(record: dict, out: str) -> str:
     ax_d.set(xscale="log", xlabel="delta (risk aversion)", ylabel=f"distinct beams of {b} draws",
              title="the practical beam width", ylim=(0, b * 1.08))
     ax_d.legend(loc="best", fontsize=8)
-    for a in (ax, ax_d):
+    if pressure:
+        ax_p = axes[2]
+        below = np.asarray([r["weight_below_median"] for r in rows])
+        ax_p.errorbar(deltas[shown], below[shown, 0], yerr=below[shown, 1], marker="o", capsize=3, label="WSTS")
+        ax_p.axhline(0.5, color="0.5", ls="--", lw=1, label="uniform weights")
+        ax_p.axhline(0.0, color="C1", ls=":", lw=1, label="EM-BS (keeps the top half)")
+        ax_p.set(xscale="log", xlabel="delta (risk aversion)", ylabel="weight below the median mu",
+                 title="the selection's pressure", ylim=(-0.03, 0.55))
+        ax_p.legend(loc="best", fontsize=8)
+    for a in axes:
         a.grid(alpha=0.3)
     spread = record["mu_spread_over_sigma"][0]
     d = record.get("before_terminal")
