@@ -70,10 +70,12 @@ def study_rows(results: Sequence[Mapping]) -> list[Row]:
         seen_cells[cell] = r["source"]
         max_steps = r.get("eval_config", {}).get("max_steps")
         lengths = tuple(int(s["length"]) for s in r["seeds"])
+        if max_steps:
+            full = sum(n >= max_steps for n in lengths)
+        else:  # a result without its eval_config: the episodes that did not terminate
+            full = sum(not s.get("terminated") for s in r["seeds"])
         rows.append(Row(
-            planner=cell[0], delta=cell[1], scores=tuple(float(s["score"]) for s in r["seeds"]),
-            full=sum(n >= max_steps for n in lengths) if max_steps else sum(not s.get("terminated") for s in
-                                                                             r["seeds"]),
+            planner=cell[0], delta=cell[1], scores=tuple(float(s["score"]) for s in r["seeds"]), full=full,
             lengths=lengths, beams=_mean_of(r["seeds"], "plan/mean_distinct_beams"),
             predicted=_mean_of(r["seeds"], "plan/mean_predicted_return"), source=r["source"]))
     if not any(row.planner == "wsts" for row in rows):
