@@ -9,7 +9,8 @@ observation after them, tokenized as the MPC rollout does), plan once with EM-BS
 - ``expected_distinct``: the beams that ``B`` draws with replacement keep on average (uniform over 64 draws of 32:
   25.3; ``n_distinct`` is what the plan kept, step by step);
 - ``same_action``: the fraction of contexts whose first action equals EM-BS's (against EM-BS's own on other keys,
-  ``embs.same_action_other_keys``: the actions are sampled); ``predicted_return``: the executed plan's ``mu``;
+  ``embs.same_action_other_keys``: the actions are sampled); ``predicted_return``: the executed plan's ``mu``, and
+  ``predicted_return_gap`` its difference from EM-BS's on the same context (paired);
 - the selection's pressure: ``zero_weight``, the candidates the portfolio drops (``w = 0``), and
   ``weight_below_median``, the weight left on the candidates whose ``mu`` is below the median (uniform: 0.5; EM-BS,
   which keeps its top ``B = M / 2`` by ``mu``, about 0);
@@ -172,6 +173,7 @@ def diagnose(model, dataset, embs_cfg, wsts_cfg, n_contexts: int, deltas: list[f
             "weight_below_median": _mean_se(np.sum(np.where(below, w, 0.0), axis=-1)),
             "same_action": _same_action(action, embs_action),
             "predicted_return": _mean_se(info.predicted_return),
+            "predicted_return_gap": _mean_se(np.asarray(info.predicted_return) - np.asarray(embs.predicted_return)),
         })
     record["wsts_config"] = {"covariance": wsts_cfg.covariance, "risk": wsts_cfg.risk, "execute": wsts_cfg.execute}
     record["seconds"] = time.perf_counter() - t0
@@ -192,7 +194,11 @@ def plot(record: dict, out: str) -> str:
     shown = deltas > 0  # log axis
     m, b = record["candidates"], record["beam_width"]
     pressure = all("weight_below_median" in r for r in rows)  # records before it have two panels
-    fig, axes = plt.subplots(1, 3 if pressure else 2, figsize=(15 if pressure else 10, 3.8))
+    if pressure:
+        fig, grid = plt.subplots(2, 2, figsize=(11, 7.6))
+        axes = grid.ravel()
+    else:
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     ax, ax_d = axes[:2]
     eff = np.asarray([r["effective_candidates"] for r in rows])
     ax.errorbar(deltas[shown], eff[shown, 0], yerr=eff[shown, 1], marker="o", capsize=3, label="WSTS")
@@ -220,6 +226,15 @@ def plot(record: dict, out: str) -> str:
         ax_p.set(xscale="log", xlabel="delta (risk aversion)", ylabel="weight below the median mu",
                  title="the selection's pressure", ylim=(-0.03, 0.55))
         ax_p.legend(loc="best", fontsize=8)
+        ax_r = axes[3]
+        ret = np.asarray([r["predicted_return"] for r in rows])
+        embs_ret, embs_se = record["embs"]["predicted_return"]
+        ax_r.errorbar(deltas[shown], ret[shown, 0], yerr=ret[shown, 1], marker="o", capsize=3, label="WSTS")
+        ax_r.axhspan(embs_ret - embs_se, embs_ret + embs_se, color="C1", alpha=0.15, lw=0)
+        ax_r.axhline(embs_ret, color="C1", ls=":", lw=1, label="EM-BS (± s.e.)")
+        ax_r.set(xscale="log", xlabel="delta (risk aversion)", ylabel="mu of the executed plan",
+                 title="the executed plan's predicted return")
+        ax_r.legend(loc="best", fontsize=8)
     for a in axes:
         a.grid(alpha=0.3)
     spread = record["mu_spread_over_sigma"][0]

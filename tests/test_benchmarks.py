@@ -506,6 +506,8 @@ def test_diagnose_wsts_reads_the_portfolio_of_the_final_candidates(tmp_path):
     # drops none and leaves some weight there
     assert greedy["zero_weight"][0] >= 2 and greedy["weight_below_median"][0] < 0.05
     assert spread["zero_weight"][0] == 0 and spread["weight_below_median"][0] > 0.05
+    np.testing.assert_allclose(greedy["predicted_return_gap"][0],
+                               greedy["predicted_return"][0] - record["embs"]["predicted_return"][0], atol=1e-4)
     assert 0.0 <= spread["same_action"] <= 1.0 and 0.0 <= record["embs"]["same_action_other_keys"] <= 1.0
     assert record["mu_spread_over_sigma"][0] > 0
     value = record["value_token"]
