@@ -227,12 +227,20 @@ def plot(record: dict, out: str) -> str:
                  title="the selection's pressure", ylim=(-0.03, 0.55))
         ax_p.legend(loc="best", fontsize=8)
         ax_r = axes[3]
-        ret = np.asarray([r["predicted_return"] for r in rows])
         embs_ret, embs_se = record["embs"]["predicted_return"]
-        ax_r.errorbar(deltas[shown], ret[shown, 0], yerr=ret[shown, 1], marker="o", capsize=3, label="WSTS")
-        ax_r.axhspan(embs_ret - embs_se, embs_ret + embs_se, color="C1", alpha=0.15, lw=0)
-        ax_r.axhline(embs_ret, color="C1", ls=":", lw=1, label="EM-BS (± s.e.)")
-        ax_r.set(xscale="log", xlabel="delta (risk aversion)", ylabel="mu of the executed plan",
+        if all("predicted_return_gap" in r for r in rows):  # paired with EM-BS on each context
+            gap = np.asarray([r["predicted_return_gap"] for r in rows])
+            ax_r.errorbar(deltas[shown], gap[shown, 0], yerr=gap[shown, 1], marker="o", capsize=3,
+                          label="WSTS - EM-BS, on the same context")
+            ax_r.axhline(0.0, color="C1", ls=":", lw=1, label=f"EM-BS (its own: {embs_ret:.0f} ± {embs_se:.0f})")
+            ylabel = "mu of the executed plan, minus EM-BS's"
+        else:
+            ret = np.asarray([r["predicted_return"] for r in rows])
+            ax_r.errorbar(deltas[shown], ret[shown, 0], yerr=ret[shown, 1], marker="o", capsize=3, label="WSTS")
+            ax_r.axhspan(embs_ret - embs_se, embs_ret + embs_se, color="C1", alpha=0.15, lw=0)
+            ax_r.axhline(embs_ret, color="C1", ls=":", lw=1, label="EM-BS (± s.e.)")
+            ylabel = "mu of the executed plan"
+        ax_r.set(xscale="log", xlabel="delta (risk aversion)", ylabel=ylabel,
                  title="the executed plan's predicted return")
         ax_r.legend(loc="best", fontsize=8)
     for a in axes:
