@@ -3,7 +3,8 @@
 Reads ``wsts-jax evaluate`` result files (a sweep's ``.delta-<d>.json`` files included) of one dataset and one
 model, prints a markdown table, one row per planner and delta: mean ± s.e. of the normalized score, the episodes
 that ran the whole ``max_steps``, the shortest and the median episode, the distinct beams kept of B and the
-executed plans' predicted return (means over seeds and steps); and writes a figure: the scores' KDE per delta with
+executed plans' predicted return (each a mean over seeds of the episode's per-step mean; the predicted returns are
+of the states each planner visited, not paired); and writes a figure: the scores' KDE per delta with
 EM-BS's (left, the paper's Fig. 4) and the mean ± s.e. against delta with EM-BS's as a band (right).
 
     python -m benchmarks.delta_study benchmarks/results/campaign_study/walker2d-medium-replay_*_early18k*.json \\
@@ -19,6 +20,7 @@ import argparse
 import dataclasses
 import os
 import sys
+import warnings
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -37,8 +39,8 @@ class Row:
     scores: tuple[float, ...]
     full: int  # episodes that ran all of max_steps
     lengths: tuple[int, ...]
-    beams: float | None  # distinct beams kept, mean over seeds and steps
-    predicted: float | None  # the executed plans' predicted return, mean over seeds and steps
+    beams: float | None  # distinct beams kept: the mean over seeds of each episode's per-step mean
+    predicted: float | None  # the executed plans' predicted return, averaged alike
     source: str
 
     @property
@@ -51,11 +53,42 @@ def _mean_of(seeds: Sequence[Mapping], key: str) -> float | None:
     return float(np.mean(values)) if values else None
 
 
+#: WSTS's default variant (issue 34): a delta study compares deltas of this one only. A result without ``execute``
+#: is older than the option and executed its largest weight (``report._section_defaults``).
+DEFAULT_WSTS = {"covariance": "diagonal", "risk": "variance", "execute": "mean"}
+
+
+def _is_default(result: Mapping) -> bool:
+    cfg = result.get("planner_config", {})
+    if result["planner"] == "embs":
+        return True
+    return all(cfg.get(k, "weight" if k == "execute" else v) == v for k, v in DEFAULT_WSTS.items())
+
+
+def _refusal(result: Mapping) -> str | None:
+    """Why ``result`` has no place in a delta study, or None: an unfinished run (``evaluate`` rewrites its file
+    after every chunk), a WSTS variant other than the default, a WSTS result without a delta."""
+    if result.get("complete") is False:
+        return f"unfinished ({result.get('steps_done', '?')} steps done)"
+    if not _is_default(result):
+        changed = {k: result.get("planner_config", {}).get(k, "weight" if k == "execute" else v)
+                   for k, v in DEFAULT_WSTS.items()}
+        return f"a WSTS variant ({changed}), not the default {DEFAULT_WSTS}"
+    if result["planner"] == "wsts" and result["delta"] is None:
+        return "WSTS without a delta"
+    return None
+
+
 def study_rows(results: Sequence[Mapping]) -> list[Row]:
     """Rows of one model's results, EM-BS first, then WSTS by delta. An InputError names the files when the
-    results are of several datasets or models, when two share a planner and delta, or when there is no WSTS."""
+    results are of several datasets or models, when two share a planner and delta, when one is unfinished, a
+    variant or has no delta (:func:`_refusal`), or when there is no WSTS."""
     if not results:
         raise InputError("delta study: no result files given")
+    for r in results:
+        why = _refusal(r)
+        if why:
+            raise InputError(f"delta study: {r['source']}: {why}")
     for key in ("dataset", "model_digest"):
         seen = {r.get(key) for r in results}
         if len(seen) > 1:
@@ -83,28 +116,22 @@ def study_rows(results: Sequence[Mapping]) -> list[Row]:
     return sorted(rows, key=lambda row: (row.planner != "embs", row.delta or 0.0))
 
 
-#: WSTS's default variant (issue 34): a delta study compares deltas of this one only. A result without ``execute``
-#: is older than the option and executed its largest weight (``report._section_defaults``).
-DEFAULT_WSTS = {"covariance": "diagonal", "risk": "variance", "execute": "mean"}
-
-
-def _is_default(result: Mapping) -> bool:
-    cfg = result.get("planner_config", {})
-    if result["planner"] == "embs":
-        return True
-    return all(cfg.get(k, "weight" if k == "execute" else v) == v for k, v in DEFAULT_WSTS.items())
-
-
-def group_by_model(results: Sequence[Mapping]) -> dict[tuple[str, str], list[Mapping]]:
+def group_by_model(results: Sequence[Mapping], note=None) -> dict[tuple[str, str], list[Mapping]]:
     """{(dataset, model digest): results} for every model with complete WSTS results (the default variant) at two
-    or more deltas, its EM-BS result beside them. Where two files are the same planner and delta on a model, the
-    first by path is kept."""
+    or more deltas, its EM-BS result beside them; the others are left out (:func:`_refusal`). Where two files are
+    the same planner and delta on a model, the first by path is kept and ``note`` (default ``warnings.warn``) is
+    told which file was left out."""
+    note = note or (lambda message: warnings.warn(message, stacklevel=3))
     cells: dict = {}
     for r in sorted(results, key=lambda r: r["source"]):
-        if r.get("complete") is False or not r.get("model_digest") or not _is_default(r):
+        if not r.get("model_digest") or _refusal(r):
             continue
-        delta = None if r["planner"] == "embs" or r["delta"] is None else float(r["delta"])
-        cells.setdefault((r["dataset"], r["model_digest"]), {}).setdefault((r["planner"], delta), r)
+        delta = None if r["planner"] == "embs" else float(r["delta"])
+        by_cell = cells.setdefault((r["dataset"], r["model_digest"]), {})
+        kept = by_cell.setdefault((r["planner"], delta), r)
+        if kept is not r:
+            note(f"delta study: {r['source']} left out: {kept['source']} is the same model's {r['planner']} at "
+                 f"delta {delta}")
     return {key: list(by_cell.values()) for key, by_cell in sorted(cells.items())
             if sum(planner == "wsts" for planner, _ in by_cell) >= 2}
 
@@ -116,8 +143,9 @@ def table(rows: Sequence[Row]) -> str:
     for row in rows:
         mean, se = row.mean_se
         fmt = (lambda x, f: "–" if x is None else format(x, f))
-        lines.append(f"| {'EM-BS' if row.planner == 'embs' else 'WSTS'} | {fmt(row.delta, 'g')} | {mean:.1f} ± "
-                     f"{se:.1f} | {row.full} of {len(row.scores)} | {min(row.lengths)} / "
+        score = f"{mean:.1f} ± {se:.1f}" if len(row.scores) > 1 else f"{mean:.1f} (1 seed)"
+        lines.append(f"| {'EM-BS' if row.planner == 'embs' else 'WSTS'} | {fmt(row.delta, 'g')} | {score} "
+                     f"| {row.full} of {len(row.scores)} | {min(row.lengths)} / "
                      f"{int(np.median(row.lengths))} | {fmt(row.beams, '.1f')} | {fmt(row.predicted, '.0f')} |")
     return "\n".join(lines) + "\n"
 
@@ -148,7 +176,7 @@ def plot(rows: Sequence[Row], out: str, title: str, paper_delta: float | None = 
                                                         f"{len(embs.scores)} whole episodes)")
     if paper_delta is not None:
         ax.axvline(paper_delta, color="0.4", ls=":", lw=1.2, label=f"the paper's delta ({paper_delta:g})")
-    ax.errorbar(deltas, mean_se[:, 0], yerr=mean_se[:, 1], marker="o", capsize=3, color="C3", label="WSTS")
+    ax.errorbar(deltas, mean_se[:, 0], yerr=mean_se[:, 1], marker="o", capsize=3, color="navy", label="WSTS")
     for row, (m, _) in zip(wsts, mean_se, strict=True):
         ax.annotate(f"{row.full}/{len(row.scores)}", (row.delta, m), textcoords="offset points", xytext=(6, -12),
                     fontsize=8)
@@ -228,7 +256,7 @@ def main(argv: list[str] | None = None) -> None:
         if args.out_dir is None:
             _report(results, args.png)
             return
-        groups = group_by_model(results)
+        groups = group_by_model(results, note=lambda message: print(f"note: {message}", file=sys.stderr))
         if not groups:
             raise InputError(f"{args.results}: no model has WSTS results (the default variant) at two deltas")
         for (dataset, digest), group in groups.items():

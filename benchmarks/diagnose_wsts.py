@@ -13,7 +13,8 @@ observation after them, tokenized as the MPC rollout does), plan once with EM-BS
   ``predicted_return_gap`` its difference from EM-BS's on the same context (paired);
 - the selection's pressure: ``zero_weight``, the candidates the portfolio drops (``w = 0``), and
   ``weight_below_median``, the weight left on the candidates whose ``mu`` is below the median (uniform: 0.5; EM-BS,
-  which keeps its top ``B = M / 2`` by ``mu``, about 0);
+  which keeps its top ``B`` by ``mu``, 0 where ``B = M / 2``, TT's ``E = 2``; the minimum-variance limit can pass
+  0.5 where the low-``mu`` candidates have the lower variances);
 
 and, of the model alone (EM-BS's candidates), how far apart the candidates' means are against their own spread:
 ``mu_spread_over_sigma``, the standard deviation of ``mu`` over the candidates divided by their median ``sigma``.
@@ -222,9 +223,11 @@ def plot(record: dict, out: str) -> str:
         below = np.asarray([r["weight_below_median"] for r in rows])
         ax_p.errorbar(deltas[shown], below[shown, 0], yerr=below[shown, 1], marker="o", capsize=3, label="WSTS")
         ax_p.axhline(0.5, color="0.5", ls="--", lw=1, label="uniform weights")
-        ax_p.axhline(0.0, color="C1", ls=":", lw=1, label="EM-BS (keeps the top half)")
+        if m == 2 * b:  # EM-BS keeps its top B = M / 2 by mu: nothing below the median
+            ax_p.axhline(0.0, color="C1", ls=":", lw=1, label=f"EM-BS (keeps its top {b} of {m})")
+        top = max(0.55, float(np.max(below[shown, 0] + below[shown, 1])) + 0.03) if shown.any() else 0.55
         ax_p.set(xscale="log", xlabel="delta (risk aversion)", ylabel="weight below the median mu",
-                 title="the selection's pressure", ylim=(-0.03, 0.55))
+                 title="the selection's pressure", ylim=(-0.03, top))
         ax_p.legend(loc="best", fontsize=8)
         ax_r = axes[3]
         embs_ret, embs_se = record["embs"]["predicted_return"]

@@ -708,6 +708,18 @@ def test_delta_study_tabulates_one_model_and_refuses_mixed_results(tmp_path):
         delta_study.study_rows(delta_study.load_results([low, str(twin)]))
     with pytest.raises(InputError, match="no WSTS result"):
         delta_study.study_rows(delta_study.load_results([embs]))
+    # unfinished runs, other variants and a WSTS result without a delta are refused, each file named
+    for name, change, why in (("unfinished", {"complete": False, "steps_done": 50}, "unfinished .50 steps"),
+                              ("variant", {"planner_config": {"risk": "semivariance", "execute": "mean"}},
+                               "a WSTS variant"),
+                              ("nodelta", {"delta": None}, "WSTS without a delta")):
+        (tmp_path / f"{name}.json").write_text(json.dumps(json.loads(open(high).read()) | change))
+        with pytest.raises(InputError, match=f"{name}.json: {why}"):
+            delta_study.study_rows(delta_study.load_results([embs, low, str(tmp_path / f"{name}.json")]))
+        (tmp_path / f"{name}.json").unlink()
+    assert "| 65.0 (1 seed) |" not in text and "(1 seed)" in delta_study.table(
+        delta_study.study_rows(delta_study.load_results([result("wsts", 3.0, [1.0], [5], digest="m1")])))
+    (tmp_path / "wsts_3.0_m1.json").unlink()
     png = delta_study.plot(rows, str(tmp_path / "d.png"), "title", paper_delta=2.0)
     assert (tmp_path / "d.png").stat().st_size > 0 and png.endswith("d.png")
     with pytest.raises(SystemExit, match="no WSTS result"):
@@ -720,8 +732,10 @@ def test_delta_study_tabulates_one_model_and_refuses_mixed_results(tmp_path):
     (tmp_path / "part.json").write_text(json.dumps(part))
     results = delta_study.load_results([embs, low, high, other, str(tmp_path / "tree.json"),
                                         str(tmp_path / "part.json")])
-    groups = delta_study.group_by_model(results)
+    notes = []
+    groups = delta_study.group_by_model(results + delta_study.load_results([str(twin)]), note=notes.append)
     assert list(groups) == [("walker2d-medium-replay", "m1")]
+    assert len(notes) == 1 and "wsts_0.5_m1.json left out" in notes[0] and "twin.json is the same" in notes[0]
     assert sorted((r["planner"], r["delta"]) for r in groups[("walker2d-medium-replay", "m1")]) == [
         ("embs", None), ("wsts", 0.5), ("wsts", 2.0)]
     out = tmp_path / "figs"
