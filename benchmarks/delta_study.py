@@ -25,6 +25,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from benchmarks.variants import DEFAULTS
 from wsts_jax.errors import InputError
 from wsts_jax.evaluation.report import load_results
 from wsts_jax.evaluation.stats import mean_and_stderr
@@ -53,30 +54,31 @@ def _mean_of(seeds: Sequence[Mapping], key: str) -> float | None:
     return float(np.mean(values)) if values else None
 
 
-#: WSTS's default variant (issue 34): a delta study compares deltas of this one only. A result without ``execute``
-#: is older than the option and executed its largest weight (``report._section_defaults``).
-DEFAULT_WSTS = {"covariance": "diagonal", "risk": "variance", "execute": "mean"}
-
-
-def _is_default(result: Mapping) -> bool:
+def _settings(result: Mapping) -> dict:
+    """A WSTS result's variant settings (:data:`benchmarks.variants.DEFAULTS`' fields). A result without
+    ``execute`` is older than the option and executed its largest weight (``report._section_defaults``)."""
     cfg = result.get("planner_config", {})
-    if result["planner"] == "embs":
-        return True
-    return all(cfg.get(k, "weight" if k == "execute" else v) == v for k, v in DEFAULT_WSTS.items())
+    return {k: cfg.get(k, "weight" if k == "execute" else v) for k, v in DEFAULTS.items()}
 
 
 def _refusal(result: Mapping) -> str | None:
     """Why ``result`` has no place in a delta study, or None: an unfinished run (``evaluate`` rewrites its file
-    after every chunk), a WSTS variant other than the default, a WSTS result without a delta."""
+    after every chunk), a WSTS variant other than the default (a study compares deltas of one variant), a WSTS
+    result without a delta."""
     if result.get("complete") is False:
         return f"unfinished ({result.get('steps_done', '?')} steps done)"
-    if not _is_default(result):
-        changed = {k: result.get("planner_config", {}).get(k, "weight" if k == "execute" else v)
-                   for k, v in DEFAULT_WSTS.items()}
-        return f"a WSTS variant ({changed}), not the default {DEFAULT_WSTS}"
-    if result["planner"] == "wsts" and result["delta"] is None:
+    if result["planner"] == "embs":
+        return None
+    if _settings(result) != DEFAULTS:
+        return f"a WSTS variant ({_settings(result)}), not the default {DEFAULTS}"
+    if result["delta"] is None:
         return "WSTS without a delta"
     return None
+
+
+def _cell(result: Mapping) -> tuple[str, float | None]:
+    """(planner, delta) of a result :func:`_refusal` accepts; EM-BS's delta is None."""
+    return result["planner"], None if result["planner"] == "embs" else float(result["delta"])
 
 
 def study_rows(results: Sequence[Mapping]) -> list[Row]:
@@ -96,7 +98,7 @@ def study_rows(results: Sequence[Mapping]) -> list[Row]:
             raise InputError(f"delta study: the results are of {len(seen)} different {key}s ({by}); expected one")
     rows, seen_cells = [], {}
     for r in results:
-        cell = (r["planner"], None if r["delta"] is None or r["planner"] == "embs" else float(r["delta"]))
+        cell = _cell(r)
         if cell in seen_cells:
             raise InputError(f"delta study: {seen_cells[cell]} and {r['source']} are both {cell[0]} at delta "
                              f"{cell[1]}; expected one file per planner and delta")
@@ -126,11 +128,11 @@ def group_by_model(results: Sequence[Mapping], note=None) -> dict[tuple[str, str
     for r in sorted(results, key=lambda r: r["source"]):
         if not r.get("model_digest") or _refusal(r):
             continue
-        delta = None if r["planner"] == "embs" else float(r["delta"])
+        planner, delta = _cell(r)
         by_cell = cells.setdefault((r["dataset"], r["model_digest"]), {})
-        kept = by_cell.setdefault((r["planner"], delta), r)
+        kept = by_cell.setdefault((planner, delta), r)
         if kept is not r:
-            note(f"delta study: {r['source']} left out: {kept['source']} is the same model's {r['planner']} at "
+            note(f"delta study: {r['source']} left out: {kept['source']} is the same model's {planner} at "
                  f"delta {delta}")
     return {key: list(by_cell.values()) for key, by_cell in sorted(cells.items())
             if sum(planner == "wsts" for planner, _ in by_cell) >= 2}
@@ -138,11 +140,13 @@ def group_by_model(results: Sequence[Mapping], note=None) -> dict[tuple[str, str
 
 def table(rows: Sequence[Row]) -> str:
     """The markdown table (see the module docstring)."""
+    def fmt(x, spec):
+        return "–" if x is None else format(x, spec)
+
     lines = ["| planner | delta | score (mean ± s.e.) | whole episodes | shortest / median length | distinct beams "
              "| predicted return |", "|---|---|---|---|---|---|---|"]
     for row in rows:
         mean, se = row.mean_se
-        fmt = (lambda x, f: "–" if x is None else format(x, f))
         score = f"{mean:.1f} ± {se:.1f}" if len(row.scores) > 1 else f"{mean:.1f} (1 seed)"
         lines.append(f"| {'EM-BS' if row.planner == 'embs' else 'WSTS'} | {fmt(row.delta, 'g')} | {score} "
                      f"| {row.full} of {len(row.scores)} | {min(row.lengths)} / "
@@ -208,18 +212,20 @@ def figure_name(dataset: str, digest: str) -> str:
     return f"{dataset}_delta_{digest[:8]}.png"
 
 
-def figure(results: Sequence[Mapping], png: str) -> str:
-    """:func:`plot` of one model's results, titled by :func:`title`, the paper's delta for the dataset marked."""
+def figure(results: Sequence[Mapping], png: str, rows: Sequence[Row] | None = None) -> str:
+    """:func:`plot` of one model's results (``rows``: their :func:`study_rows`, if already made), titled by
+    :func:`title`, the paper's delta for the dataset marked."""
     from wsts_jax.configs import WSTS_DELTA
 
     paper = WSTS_DELTA.get(results[0]["dataset"].removeprefix("gen-"))
-    return plot(study_rows(results), png, title(results), paper_delta=paper)
+    return plot(study_rows(results) if rows is None else rows, png, title(results), paper_delta=paper)
 
 
 def _report(results: Sequence[Mapping], png: str | None) -> None:
-    print(table(study_rows(results)), end="")
+    rows = study_rows(results)
+    print(table(rows), end="")
     if png:
-        print(figure(results, png))
+        print(figure(results, png, rows))
 
 
 def load_folders(paths: Sequence[str]) -> list[dict]:
