@@ -421,6 +421,13 @@ def test_delta_kde_reaches_zero_at_both_ends(tmp_path, monkeypatch):
     assert deltas[0].get_label() == "delta = 0.5 (mean 67.0)" and ax.get_title() == "t"
     density = ref.get_ydata()
     assert density[0] < 1e-3 * density.max() and density[-1] < 1e-3 * density.max()
+    # a tight reference (the demo's EM-BS) does not set the scale: the deltas' curves do, and the label says so
+    plots.delta_kde_plot({0.5: [60, 70, 80]}, tmp_path / "kde3.png", reference=("EM-BS", [82.0, 82.1, 81.9]))
+    ax = figures[2].axes[0]
+    delta_line, ref = ax.get_lines()
+    assert ax.get_ylim()[1] == pytest.approx(1.1 * plots.REFERENCE_CLIP * delta_line.get_ydata().max())
+    assert ref.get_ydata().max() > ax.get_ylim()[1] and "is off the scale" in ref.get_label()
+    assert "off the scale" not in figures[1].axes[0].get_lines()[-1].get_label()
 
 
 def test_box_plot_marks_the_mean(tmp_path, monkeypatch):

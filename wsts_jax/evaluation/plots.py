@@ -22,6 +22,9 @@ PLANNER_COLORS = {"embs": "tab:blue", "wsts": "tab:orange"}
 MEAN_MARKER = {"marker": "^", "markerfacecolor": "white", "markeredgecolor": "black", "markersize": 6}
 #: A KDE curve runs this many bandwidths past the extreme samples, where it has fallen to exp(-8) of a kernel's peak.
 KDE_CUT = 4.0
+#: A delta KDE's reference curve (EM-BS) may rise to this many times the deltas' highest peak before the y-axis cuts
+#: it off (the demo's EM-BS seeds agree within 0.2, a spike that would flatten every delta's curve).
+REFERENCE_CLIP = 2.0
 
 
 def _save_atomic(fig: Figure, path: str | os.PathLike) -> str:
@@ -155,7 +158,8 @@ def draw_delta_kde(
     scores_by_delta: Mapping[float, Sequence[float]],
     reference: tuple[str, Sequence[float]] | None = None,
 ) -> None:
-    """Draw :func:`delta_kde_plot`'s curves on a matplotlib axes ``ax`` (for figures with more panels)."""
+    """Draw :func:`delta_kde_plot`'s curves on a matplotlib axes ``ax`` (for figures with more panels). The scale
+    is the deltas': a reference whose peak passes :data:`REFERENCE_CLIP` times theirs is cut off, and says so."""
     items = [(float(d), np.asarray(s, np.float64).ravel()) for d, s in scores_by_delta.items()]
     items = sorted((d, s) for d, s in items if s.size)
     ref = None if reference is None else (reference[0], np.asarray(reference[1], np.float64).ravel())
@@ -163,15 +167,21 @@ def draw_delta_kde(
         ref = None
     if items:
         grid = kde_grid([s for _, s in items] + ([ref[1]] if ref is not None else []))
+        peak = 0.0
         for i, (d, s) in enumerate(items):
             density = gaussian_kde(s, grid)
+            peak = max(peak, float(density.max()))
             ax.plot(grid, density, color=f"C{i}", label=f"delta = {d:g} (mean {s.mean():.1f})")
             ax.fill_between(grid, density, color=f"C{i}", alpha=0.15)
-        if ref is not None:
-            ax.plot(grid, gaussian_kde(ref[1], grid), color="k", ls="--", lw=1.5,
-                    label=f"{ref[0]} (mean {ref[1].mean():.1f})")
         ax.set_xlim(grid[0], grid[-1])
         ax.set_ylim(bottom=0)
+        if ref is not None:
+            density = gaussian_kde(ref[1], grid)
+            label = f"{ref[0]} (mean {ref[1].mean():.1f})"
+            if density.max() > REFERENCE_CLIP * peak:  # a tight reference would flatten the deltas' curves
+                ax.set_ylim(0, 1.1 * REFERENCE_CLIP * peak)
+                label = f"{ref[0]} (mean {ref[1].mean():.1f}; its peak, {density.max():.2g}, is off the scale)"
+            ax.plot(grid, density, color="k", ls="--", lw=1.5, label=label)
         ax.legend(fontsize=8)
     ax.set_xlabel("normalized score")
     ax.set_ylabel("density")
