@@ -428,6 +428,12 @@ def test_delta_kde_reaches_zero_at_both_ends(tmp_path, monkeypatch):
     assert ax.get_ylim()[1] == pytest.approx(1.1 * plots.REFERENCE_CLIP * delta_line.get_ydata().max())
     assert ref.get_ydata().max() > ax.get_ylim()[1] and "is off the scale" in ref.get_label()
     assert "off the scale" not in figures[1].axes[0].get_lines()[-1].get_label()
+    # a reference taller than the deltas' curves, but within the clip, fits under the top whole
+    plots.delta_kde_plot({0.5: [60, 70, 80]}, tmp_path / "kde4.png", reference=("EM-BS", [63, 70, 77]))
+    ax = figures[3].axes[0]
+    delta_line, ref = ax.get_lines()
+    assert delta_line.get_ydata().max() < ref.get_ydata().max() <= ax.get_ylim()[1]
+    assert "off the scale" not in ref.get_label()
 
 
 def test_box_plot_marks_the_mean(tmp_path, monkeypatch):

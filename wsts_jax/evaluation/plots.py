@@ -173,15 +173,18 @@ def draw_delta_kde(
             peak = max(peak, float(density.max()))
             ax.plot(grid, density, color=f"C{i}", label=f"delta = {d:g} (mean {s.mean():.1f})")
             ax.fill_between(grid, density, color=f"C{i}", alpha=0.15)
-        ax.set_xlim(grid[0], grid[-1])
-        ax.set_ylim(bottom=0)
+        clipped = False
         if ref is not None:
             density = gaussian_kde(ref[1], grid)
-            label = f"{ref[0]} (mean {ref[1].mean():.1f})"
-            if density.max() > REFERENCE_CLIP * peak:  # a tight reference would flatten the deltas' curves
-                ax.set_ylim(0, 1.1 * REFERENCE_CLIP * peak)
-                label = f"{ref[0]} (mean {ref[1].mean():.1f}; its peak, {density.max():.2g}, is off the scale)"
+            clipped = density.max() > REFERENCE_CLIP * peak  # a tight reference would flatten the deltas' curves
+            label = f"{ref[0]} (mean {ref[1].mean():.1f}" + (
+                f"; its peak, {density.max():.2g}, is off the scale)" if clipped else ")")
             ax.plot(grid, density, color="k", ls="--", lw=1.5, label=label)
+        ax.set_xlim(grid[0], grid[-1])
+        if clipped:
+            ax.set_ylim(0, 1.1 * REFERENCE_CLIP * peak)
+        else:  # after every curve is drawn, so the autoscaled top holds them all
+            ax.set_ylim(bottom=0)
         ax.legend(fontsize=8)
     ax.set_xlabel("normalized score")
     ax.set_ylabel("density")
